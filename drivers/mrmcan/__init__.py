@@ -1,0 +1,2 @@
+"""Reference joint-module protocol (placeholder until the codec lands)."""
+PROTOCOL = None

@@ -1,0 +1,302 @@
+"""Every pydantic model of mrm-hil, and the loader that turns a profile file into one frozen object.
+
+A profile is a TOML file (stdlib tomllib, no extra dependency) describing the bus, the control
+rate, every joint module, the arm, the emulator's truth, the human, safety limits and controller
+gains. Unknown keys, NaN/inf and out-of-range values are rejected with a one-line ConfigError that
+names the field.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from enum import Enum
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from mrm_hil.errors import ConfigError
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegativeFloat = Annotated[float, Field(ge=0)]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class BusConfig(_Model):
+    interface: str = Field("virtual", description="python-can interface: virtual, udp_multicast, socketcan, pcan, ...")
+    channel: str = "mrm-hil"
+    bitrate_bps: Annotated[int, Field(ge=10_000, le=1_000_000)] = 1_000_000
+    protocol: str = "mrmcan"
+    receive_window_s: Annotated[float, Field(gt=0, le=0.01)] = 0.0007
+
+
+class ControlConfig(_Model):
+    rate_hz: Annotated[float, Field(ge=10, le=4000)] = 1000.0
+    controller: Literal["proposed", "drc", "dismc", "pd"] = "proposed"
+    duration_s: PositiveFloat = 10.0
+    spin_window_s: Annotated[float, Field(ge=0, le=0.005)] = 0.0002
+
+
+class Plane(str, Enum):
+    vertical = "vertical"
+    horizontal = "horizontal"
+
+
+class ArmConfig(_Model):
+    plane: Plane = Plane.vertical
+    link_length_m: tuple[PositiveFloat, ...]
+    link_mass_kg: tuple[PositiveFloat, ...]
+    tip_mass_kg: tuple[NonNegativeFloat, ...] | None = None
+    start_pose_rad: tuple[float, ...]
+    link_viscous_nm_s_per_rad: NonNegativeFloat = 0.05
+
+    @model_validator(mode="after")
+    def _lengths_match(self) -> "ArmConfig":
+        n = len(self.link_length_m)
+        if not 1 <= n <= 3:
+            raise ValueError(f"link_length_m: a planar arm has 1 to 3 links, got {n}")
+        for name in ("link_mass_kg", "start_pose_rad"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"{name}: needs {n} values (one per link), got {len(getattr(self, name))}")
+        if self.tip_mass_kg is not None and len(self.tip_mass_kg) != n:
+            raise ValueError(f"tip_mass_kg: needs {n} values, got {len(self.tip_mass_kg)}")
+        return self
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.link_length_m)
+
+    @property
+    def gravity_mps2(self) -> tuple[float, float]:
+        return (0.0, -9.81) if self.plane is Plane.vertical else (0.0, 0.0)
+
+
+class DriveConfig(_Model):
+    """Harmonic-drive compliance law of METHOD.md section 2 (nominal values)."""
+
+    k_f0_nm_per_rad: PositiveFloat = 1.9e4
+    c_f_per_nm: PositiveFloat = 0.027
+    k_w0_nm_per_rad: PositiveFloat = 20.0
+    c_w_per_nm: PositiveFloat = 4.0
+
+
+class FrictionConfig(_Model):
+    """Motor-side Stribeck friction (eq. 19) in the link-referred velocity v = theta_m_d/gamma."""
+
+    viscous_nm_s_per_rad: NonNegativeFloat = 0.01
+    coulomb_nm: NonNegativeFloat = 0.02
+    stribeck_nm: NonNegativeFloat = 0.008
+    stribeck_s2_per_rad2: NonNegativeFloat = 400.0
+
+
+class JointConfig(_Model):
+    name: str
+    node_id: Annotated[int, Field(ge=1, le=15)]
+    gear_ratio: Annotated[float, Field(ge=1)] = 100.0
+    motor_inertia_kg_m2: PositiveFloat = 2.5e-5
+    motor_encoder_counts_per_rev: Annotated[int, Field(ge=64, le=1 << 22)] = 16384
+    link_encoder_bits: Annotated[int, Field(ge=10, le=20)] = 19
+    link_encoder_zero_count: Annotated[int, Field(ge=0)] = 0
+    torque_limit_nm: Annotated[float, Field(gt=0, le=1.0)] = 0.4
+    position_min_rad: float = -math.pi
+    position_max_rad: float = math.pi
+    speed_limit_rad_s: PositiveFloat = 3.0
+    command_timeout_s: Annotated[float, Field(gt=0, le=1.0)] = 0.02
+    drive: DriveConfig = DriveConfig()
+    friction: FrictionConfig = FrictionConfig()
+
+    @model_validator(mode="after")
+    def _check(self) -> "JointConfig":
+        if self.position_min_rad >= self.position_max_rad:
+            raise ValueError("position_min_rad must be below position_max_rad")
+        if self.link_encoder_zero_count >= 1 << self.link_encoder_bits:
+            raise ValueError(f"link_encoder_zero_count must be below 2**link_encoder_bits = {1 << self.link_encoder_bits}")
+        return self
+
+
+class ForceSensorConfig(_Model):
+    present: bool = True
+    node_id: Annotated[int, Field(ge=1, le=0x7F)] = 0x20
+    noise_n: NonNegativeFloat = 0.1
+    bias_drift_n: NonNegativeFloat = 0.2
+    bias_period_s: PositiveFloat = 20.0
+    delay_cycles: Annotated[int, Field(ge=0, le=10)] = 1
+
+
+class EmulatorConfig(_Model):
+    """The emulated modules' truth: how they deviate from the nominal values above."""
+
+    seed: int = Field(7, description="seeds the drive's deviations from nominal (not --seed)")
+    drive_deviation_rel: Annotated[float, Field(ge=0, le=0.5)] = 0.10
+    friction_deviation_rel: Annotated[float, Field(ge=0, le=0.5)] = 0.20
+    structural_damping_nm_s_per_rad: NonNegativeFloat = 1.0
+    hysteresis_nm: NonNegativeFloat = 0.3
+    hysteresis_slope_nm_per_rad: PositiveFloat = 1.0e4
+    kinematic_error_rad: NonNegativeFloat = 0.0
+    substep_s: Annotated[float, Field(gt=0, le=0.0005)] = 0.0002
+    brake_engage_s: Annotated[float, Field(ge=0, le=0.2)] = 0.015
+    brake_release_s: Annotated[float, Field(ge=0, le=0.2)] = 0.015
+    brake_holding_torque_nm: PositiveFloat = 1.0
+    force_sensor: ForceSensorConfig = ForceSensorConfig()
+
+
+class HumanConfig(_Model):
+    present: bool = True
+    stiffness_n_per_m: PositiveFloat = 300.0
+    damping_ns_per_m: NonNegativeFloat = 12.0
+    impedance_variation_rel: Annotated[float, Field(ge=0, le=0.5)] = 0.2
+    amplitude_m: Annotated[float, Field(ge=0, le=0.2)] = 0.05
+    frequency_hz: Annotated[float, Field(gt=0, le=5)] = 1.0
+    ramp_in_s: NonNegativeFloat = 1.0
+    tilt_max_rad: NonNegativeFloat = 0.3
+    drift_rel: Annotated[float, Field(ge=0, le=0.5)] = 0.1
+
+
+class ForceReaction(str, Enum):
+    stop = "stop"
+    compliant_hold = "compliant_hold"
+
+
+class SafetyConfig(_Model):
+    feedback_loss_limit: Annotated[int, Field(ge=0, le=1000)] = 3
+    crc_error_limit: Annotated[int, Field(ge=0, le=1000)] = 5
+    encoder_jump_limit: Annotated[int, Field(ge=0, le=1000)] = 2
+    overrun_limit: Annotated[int, Field(ge=1, le=10000)] = 10
+    discovery_timeout_s: PositiveFloat = 0.5
+    force_safe_n: PositiveFloat = 7.5
+    force_hard_limit_n: PositiveFloat = 40.0
+    force_reaction: ForceReaction = ForceReaction.stop
+    stop_ramp_s: PositiveFloat = 0.2
+    stuck_torsion_margin: Annotated[float, Field(gt=1)] = 3.0
+
+
+class Profile(_Model):
+    name: str
+    description: str = ""
+    bus: BusConfig = BusConfig()
+    control: ControlConfig = ControlConfig()
+    arm: ArmConfig
+    joints: tuple[JointConfig, ...]
+    emulator: EmulatorConfig = EmulatorConfig()
+    human: HumanConfig = HumanConfig()
+    safety: SafetyConfig = SafetyConfig()
+    controllers: dict[str, dict[str, float]] = Field(default_factory=dict)
+    calibration_path: str | None = None
+
+    @model_validator(mode="after")
+    def _joints_match(self) -> "Profile":
+        if len(self.joints) != self.arm.n_joints:
+            raise ValueError(f"joints: the arm has {self.arm.n_joints} links but {len(self.joints)} joints are listed")
+        ids = [j.node_id for j in self.joints]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"joints: node_id values must be unique, got {ids}")
+        for j, q0 in zip(self.joints, self.arm.start_pose_rad):
+            if not j.position_min_rad <= q0 <= j.position_max_rad:
+                raise ValueError(f"arm.start_pose_rad: {q0} is outside joint {j.name}'s position limits")
+        return self
+
+    @property
+    def n_joints(self) -> int:
+        return self.arm.n_joints
+
+    @property
+    def period_ns(self) -> int:
+        return int(round(1e9 / self.control.rate_hz))
+
+    def canonical_json(self) -> str:
+        return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+
+    @property
+    def hash(self) -> str:
+        """Content hash of the whole resolved profile (logged with every session)."""
+        return hashlib.sha256(self.canonical_json().encode()).hexdigest()[:16]
+
+    @property
+    def plant_hash(self) -> str:
+        """Hash of what a calibration depends on: arm, joints and the emulator's truth.
+
+        Human, safety and gains are left out so that tuning a controller keeps the table valid.
+        """
+        part = {k: self.model_dump(mode="json")[k] for k in ("arm", "joints", "emulator")}
+        return hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()[:16]
+
+    def with_overrides(self, **changes) -> "Profile":
+        """A validated copy with nested changes, e.g. with_overrides(bus={"interface": "udp_multicast"})."""
+        data = self.model_dump(mode="json")
+        _deep_update(data, changes)
+        return _validate(data, f"profile {self.name} (overridden)")
+
+
+def _deep_update(base: dict, changes: dict) -> None:
+    for key, value in changes.items():
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            _deep_update(base[key], value)
+        else:
+            base[key] = value
+
+
+def shipped_profiles() -> list[str]:
+    folder = resources.files("mrm_hil.profiles")
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def resolve_profile_path(name_or_path: str | Path) -> tuple[str, bytes]:
+    """Return (a label for messages, the file's bytes) for a path or a shipped profile's name."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists() or "/" in str(name_or_path):
+        if not path.is_file():
+            raise ConfigError(f"profile {name_or_path}: no such file")
+        return str(path), path.read_bytes()
+    resource = resources.files("mrm_hil.profiles") / f"{name_or_path}.toml"
+    if not resource.is_file():
+        raise ConfigError(
+            f"profile {name_or_path}: not a file and not a shipped profile (shipped: {', '.join(shipped_profiles())})"
+        )
+    return str(name_or_path), resource.read_bytes()
+
+
+def load_profile(name_or_path: str | Path) -> Profile:
+    label, raw = resolve_profile_path(name_or_path)
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"profile {label}: not valid TOML: {e}") from e
+    _reject_non_finite(data, label, "")
+    return _validate(data, f"profile {label}")
+
+
+def _reject_non_finite(value, label: str, where: str) -> None:
+    # TOML allows nan and inf literals; pydantic's allow_inf_nan catches most, but a NaN inside a
+    # free-form gains table would otherwise slip through.
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{'profile ' + label}: {where.lstrip('.')}: must be a finite number, got {value}")
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _reject_non_finite(v, label, f"{where}.{k}")
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _reject_non_finite(v, label, f"{where}.{i}")
+
+
+def _validate(data: dict, label: str) -> Profile:
+    try:
+        return Profile.model_validate(data)
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "(top level)"
+        message = first["msg"]
+        if first["type"] == "extra_forbidden":
+            message = "unknown key"
+        elif first["type"] == "missing":
+            message = "missing field"
+        got = first.get("input")
+        got_text = "" if first["type"] in ("missing", "extra_forbidden") or isinstance(got, dict) else f" (got {got!r})"
+        more = f" [+{e.error_count() - 1} more]" if e.error_count() > 1 else ""
+        raise ConfigError(f"{label}: {where}: {message}{got_text}{more}") from e

@@ -1,0 +1,1 @@
+"""Shipped robot/session profiles (package data, found by name)."""
