@@ -1,2 +1,89 @@
-"""Reference joint-module protocol (placeholder until the codec lands)."""
-PROTOCOL = None
+"""The reference joint-module protocol "mrmcan": classic CAN, 11-bit ids, 8-byte frames with a
+CRC-8 and sequence counters (docs/ARCHITECTURE.md; human description in PROTOCOL.md here).
+
+`PROTOCOL` describes it for the entry-point group "mrm_hil.protocols"; the codec's names are
+re-exported so that `from mrm_hil.drivers.mrmcan import encode_torque_command` works.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from importlib.resources.abc import Traversable
+from types import ModuleType
+
+from . import codec, schedule
+from .codec import (
+    FT_SENSOR_NODE,
+    PROTOCOL_VERSION,
+    Control,
+    ControlAck,
+    ControlCommand,
+    ControlResult,
+    Decoded,
+    FaultCode,
+    Feedback,
+    Frame,
+    FtFeedback,
+    HostHeartbeat,
+    ModuleState,
+    Status,
+    StatusFlag,
+    TorqueCommand,
+    counter_is_newer,
+    crc8_sae_j1850,
+    decode,
+    encode_control,
+    encode_control_ack,
+    encode_feedback,
+    encode_ft_feedback,
+    encode_host_heartbeat,
+    encode_status,
+    encode_torque_command,
+    frame_crc,
+    is_mrmcan_id,
+    unwrap_counter,
+)
+from .schedule import BusLoad, BusLoadRow, Direction, FrameSpec, worst_case_bits
+
+
+class MrmcanProtocol:
+    """What the runtime needs to know about mrmcan: its codec, its DBC, its bus schedule."""
+
+    name = "mrmcan"
+    version = PROTOCOL_VERSION
+    dbc_filename = "mrmcan.dbc"
+
+    @property
+    def codec(self) -> ModuleType:
+        return codec
+
+    @property
+    def dbc_path(self) -> Traversable:
+        """The DBC file (package data). A pathlib.Path on a normal or editable install."""
+        return resources.files(__name__).joinpath(self.dbc_filename)
+
+    def dbc_text(self) -> str:
+        return self.dbc_path.read_text(encoding="ascii")
+
+    def cycle_frames(self, n_joints: int, force_sensor: bool) -> list[FrameSpec]:
+        return schedule.cycle_frames(n_joints, force_sensor)
+
+    def busload(self, n_joints: int, force_sensor: bool, rate_hz: float, bitrate: float) -> BusLoad:
+        return schedule.busload(n_joints, force_sensor, rate_hz, bitrate)
+
+    def __repr__(self) -> str:
+        return f"<protocol {self.name} v{self.version}>"
+
+
+PROTOCOL = MrmcanProtocol()
+
+__all__ = [
+    "PROTOCOL", "MrmcanProtocol", "codec", "schedule",
+    "FT_SENSOR_NODE", "PROTOCOL_VERSION",
+    "Control", "ControlAck", "ControlCommand", "ControlResult", "Decoded", "FaultCode", "Feedback",
+    "Frame", "FtFeedback", "HostHeartbeat", "ModuleState", "Status", "StatusFlag", "TorqueCommand",
+    "counter_is_newer", "crc8_sae_j1850", "decode", "encode_control", "encode_control_ack",
+    "encode_feedback", "encode_ft_feedback", "encode_host_heartbeat", "encode_status",
+    "encode_torque_command", "frame_crc", "is_mrmcan_id", "unwrap_counter",
+    "BusLoad", "BusLoadRow", "Direction", "FrameSpec", "worst_case_bits",
+]

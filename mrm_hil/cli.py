@@ -1,0 +1,187 @@
+"""The mrm-hil command line: thin typer commands over the package.
+
+Every command maps the project's errors to a one-line message on stderr and the exit codes of
+TARGETS.md (2 arguments/profile, 3 bus/driver, 4 safety stop, 5 log); --debug shows tracebacks.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+from typing import List, Optional
+
+import click
+import typer
+
+from mrm_hil.errors import ConfigError, MrmHilError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Hardware-in-the-loop runtime for modular robot manipulators on CAN (emulated arm included).",
+    pretty_exceptions_enable=False,
+)
+profile_app = typer.Typer(no_args_is_help=True, help="Validate and show profiles.")
+app.add_typer(profile_app, name="profile")
+
+_DEBUG = {"on": False}
+
+
+def _fail(message: str, code: int) -> None:
+    typer.echo(f"mrm-hil: error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def handles_errors(fn):
+    """One-line errors with the project's exit codes instead of tracebacks."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except MrmHilError as e:
+            if _DEBUG["on"]:
+                raise
+            _fail(str(e), e.exit_code)
+        except KeyboardInterrupt:
+            _fail("interrupted", 130)
+
+    return wrapper
+
+
+@app.callback()
+def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks of errors.")) -> None:
+    _DEBUG["on"] = debug
+
+
+def _default_log_path(profile_name: str, controller: str) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path("logs") / f"{profile_name}-{controller}-{stamp}.mcap"
+
+
+@app.command()
+@handles_errors
+def run(
+    profile: str = typer.Argument(..., help="Profile path or shipped name (mrm2, mrm3)."),
+    controller: Optional[str] = typer.Option(None, "--controller", "-c", help="proposed | drc | dismc | pd"),
+    duration: Optional[float] = typer.Option(None, "--duration", "-d", help="Run time in s (after enabling)."),
+    lockstep: bool = typer.Option(False, "--lockstep/--realtime", help="Deterministic lock-step or real time."),
+    bus: Optional[str] = typer.Option(None, "--bus", help="INTERFACE[:CHANNEL], e.g. udp_multicast or socketcan:can0."),
+    emulate: Optional[bool] = typer.Option(None, "--emulate/--no-emulate", help="Start the in-process emulator."),
+    fault: List[str] = typer.Option([], "--fault", help="KIND[:key=value,...] (repeatable)."),
+    log: Optional[Path] = typer.Option(None, "--log", help="MCAP log path (default logs/<profile>-<controller>-<time>.mcap)."),
+    seed: int = typer.Option(0, "--seed", help="Seeds the human, the noise and fault timing."),
+    no_human: bool = typer.Option(False, "--no-human", help="Run the emulated arm without the human."),
+    live: bool = typer.Option(False, "--live/--no-live", help="Live status while running."),
+    fifo: Optional[int] = typer.Option(None, "--fifo", min=1, max=99, help="SCHED_FIFO priority."),
+    mlock: bool = typer.Option(False, "--mlock", help="mlockall the process."),
+    cpu: Optional[int] = typer.Option(None, "--cpu", min=0, help="Pin to this CPU."),
+    timer_slack: bool = typer.Option(False, "--timer-slack", help="Timer slack 1 ns."),
+    json_out: bool = typer.Option(False, "--json", help="Print the summary as one JSON object."),
+) -> None:
+    """Run a session: discover, home, enable, run the controller, controlled stop; log to MCAP."""
+    from mrm_hil.config import load_profile
+    from mrm_hil.emulator.faults import parse_fault
+    from mrm_hil.realtime import RealtimeOptions
+    from mrm_hil.runtime import Session, SessionOptions
+
+    prof = load_profile(profile)
+    if controller is not None and controller not in ("proposed", "drc", "dismc", "pd"):
+        raise ConfigError(f"--controller {controller!r}: choose proposed, drc, dismc or pd")
+    if duration is not None and not duration > 0:
+        raise ConfigError(f"--duration {duration}: must be > 0")
+    faults = tuple(parse_fault(f) for f in fault)
+    name = controller or prof.control.controller
+    log_path = log or _default_log_path(prof.name, name)
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    options = SessionOptions(
+        controller=name,
+        duration_s=duration,
+        lockstep=lockstep,
+        bus=bus,
+        emulate=emulate,
+        faults=faults,
+        log_path=log_path,
+        seed=seed,
+        human=False if no_human else None,
+        live_status=live,
+        realtime=RealtimeOptions(fifo_priority=fifo, lock_memory=mlock, cpu=cpu, timer_slack_1ns=timer_slack),
+    )
+    result = Session(prof, options).run()
+    from mrm_hil.summary import session_summary
+
+    summary = session_summary(result)
+    if json_out:
+        typer.echo(json.dumps(summary))
+    else:
+        from mrm_hil.summary import print_summary
+
+        print_summary(summary)
+    if result.exit_code != 0:
+        _fail(result.reason, result.exit_code)
+
+
+@app.command()
+@handles_errors
+def inspect(
+    log: Path = typer.Argument(..., help="An mrm-hil MCAP log."),
+    json_out: bool = typer.Option(False, "--json", help="One JSON object instead of a table."),
+) -> None:
+    """Summarize a session log: cycles, timing, faults, tracking/force/estimation metrics."""
+    from mrm_hil.metrics import inspect_log
+
+    report = inspect_log(log)
+    if json_out:
+        typer.echo(json.dumps(report, allow_nan=False, default=str))
+        return
+    from mrm_hil.summary import print_inspect
+
+    print_inspect(report)
+
+
+@app.command()
+@handles_errors
+def busload(profile: str = typer.Argument(..., help="Profile path or shipped name.")) -> None:
+    """Worst-case CAN bus load of a profile's cycle, every frame counted."""
+    from mrm_hil.busload import profile_busload, render_busload
+
+    typer.echo(render_busload(profile_busload(profile)))
+
+
+@profile_app.command("check")
+@handles_errors
+def profile_check(profile: str = typer.Argument(..., help="Profile path or shipped name.")) -> None:
+    """Validate a profile and print it resolved (every default filled in) with its hash."""
+    from mrm_hil.config import load_profile
+
+    prof = load_profile(profile)
+    typer.echo(json.dumps(prof.model_dump(mode="json"), indent=2))
+    typer.echo(f"profile {prof.name}: valid, {prof.n_joints} joints, hash {prof.hash}, plant hash {prof.plant_hash}")
+
+
+def main() -> None:
+    """Console entry point: usage errors exit 2 with one line, project errors with their codes."""
+    try:
+        app(standalone_mode=False)
+    except click.exceptions.Exit as e:
+        sys.exit(e.exit_code)
+    except click.exceptions.Abort:
+        typer.echo("mrm-hil: aborted", err=True)
+        sys.exit(130)
+    except click.UsageError as e:
+        hint = f" (see: mrm-hil {e.ctx.command_path.split(' ', 1)[1] if e.ctx and ' ' in e.ctx.command_path else ''} --help)"
+        typer.echo(f"mrm-hil: error: {e.format_message()}{hint}", err=True)
+        sys.exit(2)
+    except click.ClickException as e:
+        typer.echo(f"mrm-hil: error: {e.format_message()}", err=True)
+        sys.exit(e.exit_code)
+    except MrmHilError as e:
+        typer.echo(f"mrm-hil: error: {e}", err=True)
+        sys.exit(e.exit_code)
+
+
+if __name__ == "__main__":
+    main()

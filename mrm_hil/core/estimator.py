@@ -1,0 +1,753 @@
+"""Torque-sensorless estimation: joint torque (eq. 13), the offline database, interaction force.
+
+Pure computation, no I/O, no time reads; plain floats on the per-cycle path.
+
+Per cycle (METHOD.md 4.1-4.4)
+------------------------------
+1. :class:`TorqueEstimator` - tau_f_hat_i from the measured torsion by eq. 13
+   (:func:`mrm_hil.core.compliance.estimate_torque_eq13`). **tau_w choice:** the wave-generator
+   torque is taken as the previous cycle's estimate divided by gamma (eq. 2, tau_w = tau_f/gamma),
+   not from the last command minus friction (eq. 3): the command carries the rotor's inertial
+   torque and the (uncertain, stick-slip) friction, the previous estimate does not. eq. 13 is then
+   a fixed-point iteration on tau_w whose contraction factor is the wave generator's share of the
+   compliance (~10 % at low torque, less at high torque), so the one-cycle lag costs
+   ~0.1 x the per-cycle torque change; ``iterations=2`` repeats eq. 13 within the cycle with the
+   fresh tau_w and removes most of it (one extra tan and exp per joint).
+2. :class:`TorqueDatabase` - tau_db(q, sgn q_d): the static drive torque recorded by a calibration
+   run in position control without a human, on a grid over the joint ranges, one table per
+   direction of the joint's own velocity (link friction and the estimator's hysteresis bias
+   differ with the direction), blended linearly across |q_d| < ``blend_velocity_rad_s`` so that a
+   reversal does not step. Multilinear interpolation in q (n = 1..3). The recorded torques have
+   the model inertial torque M(q) q_dd + C(q, q_d) q_d removed before they are binned (METHOD.md
+   9.4), so the table is static; serializable (npz bytes) with the profile hash it belongs to.
+3. Interaction torque, consistent sign convention (METHOD.md 1 and 4.3)::
+
+       M q_dd + C q_d + g + f_l = tau_f + J^T f_h
+       tau_ext = tau_db(q, q_d) - (tau_f_hat - M(q) q_hat_dd - C(q, q_d) q_d)  (= J^T f_h)
+
+   i.e. the model's inertial and velocity-product torques are subtracted from the drive torque
+   before it is compared with the static table: they *add* to tau_db - tau_f_hat. q_hat_dd is
+   the reference acceleration (noise-free, METHOD.md 9.4), q_d the filtered link velocity.
+4. Interaction force f_ext = J^-T tau_ext by damped least squares
+   (:func:`mrm_hil.core.kinematics.dls_solve_transpose`, damping faded in near singularities).
+
+Offline
+-------
+:class:`StiffnessIdentifier` fits the drive's low-torque stiffness per joint (and c_f when the
+torque range resolves it) and the motor-to-link offset error from static holds.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from mrm_hil.core import compliance, kinematics
+from mrm_hil.core.compliance import DriveParams
+from mrm_hil.core.kinematics import ArmGeometry
+from mrm_hil.errors import ConfigError
+
+__all__ = [
+    "TorqueEstimator",
+    "TorqueDatabase",
+    "DatabaseRecorder",
+    "InteractionEstimate",
+    "InteractionEstimator",
+    "interaction_torque",
+    "interaction_force",
+    "StiffnessIdentifier",
+    "JointStiffnessFit",
+    "StiffnessFit",
+]
+
+DB_FORMAT = "mrm-hil/torque-db"
+DB_VERSION = 1
+
+
+# =============================================================================== eq. 13
+
+
+class TorqueEstimator:
+    """Per-cycle joint-torque estimate tau_f_hat (link side, N*m) from the torsion, eq. 13.
+
+    tau_w (motor side) = previous tau_f_hat / gamma; see the module docstring.
+    ``clamped`` holds, after each update, which joints had eq. 13's tan argument clamped.
+    """
+
+    __slots__ = ("drives", "n", "iterations", "max_tan_argument_rad", "_gammas", "tau", "clamped")
+
+    def __init__(self, drives: Sequence[DriveParams], iterations: int = 1, max_tan_argument_rad: float = 1.5):
+        if iterations < 1:
+            raise ValueError("iterations must be >= 1")
+        if not 0.0 < max_tan_argument_rad < 0.5 * math.pi:
+            raise ValueError("max_tan_argument_rad must lie in (0, pi/2)")
+        self.drives = tuple(drives)
+        self.n = len(self.drives)
+        self.iterations = int(iterations)
+        self.max_tan_argument_rad = float(max_tan_argument_rad)
+        self._gammas = tuple(p.gear_ratio for p in self.drives)
+        self.tau = [0.0] * self.n
+        self.clamped = (False,) * self.n
+
+    def reset(self, torsion_rad: Sequence[float] | None = None, tau_f_nm: Sequence[float] | None = None) -> None:
+        """Start from given torques, or from the exact static inverse of the given torsion."""
+        if tau_f_nm is not None:
+            self.tau = [float(t) for t in tau_f_nm]
+        elif torsion_rad is not None:
+            out = []
+            for p, d in zip(self.drives, torsion_rad):
+                try:
+                    out.append(compliance.torque_from_torsion(p, d))
+                except ValueError:
+                    out.append(compliance.estimate_torque_eq13(p, d, 0.0, self.max_tan_argument_rad)[0])
+            self.tau = out
+        else:
+            self.tau = [0.0] * self.n
+        self.clamped = (False,) * self.n
+
+    def update(self, torsion_rad: Sequence[float]) -> tuple[float, ...]:
+        est = compliance.estimate_torque_eq13
+        lim = self.max_tan_argument_rad
+        tau = self.tau
+        clamped = []
+        for i in range(self.n):
+            p = self.drives[i]
+            g = self._gammas[i]
+            t, c = est(p, torsion_rad[i], tau[i] / g, lim)
+            for _ in range(self.iterations - 1):
+                t, c = est(p, torsion_rad[i], t / g, lim)
+            tau[i] = t
+            clamped.append(c)
+        self.clamped = tuple(clamped)
+        return tuple(tau)
+
+
+# =============================================================================== database
+
+
+def _sat(x: float) -> float:
+    return 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+
+
+class TorqueDatabase:
+    """Static drive-torque table tau_db(q, sgn q_d) (METHOD.md 4.2 and 9.4).
+
+    Grid: ``n_points[d]`` nodes from ``q_min[d]`` to ``q_max[d]`` per joint d; q outside the grid is
+    clamped to its edge. ``table_pos[i]`` / ``table_neg[i]`` hold joint i's torque (N*m, link side)
+    at every node for q_d_i > 0 / q_d_i < 0, as flat row-major arrays (last joint fastest).
+    ``lookup`` blends the two with w = (1 + sat(q_d_i / blend_velocity_rad_s))/2.
+    ``coverage`` holds, per direction, the fraction of nodes that got data from the calibration
+    (the rest were filled from their neighbours / the gravity model).
+    """
+
+    def __init__(
+        self,
+        q_min: Sequence[float],
+        q_max: Sequence[float],
+        n_points: Sequence[int],
+        table_pos: np.ndarray,
+        table_neg: np.ndarray,
+        profile_hash: str = "",
+        blend_velocity_rad_s: float = 0.02,
+        coverage: tuple[float, float] = (1.0, 1.0),
+    ):
+        self.n = len(q_min)
+        if not (len(q_max) == self.n == len(n_points)) or not 1 <= self.n <= 3:
+            raise ValueError("q_min, q_max, n_points need one entry per joint (1..3 joints)")
+        self.q_min = tuple(float(v) for v in q_min)
+        self.q_max = tuple(float(v) for v in q_max)
+        self.n_points = tuple(int(v) for v in n_points)
+        if any(m < 2 for m in self.n_points):
+            raise ValueError("n_points must be >= 2 per joint")
+        if any(not hi > lo for lo, hi in zip(self.q_min, self.q_max)):
+            raise ValueError("q_max must exceed q_min for every joint")
+        shape = (self.n, *self.n_points)
+        tp = np.asarray(table_pos, dtype=float).reshape(shape)
+        tn = np.asarray(table_neg, dtype=float).reshape(shape)
+        if not (np.all(np.isfinite(tp)) and np.all(np.isfinite(tn))):
+            raise ValueError("database tables must be finite")
+        self.table_pos_array = tp
+        self.table_neg_array = tn
+        self.profile_hash = str(profile_hash)
+        self.blend_velocity_rad_s = float(blend_velocity_rad_s)
+        if not self.blend_velocity_rad_s > 0.0:
+            raise ValueError("blend_velocity_rad_s must be positive")
+        self.coverage = (float(coverage[0]), float(coverage[1]))
+        # hot-path copies as plain lists
+        self._pos = [tp[i].ravel().tolist() for i in range(self.n)]
+        self._neg = [tn[i].ravel().tolist() for i in range(self.n)]
+        self._step = tuple((hi - lo) / (m - 1) for lo, hi, m in zip(self.q_min, self.q_max, self.n_points))
+        self._inv_step = tuple(1.0 / s for s in self._step)
+        strides = []
+        acc = 1
+        for m in reversed(self.n_points):
+            strides.append(acc)
+            acc *= m
+        self._strides = tuple(reversed(strides))
+        self._inv_blend = 1.0 / self.blend_velocity_rad_s
+
+    # ------------------------------------------------------------------ lookup
+    def grid_axes(self) -> list[np.ndarray]:
+        return [np.linspace(lo, hi, m) for lo, hi, m in zip(self.q_min, self.q_max, self.n_points)]
+
+    def lookup(self, q: Sequence[float], qd: Sequence[float]) -> tuple[float, ...]:
+        """tau_db(q, q_d), N*m link side, one per joint."""
+        n = self.n
+        base = 0
+        fr = []
+        strides = self._strides
+        for d in range(n):
+            u = (q[d] - self.q_min[d]) * self._inv_step[d]
+            top = self.n_points[d] - 1
+            if u <= 0.0:
+                i = 0
+                w = 0.0
+            elif u >= top:
+                i = top - 1
+                w = 1.0
+            else:
+                i = int(u)
+                if i >= top:
+                    i = top - 1
+                w = u - i
+            base += i * strides[d]
+            fr.append(w)
+        if n == 2:
+            s1 = strides[0]
+            w0, w1 = fr
+            c00 = (1.0 - w0) * (1.0 - w1)
+            c01 = (1.0 - w0) * w1
+            c10 = w0 * (1.0 - w1)
+            c11 = w0 * w1
+            b1 = base + s1
+            out = []
+            for j in range(2):
+                tp = self._pos[j]
+                tn = self._neg[j]
+                vp = c00 * tp[base] + c01 * tp[base + 1] + c10 * tp[b1] + c11 * tp[b1 + 1]
+                vn = c00 * tn[base] + c01 * tn[base + 1] + c10 * tn[b1] + c11 * tn[b1 + 1]
+                a = 0.5 + 0.5 * _sat(qd[j] * self._inv_blend)
+                out.append(vn + a * (vp - vn))
+            return tuple(out)
+        # generic 1..3 joints: 2^n corners
+        corners = []
+        for mask in range(1 << n):
+            off = base
+            wt = 1.0
+            for d in range(n):
+                if mask >> (n - 1 - d) & 1:
+                    off += strides[d]
+                    wt *= fr[d]
+                else:
+                    wt *= 1.0 - fr[d]
+            corners.append((off, wt))
+        out = []
+        for j in range(n):
+            tp = self._pos[j]
+            tn = self._neg[j]
+            vp = 0.0
+            vn = 0.0
+            for off, wt in corners:
+                vp += wt * tp[off]
+                vn += wt * tn[off]
+            a = 0.5 + 0.5 * _sat(qd[j] * self._inv_blend)
+            out.append(vn + a * (vp - vn))
+        return tuple(out)
+
+    # --------------------------------------------------------------- building
+    @classmethod
+    def from_function(
+        cls,
+        q_min: Sequence[float],
+        q_max: Sequence[float],
+        n_points: Sequence[int],
+        fn_pos,
+        fn_neg=None,
+        profile_hash: str = "",
+        blend_velocity_rad_s: float = 0.02,
+    ) -> "TorqueDatabase":
+        """Table from functions q -> torques (e.g. the gravity model: an uncalibrated database)."""
+        fn_neg = fn_pos if fn_neg is None else fn_neg
+        n = len(q_min)
+        axes = [np.linspace(lo, hi, m) for lo, hi, m in zip(q_min, q_max, n_points)]
+        mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
+        tp = np.array([fn_pos(tuple(row)) for row in mesh]).T.reshape(n, *n_points)
+        tn = np.array([fn_neg(tuple(row)) for row in mesh]).T.reshape(n, *n_points)
+        return cls(q_min, q_max, n_points, tp, tn, profile_hash, blend_velocity_rad_s)
+
+    @classmethod
+    def from_samples(
+        cls,
+        q: np.ndarray,
+        qd: np.ndarray,
+        tau_f_hat: np.ndarray,
+        q_min: Sequence[float],
+        q_max: Sequence[float],
+        n_points: Sequence[int],
+        geometry: ArmGeometry | None = None,
+        qdd: np.ndarray | None = None,
+        profile_hash: str = "",
+        static_velocity_rad_s: float = 0.005,
+        blend_velocity_rad_s: float = 0.02,
+        fill_iterations: int = 500,
+    ) -> "TorqueDatabase":
+        """Build the table from a calibration run's samples (arrays of shape (N, n)).
+
+        With ``geometry``, the model inertial torque M(q) qdd + C(q, qd) qd is removed from each
+        sample first (qdd: the reference acceleration of the sweep; zeros if None), and nodes that
+        got no data are filled with the gravity model plus the neighbours' mean residual;
+        without it they are filled from their neighbours only. A sample whose joint-i speed is
+        below ``static_velocity_rad_s`` counts for both directions of joint i. Each sample is
+        spread on the 2^n surrounding nodes with its multilinear weights (the transpose of
+        ``lookup``), and a node's value is the weighted mean.
+        """
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        qd = np.atleast_2d(np.asarray(qd, dtype=float))
+        tau = np.atleast_2d(np.asarray(tau_f_hat, dtype=float)).copy()
+        n = len(q_min)
+        if q.shape != qd.shape or q.shape != tau.shape or q.shape[1] != n:
+            raise ValueError("q, qd and tau_f_hat must all have shape (N, n_joints)")
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.isfinite(tau))):
+            raise ValueError("calibration samples must be finite")
+        if geometry is not None:
+            if geometry.n != n:
+                raise ValueError("geometry and samples disagree on the number of joints")
+            acc = np.zeros_like(q) if qdd is None else np.asarray(qdd, dtype=float).reshape(q.shape)
+            for k in range(q.shape[0]):
+                qk = tuple(q[k])
+                m = kinematics.mass_matrix(geometry, qk)
+                c = kinematics.coriolis_times_qd(geometry, qk, tuple(qd[k]))
+                for i in range(n):
+                    tau[k, i] -= sum(m[i][j] * acc[k, j] for j in range(n)) + c[i]
+        shape = tuple(int(v) for v in n_points)
+        qmin = np.asarray(q_min, dtype=float)
+        qmax = np.asarray(q_max, dtype=float)
+        step = (qmax - qmin) / (np.asarray(shape) - 1)
+        u = np.clip((q - qmin) / step, 0.0, np.asarray(shape) - 1.0)
+        idx = np.minimum(np.floor(u).astype(int), np.asarray(shape) - 2)
+        fr = u - idx
+        n_nodes = int(np.prod(shape))
+        strides = np.array([int(np.prod(shape[d + 1 :])) for d in range(n)])
+        if geometry is not None:
+            axes = [np.linspace(lo, hi, m) for lo, hi, m in zip(q_min, q_max, shape)]
+            mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
+            prior = np.array([kinematics.gravity_torque(geometry, tuple(row)) for row in mesh])  # (nodes, n)
+        else:
+            prior = np.zeros((n_nodes, n))
+        tables = []
+        coverage = []
+        for sign in (1.0, -1.0):
+            tab = np.zeros((n, n_nodes))
+            got_any = np.zeros(n_nodes, dtype=bool)
+            for i in range(n):
+                sel = (sign * qd[:, i] > 0.0) | (np.abs(qd[:, i]) < static_velocity_rad_s)
+                num = np.zeros(n_nodes)
+                den = np.zeros(n_nodes)
+                for mask in range(1 << n):
+                    off = (idx[sel] * strides).sum(axis=1)
+                    wt = np.ones(int(sel.sum()))
+                    for d in range(n):
+                        if mask >> (n - 1 - d) & 1:
+                            off = off + strides[d]
+                            wt = wt * fr[sel, d]
+                        else:
+                            wt = wt * (1.0 - fr[sel, d])
+                    np.add.at(num, off, wt * tau[sel, i])
+                    np.add.at(den, off, wt)
+                have = den > 1e-9
+                got_any |= have
+                resid = np.zeros(n_nodes)
+                resid[have] = num[have] / den[have] - prior[have, i]
+                if not np.any(have):
+                    tab[i] = prior[:, i]
+                    continue
+                tab[i] = prior[:, i] + _fill(resid.reshape(shape), have.reshape(shape), fill_iterations).ravel()
+            tables.append(tab.reshape(n, *shape))
+            coverage.append(float(got_any.mean()))
+        return cls(q_min, q_max, shape, tables[0], tables[1], profile_hash, blend_velocity_rad_s, tuple(coverage))
+
+    # ---------------------------------------------------------- serialization
+    def content_hash(self) -> str:
+        h = hashlib.sha256()
+        for arr in (np.asarray(self.q_min), np.asarray(self.q_max), np.asarray(self.n_points, dtype=float),
+                    self.table_pos_array, self.table_neg_array):
+            h.update(np.ascontiguousarray(arr, dtype="<f8").tobytes())
+        h.update(self.profile_hash.encode())
+        return h.hexdigest()[:16]
+
+    def to_bytes(self) -> bytes:
+        """npz (no pickles): format, version, grid, both tables, blend velocity, coverage, hashes."""
+        buf = io.BytesIO()
+        np.savez_compressed(
+            buf,
+            format=np.array(DB_FORMAT),
+            version=np.array(DB_VERSION),
+            q_min=np.asarray(self.q_min, dtype=float),
+            q_max=np.asarray(self.q_max, dtype=float),
+            n_points=np.asarray(self.n_points, dtype=np.int64),
+            table_pos=self.table_pos_array,
+            table_neg=self.table_neg_array,
+            blend_velocity_rad_s=np.array(self.blend_velocity_rad_s),
+            coverage=np.asarray(self.coverage, dtype=float),
+            profile_hash=np.array(self.profile_hash),
+            content_hash=np.array(self.content_hash()),
+        )
+        return buf.getvalue()
+
+    @classmethod
+    def from_bytes(cls, data: bytes, expected_profile_hash: str | None = None) -> "TorqueDatabase":
+        """Inverse of to_bytes. Raises ConfigError on a foreign/corrupt file or a hash mismatch."""
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as z:
+                fmt = str(z["format"])
+                version = int(z["version"])
+                if fmt != DB_FORMAT:
+                    raise ConfigError(f"not an mrm-hil torque database (format {fmt!r})")
+                if version != DB_VERSION:
+                    raise ConfigError(f"torque database version {version} is not supported (expected {DB_VERSION})")
+                db = cls(
+                    z["q_min"].tolist(),
+                    z["q_max"].tolist(),
+                    z["n_points"].tolist(),
+                    z["table_pos"],
+                    z["table_neg"],
+                    str(z["profile_hash"]),
+                    float(z["blend_velocity_rad_s"]),
+                    tuple(z["coverage"].tolist()),
+                )
+                stored = str(z["content_hash"])
+        except ConfigError:
+            raise
+        except Exception as e:  # zipfile/numpy/key errors: a corrupt file
+            raise ConfigError(f"torque database cannot be read: {e}") from e
+        if stored != db.content_hash():
+            raise ConfigError("torque database content hash does not match its data (corrupt file)")
+        if expected_profile_hash is not None and db.profile_hash != expected_profile_hash:
+            raise ConfigError(
+                f"torque database was recorded for profile hash {db.profile_hash!r}, "
+                f"this profile's is {expected_profile_hash!r}: run calibrate again"
+            )
+        return db
+
+    def with_profile_hash(self, profile_hash: str) -> "TorqueDatabase":
+        return TorqueDatabase(self.q_min, self.q_max, self.n_points, self.table_pos_array, self.table_neg_array,
+                              profile_hash, self.blend_velocity_rad_s, self.coverage)
+
+
+def _fill(values: np.ndarray, have: np.ndarray, iterations: int) -> np.ndarray:
+    """Fill the nodes without data by repeated neighbour averaging (a discrete Laplace fill)."""
+    out = np.where(have, values, values[have].mean())
+    if have.all():
+        return out
+    free = ~have
+    for _ in range(iterations):
+        acc = np.zeros_like(out)
+        cnt = np.zeros_like(out)
+        for ax in range(out.ndim):
+            for shift in (1, -1):
+                rolled = np.roll(out, shift, axis=ax)
+                valid = np.ones_like(out, dtype=bool)
+                sl = [slice(None)] * out.ndim
+                sl[ax] = 0 if shift == 1 else -1
+                valid[tuple(sl)] = False
+                acc += np.where(valid, rolled, 0.0)
+                cnt += valid
+        out = np.where(free, acc / np.maximum(cnt, 1), out)
+    return out
+
+
+class DatabaseRecorder:
+    """Collects calibration samples cycle by cycle (plain list appends); ``build`` makes the table."""
+
+    def __init__(self, n: int):
+        self.n = int(n)
+        self.q: list[tuple[float, ...]] = []
+        self.qd: list[tuple[float, ...]] = []
+        self.qdd: list[tuple[float, ...]] = []
+        self.tau: list[tuple[float, ...]] = []
+
+    def add(self, q: Sequence[float], qd: Sequence[float], tau_f_hat: Sequence[float], qdd_ref: Sequence[float] | None = None) -> None:
+        self.q.append(tuple(q))
+        self.qd.append(tuple(qd))
+        self.tau.append(tuple(tau_f_hat))
+        self.qdd.append(tuple(qdd_ref) if qdd_ref is not None else (0.0,) * self.n)
+
+    def __len__(self) -> int:
+        return len(self.q)
+
+    def build(self, q_min, q_max, n_points, geometry: ArmGeometry | None = None, profile_hash: str = "", **kw) -> TorqueDatabase:
+        if not self.q:
+            raise ValueError("no calibration samples recorded")
+        return TorqueDatabase.from_samples(
+            np.array(self.q), np.array(self.qd), np.array(self.tau), q_min, q_max, n_points,
+            geometry=geometry, qdd=np.array(self.qdd), profile_hash=profile_hash, **kw,
+        )
+
+
+# =============================================================================== interaction
+
+
+def interaction_torque(
+    geometry: ArmGeometry,
+    q: Sequence[float],
+    qd: Sequence[float],
+    tau_f_hat: Sequence[float],
+    tau_db: Sequence[float],
+    qdd_ref: Sequence[float] | None = None,
+) -> tuple[float, ...]:
+    """tau_ext = tau_db - (tau_f_hat - M(q) qdd_ref - C(q, qd) qd); qdd_ref None: no model terms."""
+    n = len(q)
+    if qdd_ref is None:
+        return tuple(tau_db[i] - tau_f_hat[i] for i in range(n))
+    m = kinematics.mass_matrix(geometry, q)
+    c = kinematics.coriolis_times_qd(geometry, q, qd)
+    return tuple(
+        tau_db[i] - tau_f_hat[i] + sum(m[i][j] * qdd_ref[j] for j in range(n)) + c[i] for i in range(n)
+    )
+
+
+def interaction_force(
+    geometry: ArmGeometry,
+    q: Sequence[float],
+    tau_ext: Sequence[float],
+    damping_m: float = 0.02,
+    manipulability_threshold: float = 0.01,
+) -> tuple[float, ...]:
+    """f_ext = J(q)^-T tau_ext (damped least squares near singularities), task-space tuple."""
+    return kinematics.dls_solve_transpose(kinematics.jacobian(geometry, q), tau_ext, damping_m, manipulability_threshold)
+
+
+@dataclass(frozen=True)
+class InteractionEstimate:
+    tau_f_hat: tuple[float, ...]
+    tau_db: tuple[float, ...]
+    tau_ext: tuple[float, ...]
+    f_ext: tuple[float, ...]
+    clamped: tuple[bool, ...]
+
+
+class InteractionEstimator:
+    """TorqueEstimator + database + model terms + J^-T: the estimator chain of METHOD.md 4.1-4.4.
+
+    Without a database the static torque is the rigid-body gravity model g(q) (no friction, no
+    estimator-bias cancellation; a calibrated database is the intended use).
+    ``model_inertia`` False drops the M q_dd + C q_d correction (the paper's form).
+    """
+
+    def __init__(
+        self,
+        geometry: ArmGeometry,
+        drives: Sequence[DriveParams],
+        database: TorqueDatabase | None = None,
+        iterations: int = 1,
+        model_inertia: bool = True,
+        dls_damping_m: float = 0.02,
+        dls_manipulability_threshold: float = 0.01,
+    ):
+        if len(drives) != geometry.n:
+            raise ValueError("one DriveParams per joint is needed")
+        if database is not None and database.n != geometry.n:
+            raise ValueError("database and geometry disagree on the number of joints")
+        self.geometry = geometry
+        self.torque = TorqueEstimator(drives, iterations)
+        self.database = database
+        self.model_inertia = model_inertia
+        self.dls_damping_m = dls_damping_m
+        self.dls_manipulability_threshold = dls_manipulability_threshold
+
+    def reset(self, torsion_rad: Sequence[float]) -> None:
+        self.torque.reset(torsion_rad)
+
+    def static_torque(self, q: Sequence[float], qd: Sequence[float]) -> tuple[float, ...]:
+        if self.database is not None:
+            return self.database.lookup(q, qd)
+        return kinematics.gravity_torque(self.geometry, q)
+
+    def update(
+        self,
+        q: Sequence[float],
+        qd: Sequence[float],
+        torsion_rad: Sequence[float],
+        qdd_ref: Sequence[float] | None,
+        jac=None,
+    ) -> InteractionEstimate:
+        g = self.geometry
+        tau = self.torque.update(torsion_rad)
+        tdb = self.static_torque(q, qd)
+        text = interaction_torque(g, q, qd, tau, tdb, qdd_ref if self.model_inertia else None)
+        j = kinematics.jacobian(g, q) if jac is None else jac
+        f = kinematics.dls_solve_transpose(j, text, self.dls_damping_m, self.dls_manipulability_threshold)
+        return InteractionEstimate(tau, tdb, text, f, self.torque.clamped)
+
+
+# =============================================================================== stiffness
+
+
+@dataclass(frozen=True)
+class JointStiffnessFit:
+    joint: int
+    n_holds: int
+    low_torque_stiffness_nm_per_rad: float
+    low_torque_stiffness_std: float
+    k_f0_nm_per_rad: float
+    k_w0_nm_per_rad: float
+    c_f_per_nm: float
+    c_f_resolved: bool
+    c_f_std: float
+    offset_rad: float  # torsion offset (motor-to-link offset error, link side): measured - model
+    offset_std_rad: float
+    residual_rms_rad: float
+    torque_range_nm: tuple[float, float]
+    message: str
+
+    def fitted_drive(self, nominal: DriveParams) -> DriveParams:
+        return replace(
+            nominal, k_f0_nm_per_rad=self.k_f0_nm_per_rad, k_w0_nm_per_rad=self.k_w0_nm_per_rad, c_f_per_nm=self.c_f_per_nm
+        )
+
+
+@dataclass(frozen=True)
+class StiffnessFit:
+    joints: tuple[JointStiffnessFit, ...]
+
+    def drives(self, nominal: Sequence[DriveParams]) -> tuple[DriveParams, ...]:
+        return tuple(f.fitted_drive(p) for f, p in zip(self.joints, nominal))
+
+    @property
+    def offsets_rad(self) -> tuple[float, ...]:
+        return tuple(f.offset_rad for f in self.joints)
+
+
+class StiffnessIdentifier:
+    """Drive stiffness and torsion offset from static holds at several poses.
+
+    For each hold: the arm at rest at pose q in position control (no human), the torsion averaged
+    over the hold, and the torque reference tau_g(q) from the rigid-body gravity model
+    (:func:`mrm_hil.core.kinematics.gravity_torque`; a static hold carries exactly the gravity
+    torque plus the link friction it stopped against, which averaging holds approached from both
+    sides removes). Per joint the model
+
+        torsion = s * torsion_nominal_shape(tau; c_f) + offset
+
+    is fitted by least squares, s scaling the whole compliance (k_f0 and k_w0 together, i.e. the
+    low-torque stiffness is low_torque_stiffness(nominal)/s). c_f (the arctan shape) is fitted as
+    well only when the torque range resolves it: its standard error must be below
+    ``cf_resolution_rel`` of its value; otherwise it stays nominal and the message says why.
+    The offset is the fit's intercept: the error of the motor-to-link offset (homing) in link rad.
+    A gravity-model error scales the reference torques and shows up as a stiffness error.
+    """
+
+    def __init__(
+        self,
+        geometry: ArmGeometry,
+        drives: Sequence[DriveParams],
+        torsion_noise_rad: float = 2 * math.pi / 2**19 / math.sqrt(12.0),
+        cf_resolution_rel: float = 0.25,
+    ):
+        if len(drives) != geometry.n:
+            raise ValueError("one DriveParams per joint is needed")
+        self.geometry = geometry
+        self.drives = tuple(drives)
+        self.torsion_noise_rad = float(torsion_noise_rad)
+        self.cf_resolution_rel = float(cf_resolution_rel)
+        self._holds: list[tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]] = []
+
+    def add_hold(self, q_rad: Sequence[float], torsion_rad: Sequence[float], tau_reference_nm: Sequence[float] | None = None) -> None:
+        q = tuple(float(v) for v in q_rad)
+        tau = kinematics.gravity_torque(self.geometry, q) if tau_reference_nm is None else tuple(float(v) for v in tau_reference_nm)
+        self._holds.append((q, tuple(float(v) for v in torsion_rad), tau))
+
+    def __len__(self) -> int:
+        return len(self._holds)
+
+    def fit(self) -> StiffnessFit:
+        if len(self._holds) < 2:
+            raise ValueError("at least two holds at different torques are needed")
+        return StiffnessFit(tuple(self._fit_joint(i) for i in range(self.geometry.n)))
+
+    def _fit_joint(self, i: int) -> JointStiffnessFit:
+        p0 = self.drives[i]
+        tau = np.array([h[2][i] for h in self._holds])
+        y = np.array([h[1][i] for h in self._holds])
+        nh = len(tau)
+        k_low0 = compliance.low_torque_stiffness(p0)
+        rng = (float(tau.min()), float(tau.max()))
+        if rng[1] - rng[0] < 1e-6:
+            raise ValueError(f"joint {i}: all holds carry the same torque; the stiffness is not observable")
+
+        def shape(cf: float) -> np.ndarray:
+            p = replace(p0, c_f_per_nm=cf)
+            return np.array([compliance.torsion_from_torque(p, t) for t in tau])
+
+        # linear fit with the nominal shape: y = s * shape + offset
+        a = np.column_stack([shape(p0.c_f_per_nm), np.ones(nh)])
+        sol, *_ = np.linalg.lstsq(a, y, rcond=None)
+        s_lin, off_lin = float(sol[0]), float(sol[1])
+        res = y - a @ sol
+        dof = max(nh - 2, 1)
+        sigma = max(math.sqrt(float(res @ res) / dof), self.torsion_noise_rad)
+        cov = sigma**2 * np.linalg.pinv(a.T @ a)
+        s, off, cf = s_lin, off_lin, p0.c_f_per_nm
+        cov_s, cov_off = float(cov[0, 0]), float(cov[1, 1])
+        cf_std = math.inf
+        resolved = False
+        msg = ""
+        if nh >= 4:
+            # Gauss-Newton on (s, offset, c_f) from the linear solution
+            x = np.array([s, off, cf])
+            for _ in range(30):
+                f0 = x[0] * shape(x[2]) + x[1]
+                h = max(1e-6, 1e-4 * abs(x[2]))
+                dcf = x[0] * (shape(x[2] + h) - shape(x[2] - h)) / (2 * h)
+                jm = np.column_stack([shape(x[2]), np.ones(nh), dcf])
+                step, *_ = np.linalg.lstsq(jm, y - f0, rcond=None)
+                x = x + step
+                if x[2] <= 0:
+                    x[2] = 1e-6
+                if np.all(np.abs(step) <= 1e-12 * (1 + np.abs(x))):
+                    break
+            f0 = x[0] * shape(x[2]) + x[1]
+            res_nl = y - f0
+            sigma_nl = max(math.sqrt(float(res_nl @ res_nl) / max(nh - 3, 1)), self.torsion_noise_rad)
+            h = max(1e-6, 1e-4 * abs(x[2]))
+            jm = np.column_stack([shape(x[2]), np.ones(nh), x[0] * (shape(x[2] + h) - shape(x[2] - h)) / (2 * h)])
+            cov_nl = sigma_nl**2 * np.linalg.pinv(jm.T @ jm)
+            cf_std = math.sqrt(max(float(cov_nl[2, 2]), 0.0))
+            if x[2] > 0 and cf_std < self.cf_resolution_rel * x[2]:
+                resolved = True
+                s, off, cf = float(x[0]), float(x[1]), float(x[2])
+                cov_s, cov_off = float(cov_nl[0, 0]), float(cov_nl[1, 1])
+                res = res_nl
+                msg = f"c_f resolved: {cf:.4g} +- {cf_std:.2g} 1/(N*m)"
+            else:
+                msg = (
+                    f"c_f not resolved by torques {rng[0]:.2f}..{rng[1]:.2f} N*m "
+                    f"(std {cf_std:.2g} vs value {x[2]:.3g}); kept nominal {p0.c_f_per_nm:.4g}"
+                )
+        else:
+            msg = f"c_f not fitted: {nh} holds (4 or more needed); kept nominal {p0.c_f_per_nm:.4g}"
+        # low-torque stiffness of the fitted law
+        p_fit = replace(p0, k_f0_nm_per_rad=p0.k_f0_nm_per_rad / s, k_w0_nm_per_rad=p0.k_w0_nm_per_rad / s, c_f_per_nm=cf)
+        k_low = compliance.low_torque_stiffness(p_fit)
+        k_std = k_low0 * math.sqrt(max(cov_s, 0.0)) / (s * s)
+        return JointStiffnessFit(
+            joint=i,
+            n_holds=nh,
+            low_torque_stiffness_nm_per_rad=k_low,
+            low_torque_stiffness_std=k_std,
+            k_f0_nm_per_rad=p_fit.k_f0_nm_per_rad,
+            k_w0_nm_per_rad=p_fit.k_w0_nm_per_rad,
+            c_f_per_nm=cf,
+            c_f_resolved=resolved,
+            c_f_std=cf_std,
+            offset_rad=off,
+            offset_std_rad=math.sqrt(max(cov_off, 0.0)),
+            residual_rms_rad=float(math.sqrt(float(res @ res) / nh)),
+            torque_range_nm=rng,
+            message=msg,
+        )

@@ -1,0 +1,275 @@
+"""Discrete filters for the control cycle (pure, plain floats, explicit dt).
+
+Every filter is a small class holding its state; ``update(x)`` advances it by one period and
+returns the new output; ``reset(...)`` puts it back to a known state. Coefficients are computed
+once in the constructor, so the hot path is a few float multiplications.
+
+* :class:`LowPass1` - first-order low-pass, the exact (step-invariant) discretization of
+  ``1/(tau*s + 1)``: ``y_k = y_{k-1} + a*(x_k - y_{k-1})`` with ``a = 1 - exp(-2*pi*f_c*dt)``.
+* :class:`CriticalFilter2` - critically damped second-order filter
+  ``omega^2/(s + omega)^2`` discretized exactly with a zero-order hold on the input. Its states
+  are the filtered value and its derivative; the second derivative is
+  ``omega^2*(x - y) - 2*omega*y_d`` evaluated after the step. Used for the joint reference
+  q_hat (METHOD.md 9.3): it gives q_hat, q_hat_d and q_hat_dd without differentiating noise.
+* :class:`FilteredDifferentiator` - velocity from sampled angles: the backward difference
+  ``(x_k - x_{k-1})/dt`` passed through the first-order low-pass above, i.e.
+  ``v_k = b*v_{k-1} + (1 - b)*(x_k - x_{k-1})/dt`` with ``b = exp(-2*pi*f_c*dt)``.
+  Its transfer function is ``(1 - b)(1 - z^-1) / (dt*(1 - b z^-1))``: a differentiator at low
+  frequency, a first-order roll-off above f_c, half a period of delay from the difference.
+  :mod:`mrm_hil.core.stability` models exactly this filter (cut-offs
+  :data:`DEFAULT_MOTOR_VELOCITY_CUTOFF_HZ` for theta_m, :data:`DEFAULT_LINK_VELOCITY_CUTOFF_HZ`
+  for q), so the runtime must compute the controller's velocity inputs (``theta_m_d_rad_s``,
+  ``qd_rad_s``) with it and these cut-offs.
+
+Vector variants (:class:`LowPassVector`, :class:`CriticalFilter2Vector`,
+:class:`DifferentiatorVector`) hold one scalar filter per channel and take/return tuples.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+__all__ = [
+    "DEFAULT_MOTOR_VELOCITY_CUTOFF_HZ",
+    "DEFAULT_LINK_VELOCITY_CUTOFF_HZ",
+    "DEFAULT_VELOCITY_CUTOFF_HZ",
+    "DEFAULT_FORCE_CUTOFF_HZ",
+    "DEFAULT_REFERENCE_OMEGA_RAD_S",
+    "LowPass1",
+    "LowPassVector",
+    "CriticalFilter2",
+    "CriticalFilter2Vector",
+    "FilteredDifferentiator",
+    "DifferentiatorVector",
+    "lowpass_coefficient",
+]
+
+#: Cut-off of the motor-encoder velocity filter (theta_m_d) the runtime uses and the stability
+#: analysis models: the collocated velocity of s (METHOD.md 9.1).
+DEFAULT_MOTOR_VELOCITY_CUTOFF_HZ = 200.0
+#: Cut-off of the link-encoder velocity filter (q_d): Coriolis terms, z_dot, and the paper's literal
+#: link-side velocity feedback in the analysis.
+DEFAULT_LINK_VELOCITY_CUTOFF_HZ = 50.0
+DEFAULT_VELOCITY_CUTOFF_HZ = DEFAULT_MOTOR_VELOCITY_CUTOFF_HZ
+#: First-order low-pass on the estimated interaction force (METHOD.md 9.3: ~5 Hz).
+DEFAULT_FORCE_CUTOFF_HZ = 5.0
+#: Natural frequency of the critically damped joint-reference filter (METHOD.md 9.3).
+DEFAULT_REFERENCE_OMEGA_RAD_S = 30.0
+
+
+def _check_dt(dt_s: float) -> float:
+    dt = float(dt_s)
+    if not (dt > 0.0 and math.isfinite(dt)):
+        raise ValueError(f"dt_s must be a positive finite number of seconds, got {dt_s!r}")
+    return dt
+
+
+def lowpass_coefficient(cutoff_hz: float | None, dt_s: float) -> float:
+    """Pole of the discrete first-order low-pass: b = exp(-2*pi*f_c*dt); 0.0 means no filtering.
+
+    ``cutoff_hz=None`` or ``math.inf`` gives b = 0 (output = input).
+    """
+    dt = _check_dt(dt_s)
+    if cutoff_hz is None or math.isinf(cutoff_hz):
+        return 0.0
+    if not (cutoff_hz > 0.0):
+        raise ValueError(f"cutoff_hz must be positive, got {cutoff_hz!r}")
+    return math.exp(-2.0 * math.pi * float(cutoff_hz) * dt)
+
+
+class LowPass1:
+    """First-order low-pass, exact discretization: y_k = y_{k-1} + a*(x_k - y_{k-1})."""
+
+    __slots__ = ("dt_s", "cutoff_hz", "a", "y")
+
+    def __init__(self, cutoff_hz: float | None, dt_s: float, initial: float = 0.0):
+        self.dt_s = _check_dt(dt_s)
+        self.cutoff_hz = cutoff_hz
+        self.a = 1.0 - lowpass_coefficient(cutoff_hz, dt_s)
+        self.y = float(initial)
+
+    def reset(self, value: float = 0.0) -> None:
+        self.y = float(value)
+
+    def update(self, x: float) -> float:
+        y = self.y + self.a * (x - self.y)
+        self.y = y
+        return y
+
+    @property
+    def value(self) -> float:
+        return self.y
+
+
+class LowPassVector:
+    """n independent :class:`LowPass1` channels with the same cut-off; tuples in and out."""
+
+    __slots__ = ("n", "a", "y")
+
+    def __init__(self, n: int, cutoff_hz: float | None, dt_s: float, initial: Sequence[float] | None = None):
+        self.n = int(n)
+        self.a = 1.0 - lowpass_coefficient(cutoff_hz, dt_s)
+        self.y = [0.0] * self.n
+        self.reset(initial)
+
+    def reset(self, values: Sequence[float] | None = None) -> None:
+        if values is None:
+            self.y = [0.0] * self.n
+        else:
+            if len(values) != self.n:
+                raise ValueError(f"expected {self.n} values, got {len(values)}")
+            self.y = [float(v) for v in values]
+
+    def update(self, x: Sequence[float]) -> tuple[float, ...]:
+        a = self.a
+        y = self.y
+        for i in range(self.n):
+            y[i] += a * (x[i] - y[i])
+        return tuple(y)
+
+    @property
+    def value(self) -> tuple[float, ...]:
+        return tuple(self.y)
+
+
+class CriticalFilter2:
+    """Critically damped 2nd-order filter omega^2/(s+omega)^2, exact ZOH discretization.
+
+    State (y, y_d). With h = dt, e = exp(-omega*h)::
+
+        y'   = e*((1 + w h) y + h y_d)            + (1 - e*(1 + w h)) x
+        y_d' = e*(-w^2 h y + (1 - w h) y_d)        + w^2 h e x
+        y_dd = w^2 (x - y') - 2 w y_d'
+
+    A constant input x is reached without overshoot; y_dd is the model's acceleration at the end
+    of the step for the held input (consistent with the states, no numerical differentiation).
+    """
+
+    __slots__ = ("dt_s", "omega", "_a11", "_a12", "_a21", "_a22", "_b1", "_b2", "_w2", "_2w", "y", "yd", "ydd")
+
+    def __init__(self, omega_rad_s: float, dt_s: float, initial: float = 0.0):
+        self.dt_s = h = _check_dt(dt_s)
+        w = float(omega_rad_s)
+        if not (w > 0.0 and math.isfinite(w)):
+            raise ValueError(f"omega_rad_s must be positive, got {omega_rad_s!r}")
+        self.omega = w
+        e = math.exp(-w * h)
+        self._a11 = e * (1.0 + w * h)
+        self._a12 = e * h
+        self._a21 = -e * w * w * h
+        self._a22 = e * (1.0 - w * h)
+        self._b1 = 1.0 - e * (1.0 + w * h)
+        self._b2 = w * w * h * e
+        self._w2 = w * w
+        self._2w = 2.0 * w
+        self.y = float(initial)
+        self.yd = 0.0
+        self.ydd = 0.0
+
+    def reset(self, value: float = 0.0, derivative: float = 0.0) -> None:
+        self.y = float(value)
+        self.yd = float(derivative)
+        self.ydd = 0.0
+
+    def update(self, x: float) -> tuple[float, float, float]:
+        """Advance one period with input x; returns (value, derivative, second derivative)."""
+        y, yd = self.y, self.yd
+        y_new = self._a11 * y + self._a12 * yd + self._b1 * x
+        yd_new = self._a21 * y + self._a22 * yd + self._b2 * x
+        ydd = self._w2 * (x - y_new) - self._2w * yd_new
+        self.y, self.yd, self.ydd = y_new, yd_new, ydd
+        return y_new, yd_new, ydd
+
+
+class CriticalFilter2Vector:
+    """n channels of :class:`CriticalFilter2` with one omega; returns three tuples."""
+
+    __slots__ = ("n", "_f")
+
+    def __init__(self, n: int, omega_rad_s: float, dt_s: float, initial: Sequence[float] | None = None):
+        self.n = int(n)
+        self._f = [CriticalFilter2(omega_rad_s, dt_s) for _ in range(self.n)]
+        self.reset(initial)
+
+    def reset(self, values: Sequence[float] | None = None, derivatives: Sequence[float] | None = None) -> None:
+        for i, f in enumerate(self._f):
+            f.reset(0.0 if values is None else values[i], 0.0 if derivatives is None else derivatives[i])
+
+    def update(self, x: Sequence[float]) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        ys = []
+        yds = []
+        ydds = []
+        for i, f in enumerate(self._f):
+            y, yd, ydd = f.update(x[i])
+            ys.append(y)
+            yds.append(yd)
+            ydds.append(ydd)
+        return tuple(ys), tuple(yds), tuple(ydds)
+
+    @property
+    def value(self) -> tuple[float, ...]:
+        return tuple(f.y for f in self._f)
+
+
+class FilteredDifferentiator:
+    """Velocity of a sampled angle: backward difference, then a first-order low-pass.
+
+    ``v_k = b*v_{k-1} + (1 - b)*(x_k - x_{k-1})/dt``, ``b = exp(-2*pi*cutoff_hz*dt)``
+    (``cutoff_hz=None``: the plain backward difference). The first sample after ``reset`` only
+    stores x and returns the initial velocity. ``wrap_rad`` (e.g. 2*pi) makes the difference
+    modular, for an angle that wraps; leave it None for unwrapped angles.
+    """
+
+    __slots__ = ("dt_s", "cutoff_hz", "b", "_gain", "wrap_rad", "_x_prev", "v")
+
+    def __init__(self, cutoff_hz: float | None, dt_s: float, wrap_rad: float | None = None):
+        self.dt_s = _check_dt(dt_s)
+        self.cutoff_hz = cutoff_hz
+        self.b = lowpass_coefficient(cutoff_hz, dt_s)
+        self._gain = (1.0 - self.b) / self.dt_s
+        self.wrap_rad = None if wrap_rad is None else float(wrap_rad)
+        self._x_prev: float | None = None
+        self.v = 0.0
+
+    def reset(self, x: float | None = None, velocity: float = 0.0) -> None:
+        self._x_prev = None if x is None else float(x)
+        self.v = float(velocity)
+
+    def update(self, x: float) -> float:
+        xp = self._x_prev
+        self._x_prev = x
+        if xp is None:
+            return self.v
+        dx = x - xp
+        w = self.wrap_rad
+        if w is not None:
+            dx = (dx + 0.5 * w) % w - 0.5 * w
+        v = self.b * self.v + self._gain * dx
+        self.v = v
+        return v
+
+    @property
+    def value(self) -> float:
+        return self.v
+
+
+class DifferentiatorVector:
+    """n channels of :class:`FilteredDifferentiator`; tuples in and out."""
+
+    __slots__ = ("n", "_f")
+
+    def __init__(self, n: int, cutoff_hz: float | None, dt_s: float, wrap_rad: float | None = None):
+        self.n = int(n)
+        self._f = [FilteredDifferentiator(cutoff_hz, dt_s, wrap_rad) for _ in range(self.n)]
+
+    def reset(self, x: Sequence[float] | None = None, velocity: Sequence[float] | None = None) -> None:
+        for i, f in enumerate(self._f):
+            f.reset(None if x is None else x[i], 0.0 if velocity is None else velocity[i])
+
+    def update(self, x: Sequence[float]) -> tuple[float, ...]:
+        return tuple(f.update(x[i]) for i, f in enumerate(self._f))
+
+    @property
+    def value(self) -> tuple[float, ...]:
+        return tuple(f.v for f in self._f)

@@ -1,0 +1,365 @@
+"""Emulated joint modules and force sensor: the module side of the protocol around the plant.
+
+EmulatedArm is pure in the sense the core is: it never reads a clock and never touches a bus.
+It is given frames with their session time and answers with frames; it is advanced to a time.
+EmulatorNode (emulator/node.py) puts it on a bus, in lock-step or in real time.
+
+Each module: BOOT -> DISABLED at power-up (brake engaged, torque off); ENABLE -> ENABLED; a
+torque is applied only while ENABLED with its enable bit set. A module that gets no valid torque
+command for its command timeout while ENABLED engages its brake, turns its torque off and goes to
+FAULT with fault code 1 (category 0 with brake, independent of the host).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mrm_hil.config import Profile
+from mrm_hil.drivers.mrmcan import codec
+from mrm_hil.errors import ProtocolError
+from mrm_hil.emulator.build import build_human, build_plant
+from mrm_hil.emulator.faults import FaultKind, FaultSpec
+
+ControlCommand = codec.ControlCommand
+ControlResult = codec.ControlResult
+ModuleState = codec.ModuleState
+StatusFlag = codec.StatusFlag
+FaultCode = codec.FaultCode
+
+STATUS_PERIOD_NS = 100_000_000
+PROTOCOL_VERSION = 1
+BABBLE_ID = 0x001  # wins arbitration against every frame of the protocol
+BUS_FRAMES_PER_S_AT_1MBIT = 7400  # worst-case 8-byte frames (135 bits) at 1 Mbit/s
+
+
+@dataclass
+class _Module:
+    node_id: int
+    timeout_ns: int
+    limit_nm: float
+    counts_per_rev: int
+    link_bits: int
+    link_zero: int
+    counter_offset: int
+    state: ModuleState = ModuleState.DISABLED
+    brake_engaged_cmd: bool = True
+    torque_nm: float = 0.0
+    enable_bit: bool = False
+    torque_limited: bool = False
+    last_cmd_ns: int | None = None
+    last_cmd_counter: int | None = None
+    homed: bool = False
+    fault_code: int = 0
+    command_timeout: bool = False
+    rejected_commands: int = 0
+    status_counter: int = 0
+    next_status_ns: int = 0
+    last_status_key: tuple = ()
+    held_frames: list = field(default_factory=list)
+
+    def applied_torque(self) -> float:
+        if self.state is ModuleState.ENABLED and self.enable_bit:
+            return self.torque_nm
+        return 0.0
+
+    def fail(self, code: int) -> None:
+        self.state = ModuleState.FAULT
+        self.fault_code = code
+        self.brake_engaged_cmd = True
+        self.enable_bit = False
+        self.torque_nm = 0.0
+
+
+class EmulatedArm:
+    """The emulated modules of a profile, with their plant, human and force sensor."""
+
+    def __init__(self, profile: Profile, seed: int, faults: tuple[FaultSpec, ...] = (), human: bool | None = None):
+        self.profile = profile
+        self.n = profile.n_joints
+        self.faults = faults
+        self.period_ns = profile.period_ns
+        rng = np.random.default_rng([seed, 0xE1])
+        human_on = profile.human.present if human is None else human
+        self.human = build_human(profile, seed) if human_on else None
+        self.plant = build_plant(profile, self.human)
+        self._substep_ns = int(round(profile.emulator.substep_s * 1e9))
+        self.t_ns = 0
+        self.modules = [
+            _Module(
+                node_id=j.node_id,
+                timeout_ns=int(j.command_timeout_s * 1e9),
+                limit_nm=j.torque_limit_nm,
+                counts_per_rev=j.motor_encoder_counts_per_rev,
+                link_bits=j.link_encoder_bits,
+                link_zero=j.link_encoder_zero_count,
+                # an incremental counter powers up at an arbitrary value
+                counter_offset=int(rng.integers(0, 1 << 32)),
+            )
+            for j in profile.joints
+        ]
+        self._by_node = {m.node_id: i for i, m in enumerate(self.modules)}
+        fs = profile.emulator.force_sensor
+        self.sensor_present = fs.present
+        self.sensor_node = fs.node_id
+        self._sensor_rng = np.random.default_rng([seed, 0xF5])
+        self._sensor_bias_phase = self._sensor_rng.uniform(0, 2 * math.pi, 2)
+        self._sensor_history: list[tuple[float, float]] = []
+        self._fault_state: dict[int, int] = {}  # per fault index: frames affected so far
+        self._stuck_counts: dict[int, tuple[int, int]] = {}
+        self._jumped: set[int] = set()
+        self._last_applied = [0.0] * self.n
+        self.frames_in = 0
+        self.frames_out = 0
+
+    # ----------------------------------------------------------------- faults
+    def _faults_of(self, kind: FaultKind, joint_index: int | None, t_s: float):
+        for idx, f in enumerate(self.faults):
+            if f.kind is kind and (joint_index is None or f.joint - 1 == joint_index) and f.active(t_s):
+                yield idx, f
+
+    def _take(self, kind: FaultKind, joint_index: int, t_s: float) -> bool:
+        """True if a counted fault of this kind consumes this frame."""
+        for idx, f in self._faults_of(kind, joint_index, t_s):
+            used = self._fault_state.get(idx, 0)
+            if used < f.count:
+                self._fault_state[idx] = used + 1
+                return True
+        return False
+
+    def _silent(self, i: int, t_s: float) -> bool:
+        return any(True for _ in self._faults_of(FaultKind.never_appear, i, t_s)) or any(
+            True for _ in self._faults_of(FaultKind.silence, i, t_s)
+        )
+
+    def _babbling(self, t_s: float) -> bool:
+        return any(f.rate_hz >= BUS_FRAMES_PER_S_AT_1MBIT for _, f in self._faults_of(FaultKind.babble, None, t_s))
+
+    # -------------------------------------------------------------- protocol
+    def handle(self, arbitration_id: int, data: bytes, now_ns: int) -> list[tuple[int, bytes]]:
+        """Answer one received frame; returns the frames to send."""
+        self.frames_in += 1
+        t_s = now_ns * 1e-9
+        try:
+            frame = codec.decode(arbitration_id, data)
+        except ProtocolError:
+            # Modules count bad frames; a module does not answer what it cannot read.
+            for m in self.modules:
+                m.rejected_commands += 1
+            return []
+        out: list[tuple[int, bytes]] = []
+        if isinstance(frame, codec.TorqueCommand):
+            out.extend(self._on_torque_command(frame, now_ns, t_s))
+        elif isinstance(frame, codec.Control):
+            i = self._by_node.get(frame.node)
+            if i is not None and not self._silent(i, t_s):
+                out.extend(self._on_control(i, frame, now_ns))
+        self.frames_out += len(out)
+        return out
+
+    def _on_torque_command(self, cmd, now_ns: int, t_s: float) -> list[tuple[int, bytes]]:
+        out = []
+        babbling = self._babbling(t_s)
+        for i, m in enumerate(self.modules):
+            slot = (m.node_id - 1) % 4
+            if (m.node_id - 1) // 4 != cmd.group or self._silent(i, t_s):
+                continue
+            if self._take(FaultKind.drop_command, i, t_s):
+                continue
+            accepted = m.last_cmd_counter is None or codec.counter_is_newer(cmd.counter, m.last_cmd_counter)
+            if accepted:
+                m.last_cmd_counter = cmd.counter
+                m.last_cmd_ns = now_ns
+                if m.state is ModuleState.ENABLED:
+                    requested = cmd.torques_nm[slot]
+                    m.torque_limited = abs(requested) > m.limit_nm
+                    m.torque_nm = max(-m.limit_nm, min(m.limit_nm, requested))
+                    m.enable_bit = bool(cmd.enables[slot])
+                    m.command_timeout = False
+            else:
+                m.rejected_commands += 1
+            if m.held_frames:  # a delayed or reordered frame from an earlier cycle goes out now
+                out.extend(m.held_frames)
+                m.held_frames = []
+            fb = self._feedback(i, m, cmd.counter, t_s)
+            if fb is None or babbling:
+                continue
+            if self._take(FaultKind.drop_feedback, i, t_s):
+                continue
+            if self._take(FaultKind.corrupt, i, t_s):
+                fb = (fb[0], bytes([fb[1][0] ^ 0x01]) + fb[1][1:])
+            if self._take(FaultKind.delay, i, t_s) or self._take(FaultKind.reorder, i, t_s):
+                m.held_frames.append(fb)
+                continue
+            out.append(fb)
+            if self._take(FaultKind.duplicate, i, t_s):
+                out.append(fb)
+        if self.sensor_present and not babbling:
+            out.append(self._ft_feedback(cmd.counter))
+        return out
+
+    def _feedback(self, i: int, m: _Module, counter: int, t_s: float) -> tuple[int, bytes] | None:
+        motor_count, link_count = self._encoder_counts(i, m, t_s)
+        frame = codec.encode_feedback(m.node_id, motor_count, link_count, counter, self._flags(i, m))
+        return frame.arbitration_id, frame.data
+
+    def _encoder_counts(self, i: int, m: _Module, t_s: float) -> tuple[int, int]:
+        theta_m = float(self.plant.theta_m_rad[i])
+        q = float(self.plant.q_rad[i])
+        motor = (math.floor(theta_m * m.counts_per_rev / (2 * math.pi)) + m.counter_offset) % (1 << 32)
+        link_modulus = 1 << m.link_bits
+        for idx, f in self._faults_of(FaultKind.encoder_jump, i, t_s):
+            q += f.size_rad
+        link = (math.floor(q * link_modulus / (2 * math.pi)) + m.link_zero) % link_modulus
+        for idx, f in self._faults_of(FaultKind.stuck_encoder, i, t_s):
+            # the link encoder freezes at the value it had when the fault began
+            if idx not in self._stuck_counts:
+                self._stuck_counts[idx] = (motor, link)
+            link = self._stuck_counts[idx][1]
+        return motor, link
+
+    def _flags(self, i: int, m: _Module) -> int:
+        flags = 0
+        if m.state is ModuleState.ENABLED:
+            flags |= StatusFlag.ENABLED
+        if self.plant.brake_engaged[i]:
+            flags |= StatusFlag.BRAKE_ENGAGED
+        if m.state is ModuleState.FAULT:
+            flags |= StatusFlag.FAULT
+        if m.homed:
+            flags |= StatusFlag.HOMED
+        if m.command_timeout:
+            flags |= StatusFlag.COMMAND_TIMEOUT
+        if m.torque_limited:
+            flags |= StatusFlag.TORQUE_LIMITED
+        return int(flags)
+
+    def _ft_feedback(self, counter: int) -> tuple[int, bytes]:
+        fs = self.profile.emulator.force_sensor
+        f_now = (float(self.plant.f_h_n[0]), float(self.plant.f_h_n[1]))
+        self._sensor_history.append(f_now)
+        if len(self._sensor_history) > fs.delay_cycles + 1:
+            self._sensor_history.pop(0)
+        fx, fy = self._sensor_history[0]
+        t = self.t_ns * 1e-9
+        w = 2 * math.pi / fs.bias_period_s
+        noise = self._sensor_rng.normal(0.0, fs.noise_n, 2) if fs.noise_n > 0 else (0.0, 0.0)
+        fx += fs.bias_drift_n * math.sin(w * t + self._sensor_bias_phase[0]) + noise[0]
+        fy += fs.bias_drift_n * math.sin(w * t + self._sensor_bias_phase[1]) + noise[1]
+        frame = codec.encode_ft_feedback(fs.node_id, fx, fy, 0.0, counter, 0)
+        return frame.arbitration_id, frame.data
+
+    def _on_control(self, i: int, ctl, now_ns: int) -> list[tuple[int, bytes]]:
+        m = self.modules[i]
+        result, value = ControlResult.OK, 0
+        cmd = ctl.command
+        # Commands per state: drivers/mrmcan/PROTOCOL.md, "Module state machine".
+        state = m.state
+        if cmd == ControlCommand.PING:
+            value = PROTOCOL_VERSION
+        elif cmd == ControlCommand.ENABLE:
+            if state is ModuleState.DISABLED:
+                m.state = ModuleState.ENABLED
+                m.last_cmd_ns = now_ns  # the timeout runs from the enable
+            elif state is not ModuleState.ENABLED:
+                result = ControlResult.REJECTED_STATE
+        elif cmd == ControlCommand.DISABLE:
+            if state is ModuleState.ENABLED:
+                m.brake_engaged_cmd = True  # brake first, then torque off
+                m.state = ModuleState.DISABLED
+                m.enable_bit, m.torque_nm = False, 0.0
+            elif state is not ModuleState.DISABLED:
+                result = ControlResult.REJECTED_STATE
+        elif cmd == ControlCommand.FAULT_RESET:
+            if state is ModuleState.FAULT:
+                if self._fault_persists(m):
+                    result = ControlResult.REJECTED_STATE
+                else:
+                    m.state, m.fault_code, m.command_timeout = ModuleState.DISABLED, 0, False
+        elif cmd == ControlCommand.BRAKE_ENGAGE:
+            m.brake_engaged_cmd = True
+        elif cmd == ControlCommand.BRAKE_RELEASE:
+            if state is ModuleState.ENABLED:
+                m.brake_engaged_cmd = False
+            else:
+                result = ControlResult.REJECTED_STATE  # nothing would hold the arm
+        elif cmd == ControlCommand.SET_HOME:
+            if state is ModuleState.DISABLED:
+                true_count = math.floor(float(self.plant.theta_m_rad[i]) * m.counts_per_rev / (2 * math.pi))
+                m.counter_offset = (ctl.argument - true_count) % (1 << 32)
+                m.homed = True
+                value = ctl.argument
+            else:
+                result = ControlResult.REJECTED_STATE
+        else:
+            result = ControlResult.UNKNOWN_COMMAND
+        frame = codec.encode_control_ack(m.node_id, cmd, result, value, ctl.counter)
+        return [(frame.arbitration_id, frame.data)]
+
+    def _fault_persists(self, m: _Module) -> bool:
+        i = self._by_node[m.node_id]
+        return any(True for _ in self._faults_of(FaultKind.module_fault, i, self.t_ns * 1e-9))
+
+    def periodic(self, now_ns: int) -> list[tuple[int, bytes]]:
+        """Heartbeat/status frames due at now_ns, and a babbling node's flood."""
+        t_s = now_ns * 1e-9
+        out = []
+        for i, m in enumerate(self.modules):
+            if self._silent(i, t_s):
+                continue
+            key = (m.state, m.fault_code, self._flags(i, m))
+            if now_ns >= m.next_status_ns or key != m.last_status_key:
+                m.last_status_key = key
+                m.next_status_ns = now_ns + STATUS_PERIOD_NS
+                m.status_counter = (m.status_counter + 1) % 256
+                frame = codec.encode_status(
+                    m.node_id, m.state, m.fault_code, self._flags(i, m), now_ns // 1_000_000, m.status_counter
+                )
+                out.append((frame.arbitration_id, frame.data))
+        for _, f in self._faults_of(FaultKind.babble, None, t_s):
+            per_cycle = max(1, int(f.rate_hz * self.period_ns * 1e-9))
+            out.extend((BABBLE_ID, bytes([0xFF] * 8)) for _ in range(min(per_cycle, 40)))
+        self.frames_out += len(out)
+        return out
+
+    # ---------------------------------------------------------------- physics
+    def advance_to(self, t_ns: int) -> None:
+        """Integrate the plant up to t_ns in whole sub-steps, applying module timeouts and faults."""
+        t_s = self.t_ns * 1e-9
+        for i, m in enumerate(self.modules):
+            for _, f in self._faults_of(FaultKind.module_fault, i, t_s):
+                if m.state is not ModuleState.FAULT:
+                    m.fail(f.code)
+            if (
+                m.state is ModuleState.ENABLED
+                and m.last_cmd_ns is not None
+                and self.t_ns - m.last_cmd_ns > m.timeout_ns
+            ):
+                m.fail(FaultCode.COMMAND_TIMEOUT)
+                m.command_timeout = True
+        steps = (t_ns - self.t_ns) // self._substep_ns
+        if steps <= 0:
+            return
+        torques = [m.applied_torque() for m in self.modules]
+        brakes = [m.brake_engaged_cmd for m in self.modules]
+        self._last_applied = torques
+        self.plant.advance(steps * self._substep_ns * 1e-9, torques, brakes)
+        self.t_ns += steps * self._substep_ns
+
+    def truth(self) -> tuple:
+        """Ground truth for /truth, in the field order of log.topics.truth_record_type."""
+        p = self.plant
+        return (
+            self.t_ns,
+            [float(v) for v in p.q_rad],
+            [float(v) for v in p.qd_rad_s],
+            [float(v) for v in p.theta_m_rad],
+            [float(v) for v in p.tau_f_nm],
+            list(self._last_applied),
+            [float(v) for v in p.f_h_n],
+            [float(v) for v in p.z],
+            [float(v) for v in p.z_hd],
+            [bool(v) for v in p.brake_engaged],
+        )

@@ -1,0 +1,50 @@
+"""The safety layer's own hold law: keep the arm where it is, against gravity.
+
+Used while enabling (the brake lets go under a torque that already carries the arm), during the
+controlled stop (ramp to rest before the brakes engage), and for a safe hold. It depends on
+nothing but the nominal model so that it works whatever controller the session runs:
+
+    tau_link = g(q) + K_p (q_hold - q) - K_d * v_motor,    v_motor = theta_m_d / gamma
+
+The damping uses the motor encoder's velocity (collocated with the motor torque, METHOD.md 9.1);
+link-side velocity feedback through the drive spring is what destabilizes the paper's loop.
+"""
+
+from __future__ import annotations
+
+from mrm_hil.config import Profile
+from mrm_hil.core import kinematics
+from mrm_hil.model import nominal_geometry
+
+HOLD_STIFFNESS_NM_PER_RAD = 200.0  # ~20 rad/s with ~0.5 kg·m² (rotor reflected + link)
+HOLD_DAMPING_NM_S_PER_RAD = 10.0  # damping ratio ~0.5 at that stiffness
+
+
+class HoldOutput:
+    __slots__ = ("torque_nm",)
+
+    def __init__(self, torque_nm: tuple[float, ...]):
+        self.torque_nm = torque_nm
+
+
+class HoldController:
+    name = "hold"
+
+    def __init__(self, profile: Profile, q_hold_rad, stiffness=HOLD_STIFFNESS_NM_PER_RAD, damping=HOLD_DAMPING_NM_S_PER_RAD):
+        self.geometry = nominal_geometry(profile)
+        self.gammas = tuple(j.gear_ratio for j in profile.joints)
+        self.q_hold = tuple(float(v) for v in q_hold_rad)
+        self.kp = stiffness
+        self.kd = damping
+
+    def reset(self, inp) -> None:
+        pass
+
+    def update(self, inp) -> HoldOutput:
+        g = kinematics.gravity_torque(self.geometry, inp.q_rad)
+        out = []
+        for i, gamma in enumerate(self.gammas):
+            v_motor = inp.theta_m_d_rad_s[i] / gamma
+            tau_link = g[i] + self.kp * (self.q_hold[i] - inp.q_rad[i]) - self.kd * v_motor
+            out.append(tau_link / gamma)
+        return HoldOutput(tuple(out))

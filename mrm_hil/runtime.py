@@ -1,0 +1,790 @@
+"""The scheduler: the one place that combines clock, transport, protocol, core and log.
+
+One Session runs one fixed-rate loop. Every period k it sends the torque command (which doubles
+as SYNC), collects the modules' answers, supervises them, runs the phase logic (discover, home,
+enable, run, stop) and the controller, and hands the cycle's record to the log writer. Lock-step
+and real time run the same code; only the clock differs, and in lock-step the in-process emulator
+is serviced and advanced exactly one period per cycle.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import math
+import signal
+import threading
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+
+from mrm_hil import __version__
+from mrm_hil.clock import RealTimeClock, SteppedClock, perf_ns, wall_time_ns
+from mrm_hil.config import Profile
+from mrm_hil.control import HoldController, make_controller, nominal_drive, nominal_geometry
+from mrm_hil.core import compliance, kinematics
+from mrm_hil.core.controllers import ControlInput
+from mrm_hil.core.filters import DifferentiatorVector
+from mrm_hil.core.measurement import EncoderSpec, JointTracker, home_count, signed32
+from mrm_hil.core.safety import Decision, Supervisor, Verdict
+from mrm_hil.drivers.mrmcan import codec
+from mrm_hil.emulator.faults import FaultSpec, check_faults
+from mrm_hil.errors import BusError, LogError, ModuleMissingError, MrmHilError, ProtocolError, SafetyStop
+from mrm_hil.log import topics
+from mrm_hil.log.writer import LogWriter
+from mrm_hil.realtime import RealtimeOptions, apply_realtime_options
+from mrm_hil.transport import RawFrame, Transport, parse_bus_spec
+
+
+class SessionState(str, Enum):
+    init = "init"
+    discovering = "discovering"
+    homing = "homing"
+    enabling = "enabling"
+    running = "running"
+    holding = "holding"
+    stopping = "stopping"
+    stopped = "stopped"
+    faulted = "faulted"
+
+
+@dataclass(frozen=True)
+class SessionOptions:
+    controller: str | None = None  # None: the profile's default
+    duration_s: float | None = None  # None: the profile's default
+    lockstep: bool = False
+    bus: str | None = None  # INTERFACE[:CHANNEL], None: the profile's bus
+    emulate: bool | None = None  # None: emulate exactly when the bus is virtual
+    faults: tuple[FaultSpec, ...] = ()
+    log_path: Path | None = None
+    seed: int = 0
+    human: bool | None = None  # None: the profile says
+    live_status: bool = False
+    realtime: RealtimeOptions = RealtimeOptions()
+    calibration: object | None = None  # a TorqueDatabase; None: loaded by make_controller if needed
+
+
+@dataclass
+class SessionResult:
+    state: SessionState
+    exit_code: int
+    reason: str
+    cycles: int
+    skipped_periods: int
+    log_path: Path | None
+    dropped_records: int = 0
+    stats: dict = field(default_factory=dict)
+
+
+# Periods the phases wait, at most, for what they asked (the profile's rate converts them)
+BRAKE_SETTLE_S = 0.05
+ACK_TIMEOUT_S = 0.1
+STOP_TORQUE_RAMP_S = 0.02
+
+
+class Session:
+    def __init__(self, profile: Profile, options: SessionOptions = SessionOptions(), *, clock=None, core_hook=None):
+        self.profile = profile
+        self.options = options
+        self.n = profile.n_joints
+        self.period_ns = profile.period_ns
+        self.dt_s = self.period_ns * 1e-9
+        self.controller_name = options.controller or profile.control.controller
+        self.duration_s = options.duration_s if options.duration_s is not None else profile.control.duration_s
+        if options.bus:
+            interface, channel = parse_bus_spec(options.bus)
+            self.interface, self.channel = interface, channel or profile.bus.channel
+        else:
+            self.interface, self.channel = profile.bus.interface, profile.bus.channel
+        self.emulate = options.emulate if options.emulate is not None else self.interface == "virtual"
+        check_faults(options.faults, self.n)
+        if options.faults and not self.emulate:
+            raise MrmHilError("--fault needs the in-process emulator (or give the faults to `mrm-hil emulate`)")
+        self.clock = clock or (SteppedClock() if options.lockstep else RealTimeClock(int(profile.control.spin_window_s * 1e9)))
+        self._core_hook = core_hook  # test double: may replace controller output (NaN injection)
+        self.state = SessionState.init
+        self.reason = ""
+        self.exit_code = 0
+        self._stop_requested: str | None = None
+        self.supervisor = Supervisor(profile)
+        self.specs = [
+            EncoderSpec(j.motor_encoder_counts_per_rev, j.link_encoder_bits, j.link_encoder_zero_count, j.gear_ratio)
+            for j in profile.joints
+        ]
+        self.trackers = [JointTracker(s) for s in self.specs]
+        self.gammas = [j.gear_ratio for j in profile.joints]
+        self.limits_nm = [j.torque_limit_nm for j in profile.joints]
+        self.node_index = {j.node_id: i for i, j in enumerate(profile.joints)}
+        self.geometry = nominal_geometry(profile)
+        self.sensor_node = profile.emulator.force_sensor.node_id if profile.emulator.force_sensor.present else None
+        # Host state of the measurements
+        self.q = list(profile.arm.start_pose_rad)
+        self.theta_m = [0.0] * self.n
+        self.feedback_seen = [False] * self.n
+        self.status_flags = [0] * self.n
+        self.fault_codes = [0] * self.n
+        self.f_sensor: tuple[float, float] | None = None
+        self.q_vel = DifferentiatorVector(self.n, 50.0, self.dt_s)
+        self.m_vel = DifferentiatorVector(self.n, 200.0, self.dt_s)
+        self.qd = (0.0,) * self.n
+        self.md = (0.0,) * self.n
+        self.u_next = [0.0] * self.n
+        self.enable_next = [False] * self.n
+        self.u_sent = [0.0] * self.n
+        # Phase bookkeeping
+        self._phase_k0 = 0
+        self._control_counter = 0
+        self._acks: dict[tuple[int, int], codec.ControlAck] = {}
+        self._pending_controls: list[tuple[int, int, int, int]] = []
+        self.feedback_ok = [False] * self.n
+        self._fresh_home = [False] * self.n
+        self.f_sensor_fresh = False
+        self._last_output = None
+        self._awaiting: dict[int, tuple[int, int]] = {}  # joint -> (command, counter)
+        self._phase_step = 0
+        self._run_k0: int | None = None
+        self._hold: HoldController | None = None
+        self._stop_k0 = 0
+        self._stop_target_state = SessionState.stopped
+        self.controller = None
+        self.cycles = 0
+        self.skipped = 0
+        self.k = 0
+        self._cmd_counter = 0
+        self._log: LogWriter | None = None
+        self.log_path: Path | None = None
+        self._emu = None
+        self._emu_thread: threading.Thread | None = None
+        self._emu_stop = threading.Event()
+        self._transport: Transport | None = None
+        self._frames_tx: list[RawFrame] = []
+        self._last_lateness_ns = 0
+        self.max_force_n = 0.0
+
+    # ================================================================== public
+    def request_stop(self, why: str) -> None:
+        """Ask for a controlled stop (signal handlers call this); exit 0."""
+        if self._stop_requested is None:
+            self._stop_requested = why
+
+    def run(self) -> SessionResult:
+        restore_signals = self._install_signal_handlers()
+        try:
+            self._setup()
+            self._loop()
+        except BusError as e:
+            self._fail(SessionState.faulted, 3, str(e))
+        except SafetyStop as e:
+            self._fail(SessionState.faulted, 4, str(e))
+        except LogError as e:
+            self._fail(SessionState.faulted, 5, str(e))
+        finally:
+            self._teardown()
+            restore_signals()
+        return SessionResult(
+            state=self.state,
+            exit_code=self.exit_code,
+            reason=self.reason,
+            cycles=self.cycles,
+            skipped_periods=self.skipped,
+            log_path=self.log_path,
+            dropped_records=self._log.dropped_records if self._log else 0,
+            stats=self._stats(),
+        )
+
+    # =================================================================== setup
+    def _install_signal_handlers(self):
+        if threading.current_thread() is not threading.main_thread():
+            return lambda: None
+        previous = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.getsignal(sig)
+            signal.signal(sig, lambda signum, frame: self.request_stop(signal.Signals(signum).name))
+
+        def restore():
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+        return restore
+
+    def _setup(self) -> None:
+        from mrm_hil.emulator.arm import EmulatedArm
+        from mrm_hil.emulator.node import EmulatorNode
+
+        self.controller = make_controller(self.controller_name, self.profile, self.options.calibration)
+        receive_ids = [0x100 + j.node_id for j in self.profile.joints] + [0x280 + j.node_id for j in self.profile.joints]
+        receive_ids += [0x300 + j.node_id for j in self.profile.joints]
+        if self.sensor_node is not None:
+            receive_ids.append(0x180 + self.sensor_node)
+        self._open_log()
+        self._transport = Transport(
+            self.interface, self.channel, self.profile.bus.bitrate_bps, self.clock.now_ns, receive_ids=receive_ids
+        )
+        if self.emulate:
+            arm = EmulatedArm(self.profile, self.options.seed, self.options.faults, human=self.options.human)
+            emu_transport = Transport(self.interface, self.channel, self.profile.bus.bitrate_bps, self.clock.now_ns)
+            sink = self._write_truth if self._log else None
+            self._emu = EmulatorNode(arm, emu_transport, sink)
+            if self.clock.is_realtime:
+                self._emu_thread = threading.Thread(
+                    target=self._emu.run, args=(self.clock.now_ns, self._emu_stop), name="emulator", daemon=True
+                )
+                self._emu_thread.start()
+        if self.clock.is_realtime:
+            for warning in apply_realtime_options(self.options.realtime):
+                self._event("warning", "runtime", warning)
+
+    def _open_log(self) -> None:
+        path = self.options.log_path
+        if path is None:
+            return
+        self.log_path = Path(path)
+        terms = self.controller.log_fields()
+        record_types = topics.session_record_types(
+            self.n, terms, truth=self.emulate, cartesian_dim=3 if self.n == 3 else 2
+        )
+        metadata = {
+            "profile": self.profile.canonical_json(),
+            "profile_name": self.profile.name,
+            "profile_hash": self.profile.hash,
+            "plant_hash": self.profile.plant_hash,
+            "software_version": __version__,
+            "controller": self.controller_name,
+            "seed": str(self.options.seed),
+            "lockstep": str(bool(self.options.lockstep)).lower(),
+            "bus": f"{self.interface}:{self.channel}",
+            "emulated": str(bool(self.emulate)).lower(),
+            "faults": json.dumps([f.text for f in self.options.faults]),
+            "duration_s": repr(self.duration_s),
+            "period_ns": str(self.period_ns),
+            # Wall-clock start is metadata only; lock-step logs put it here and nowhere else.
+            "start_wall_ns": "0" if self.options.lockstep else str(wall_time_ns()),
+        }
+        attachments = {}
+        table = getattr(self.controller, "calibration_bytes", None)
+        if table:
+            attachments["calibration.npz"] = table
+        self._log = LogWriter(self.log_path, record_types, metadata, attachments)
+
+    def _teardown(self) -> None:
+        self._emu_stop.set()
+        if self._emu_thread is not None:
+            self._emu_thread.join(timeout=2.0)
+        if self._emu is not None:
+            self._emu.transport.close()
+        if self._transport is not None:
+            self._transport.close()
+        if self._log is not None:
+            final = {
+                "final_state": self.state.value,
+                "exit_code": str(self.exit_code),
+                "reason": self.reason,
+                "cycles": str(self.cycles),
+                "skipped_periods": str(self.skipped),
+                "stats": json.dumps(self._stats()),
+            }
+            try:
+                self._log.close(final)
+            except LogError as e:
+                if self.exit_code == 0:
+                    self.exit_code, self.reason = 5, str(e)
+
+    # ==================================================================== loop
+    def _loop(self) -> None:
+        gc_was_enabled = gc.isenabled()
+        if self.clock.is_realtime and self.options.realtime.gc_freeze:
+            gc.freeze()
+            gc.disable()
+        self._enter(SessionState.discovering, "session start")
+        try:
+            while self.state not in (SessionState.stopped, SessionState.faulted):
+                self._cycle()
+        finally:
+            if gc_was_enabled and not gc.isenabled():
+                gc.enable()
+
+    def _cycle(self) -> None:
+        k = self.k
+        deadline = k * self.period_ns
+        wake = self.clock.wait_until(deadline)
+        t_start = perf_ns()
+        lateness = wake - deadline
+        self._frames_tx = []
+        # 1. The command computed last cycle goes out at the period's start (it doubles as SYNC).
+        self._cmd_counter = k % 16
+        for group_start in range(0, self.n, 4):
+            group = group_start // 4
+            torques = self.u_next[group_start : group_start + 4]
+            enables = self.enable_next[group_start : group_start + 4]
+            frame, _ = codec.encode_torque_command(torques, enables, self._cmd_counter, group)
+            self._send(frame)
+        self.u_sent = list(self.u_next)
+        self._send_pending_controls()
+        if k % 100 == 0:
+            self._send(codec.encode_host_heartbeat(1, (k // 100) % 256))
+        # 2. Answers: lock-step services the emulator now; real time waits up to the window.
+        if self._emu is not None and not self.clock.is_realtime:
+            self._emu.service(deadline)
+        received = self._receive(deadline)
+        # 3. Measurements, supervision, phase logic, controller.
+        decision = self._process(received)
+        if decision.verdict is not Verdict.ok:
+            self._react(decision)
+        self._phase_logic()
+        # 4. Log this cycle; lock-step advances the plant one period with the command sent.
+        self.cycles += 1
+        compute_ns = perf_ns() - t_start
+        self._write_cycle(k, deadline, lateness, compute_ns, received)
+        if self._emu is not None and not self.clock.is_realtime:
+            self._emu.advance_to(deadline + self.period_ns)
+        # 5. Next period; a missed deadline is skipped and counted (ros2_control's policy).
+        next_k = k + 1
+        if self.clock.is_realtime:
+            now = self.clock.now_ns()
+            if now > next_k * self.period_ns:
+                next_k = now // self.period_ns + 1
+        skipped = next_k - (k + 1)
+        self.skipped += skipped
+        timing = self.supervisor.cycle_timing(skipped)
+        if timing.verdict is not Verdict.ok:
+            self._react(timing)
+        self.k = next_k
+
+    def _send(self, frame) -> None:
+        raw = self._transport.send(frame.arbitration_id, frame.data)
+        self._frames_tx.append(raw)
+
+    def _receive(self, deadline_ns: int) -> list[RawFrame]:
+        frames: list[RawFrame] = []
+        if not self.clock.is_realtime:
+            return self._transport.drain()
+        expected = self.n + (1 if self.sensor_node is not None else 0)
+        answers = 0
+        window_end = deadline_ns + int(self.profile.bus.receive_window_s * 1e9)
+        while True:
+            remaining = (window_end - self.clock.now_ns()) * 1e-9
+            frame = self._transport.receive(max(0.0, remaining))
+            if frame is None:
+                break
+            frames.append(frame)
+            if (frame.arbitration_id & 0x780) in (0x100, 0x180):
+                answers += 1
+                if answers >= expected:
+                    frames.extend(self._transport.drain())
+                    break
+            if remaining <= 0:
+                break
+        return frames
+
+    # ============================================================ measurements
+    def _process(self, frames: list[RawFrame]) -> Decision:
+        worst: Decision = Decision(Verdict.ok)
+        got = [False] * self.n
+        self.f_sensor_fresh = False
+        for raw in frames:
+            if raw.is_error_frame:
+                worst = _worse(worst, Decision(Verdict.bus_stop, f"bus: error frame received (id 0x{raw.arbitration_id:X})"))
+                continue
+            try:
+                msg = codec.decode(raw.arbitration_id, raw.data)
+            except ProtocolError:
+                node = raw.arbitration_id & 0x7F
+                i = self.node_index.get(node) if (raw.arbitration_id & 0x780) in (0x100, 0x280, 0x300) else None
+                if i is not None or (raw.arbitration_id & 0x780) == 0x180:
+                    worst = _worse(worst, self.supervisor.crc_error(i))
+                continue  # frames of other nodes (a babbler, unknown ids) are not ours
+            if isinstance(msg, codec.Feedback):
+                i = self.node_index.get(msg.node)
+                if i is None:
+                    continue
+                if msg.counter != self._cmd_counter or got[i]:
+                    self.supervisor.frame_rejected(i)  # stale, reordered or duplicated
+                    continue
+                got[i] = True
+                worst = _worse(worst, self._accept_feedback(i, msg))
+            elif isinstance(msg, codec.FtFeedback):
+                if msg.node == self.sensor_node and msg.counter == self._cmd_counter:
+                    self.f_sensor = (msg.fx_n, msg.fy_n)
+                    self.f_sensor_fresh = True
+            elif isinstance(msg, codec.ControlAck):
+                i = self.node_index.get(msg.node)
+                if i is not None:
+                    self._acks[(i, msg.counter)] = msg
+            elif isinstance(msg, codec.Status):
+                i = self.node_index.get(msg.node)
+                if i is not None:
+                    self.fault_codes[i] = int(msg.fault_code)
+                    if msg.state == codec.ModuleState.FAULT and self._module_must_be_healthy():
+                        worst = _worse(worst, self.supervisor.module_fault(i, int(msg.fault_code), msg.fault_code.name))
+        for i in range(self.n):
+            if got[i]:
+                self.supervisor.feedback_ok(i)
+            elif self.feedback_seen[i]:
+                worst = _worse(worst, self.supervisor.feedback_missing(i))
+        self.feedback_ok = got
+        self.qd = self.q_vel.update(self.q)
+        self.md = self.m_vel.update([self.theta_m[i] / self.gammas[i] for i in range(self.n)])
+        if self.state in (SessionState.running, SessionState.holding):
+            worst = _worse(worst, self.supervisor.limits(self.q, self.qd))
+        return worst
+
+    def _module_must_be_healthy(self) -> bool:
+        return self.state not in (SessionState.discovering, SessionState.stopping)
+
+    def _accept_feedback(self, i: int, msg) -> Decision:
+        tracker = self.trackers[i]
+        flags = int(msg.status_flags)
+        self.status_flags[i] = flags
+        decision = Decision(Verdict.ok)
+        if flags & codec.StatusFlag.FAULT and self._module_must_be_healthy():
+            code = self.fault_codes[i]
+            name = codec.FaultCode(code).name if code in codec.FaultCode._value2member_map_ else "unknown"
+            decision = self.supervisor.module_fault(i, code, name)
+        theta_m, q = tracker.peek(msg.motor_count24, msg.link_count)
+        if self._fresh_home[i]:
+            self._fresh_home[i] = False
+        elif self.feedback_seen[i] and tracker.homed:
+            step = self.supervisor.encoder_step(
+                i, q - self.q[i], (theta_m - self.theta_m[i]) / self.gammas[i], self.dt_s
+            )
+            if step.verdict is not Verdict.ok:
+                return _worse(decision, step)  # implausible: keep the last value
+        theta_m, q = tracker.update(msg.motor_count24, msg.link_count)
+        self.theta_m[i], self.q[i] = theta_m, q
+        self.feedback_seen[i] = True
+        if tracker.homed:
+            decision = _worse(decision, self.supervisor.torsion(i, theta_m / self.gammas[i] - q))
+        return decision
+
+    # ================================================================ reaction
+    def _react(self, decision: Decision) -> None:
+        if decision.verdict is Verdict.bus_stop:
+            raise BusError(decision.reason)
+        if decision.verdict is Verdict.hold:
+            if decision.reason == "implausible encoder step":
+                return
+            if self.state is SessionState.running:
+                self._event("warning", "safety", decision.reason)
+                self._hold = HoldController(self.profile, self.q)
+                self._enter(SessionState.holding, decision.reason)
+            return
+        if self.state in (SessionState.stopping, SessionState.stopped, SessionState.faulted):
+            return
+        if self.state in (SessionState.discovering, SessionState.homing, SessionState.enabling):
+            # nothing is moving yet: refuse, brake and leave
+            self._begin_stop(SessionState.faulted, 4, decision.reason)
+            return
+        self._begin_stop(SessionState.faulted, 4, decision.reason)
+
+    def _fail(self, state: SessionState, code: int, reason: str) -> None:
+        self.exit_code, self.reason = code, reason
+        self._event("fault", "runtime", reason, state)
+        self.state = state
+
+    # =================================================================== phases
+    def _enter(self, state: SessionState, reason: str) -> None:
+        self.state = state
+        self._phase_k0 = self.k
+        self._phase_step = 0
+        self._event("state", "runtime", f"{state.value}: {reason}", state)
+
+    def _elapsed_s(self) -> float:
+        return (self.k - self._phase_k0) * self.dt_s
+
+    def _control(self, i: int, command: int, argument: int = 0) -> None:
+        self._control_counter = (self._control_counter + 1) % 256
+        self._pending_controls.append((i, command, argument, self._control_counter))
+        self._awaiting[i] = (command, self._control_counter)
+
+    def _send_pending_controls(self) -> None:
+        pending, self._pending_controls = self._pending_controls, []
+        for i, command, argument, counter in pending:
+            node = self.profile.joints[i].node_id
+            self._send(codec.encode_control(node, command, signed32(argument), counter))
+
+    def _all_acked(self) -> bool:
+        for i, (command, counter) in list(self._awaiting.items()):
+            ack = self._acks.get((i, counter))
+            if ack is None:
+                return False
+        return True
+
+    def _ack_failures(self) -> list[str]:
+        failures = []
+        for i, (command, counter) in self._awaiting.items():
+            ack = self._acks.get((i, counter))
+            if ack is not None and ack.result != codec.ControlResult.OK:
+                failures.append(f"{self.supervisor.names[i]} rejected {codec.ControlCommand(command).name} ({ack.result.name})")
+        return failures
+
+    def _control_all(self, command: int) -> None:
+        self._awaiting = {}
+        for i in range(self.n):
+            self._control(i, command)
+
+    def _phase_logic(self) -> None:
+        s = self.state
+        if s is SessionState.discovering:
+            self._phase_discover()
+        elif s is SessionState.homing:
+            self._phase_home()
+        elif s is SessionState.enabling:
+            self._phase_enable()
+        elif s in (SessionState.running, SessionState.holding):
+            self._phase_run()
+        elif s is SessionState.stopping:
+            self._phase_stop()
+
+    def _phase_discover(self) -> None:
+        if self._phase_step == 0:
+            self._control_all(codec.ControlCommand.PING)
+            self._phase_step = 1
+            return
+        sensor_ok = self.sensor_node is None or self.f_sensor is not None
+        if self._all_acked() and all(self.feedback_seen) and sensor_ok:
+            faulted = [i for i in range(self.n) if self.status_flags[i] & codec.StatusFlag.FAULT]
+            if faulted and self._phase_step == 1:
+                # A module left in FAULT (e.g. by its timeout when the last host died) is reset once.
+                self._awaiting = {}
+                for i in faulted:
+                    self._control(i, codec.ControlCommand.FAULT_RESET)
+                self._phase_step = 2
+                return
+            if faulted:
+                return self._refuse(f"{self.supervisor.names[faulted[0]]} stays in FAULT after FAULT_RESET")
+            self._enter(SessionState.homing, "all modules answered")
+            return
+        if self._elapsed_s() > self.profile.safety.discovery_timeout_s:
+            missing = [self.supervisor.names[i] for i in range(self.n) if not self.feedback_seen[i]]
+            missing += [
+                self.supervisor.names[i] for i, (c, n) in self._awaiting.items() if (i, n) not in self._acks
+            ]
+            if not sensor_ok:
+                missing.append(f"force sensor (node 0x{self.sensor_node:X})")
+            names = ", ".join(dict.fromkeys(missing))
+            raise ModuleMissingError(
+                f"{names}: no answer within {self.profile.safety.discovery_timeout_s} s; refusing to enable"
+            )
+
+    def _refuse(self, reason: str) -> None:
+        raise ModuleMissingError(reason)
+
+    def _phase_home(self) -> None:
+        if self._phase_step == 0:
+            self._control_all(codec.ControlCommand.BRAKE_ENGAGE)
+            self._phase_step = 1
+            return
+        if self._phase_step == 1:
+            braked = all(f & codec.StatusFlag.BRAKE_ENGAGED for f in self.status_flags)
+            if braked and self._all_acked() and self._elapsed_s() >= BRAKE_SETTLE_S:
+                self._awaiting = {}
+                self._home_values = {}
+                tau_g = kinematics.gravity_torque(self.geometry, self.q)
+                for i in range(self.n):
+                    torsion = compliance.torsion_from_torque(nominal_drive(self.profile, i), tau_g[i])
+                    value = home_count(self.specs[i], self.q[i], torsion)
+                    self._home_values[i] = value
+                    self._control(i, codec.ControlCommand.SET_HOME, value)
+                self._phase_step = 2
+            elif self._elapsed_s() > BRAKE_SETTLE_S + ACK_TIMEOUT_S:
+                raise SafetyStop("homing: brakes did not report engaged")
+            return
+        if self._phase_step == 2 and self._all_acked():
+            for i in range(self.n):
+                ack = self._acks[(i, self._awaiting[i][1])]
+                self.trackers[i].set_home(ack.value)
+                self._fresh_home[i] = True  # the next sample re-bases theta_m: no plausibility step
+            self._phase_step = 3
+            self._home_k = self.k
+            return
+        if self._phase_step == 3 and self.k > self._home_k:
+            if all(f & codec.StatusFlag.HOMED for f in self.status_flags):
+                self.theta_m_at_home = list(self.theta_m)
+                self._event("info", "runtime", "homed: torsion " + ", ".join(f"{self.theta_m[i] / self.gammas[i] - self.q[i]:+.3e}" for i in range(self.n)) + " rad")
+                self.m_vel.reset([self.theta_m[i] / self.gammas[i] for i in range(self.n)])
+                self._enter(SessionState.enabling, "motor-to-link offsets set")
+            return
+        if self._elapsed_s() > 2 * BRAKE_SETTLE_S + 2 * ACK_TIMEOUT_S:
+            raise SafetyStop("homing: modules did not confirm SET_HOME")
+
+    def _phase_enable(self) -> None:
+        if self._phase_step == 0:
+            self._control_all(codec.ControlCommand.ENABLE)
+            self._phase_step = 1
+            return
+        if self._phase_step == 1:
+            if self._all_acked():
+                failures = self._ack_failures()
+                if failures:
+                    raise SafetyStop("enable refused: " + "; ".join(failures))
+                self._hold = HoldController(self.profile, self.q)
+                self._phase_step = 2
+                self._step_k = self.k
+            elif self._elapsed_s() > ACK_TIMEOUT_S:
+                raise SafetyStop("enable: modules did not acknowledge ENABLE")
+            return
+        # hold the arm with torque while the brake is still on, then let the brake go
+        self._command_from(self._hold, enable=True)
+        if self._phase_step == 2 and (self.k - self._step_k) * self.dt_s >= 0.02:
+            self._control_all(codec.ControlCommand.BRAKE_RELEASE)
+            self._phase_step = 3
+            self._step_k = self.k
+        elif self._phase_step == 3:
+            released = not any(f & codec.StatusFlag.BRAKE_ENGAGED for f in self.status_flags)
+            if released and (self.k - self._step_k) * self.dt_s >= 0.01:
+                self.controller.reset(self._control_input())
+                self._run_k0 = self.k
+                self._enter(SessionState.running, "brakes released")
+            elif (self.k - self._step_k) * self.dt_s > ACK_TIMEOUT_S + 0.05:
+                raise SafetyStop("enable: brakes did not report released")
+
+    def _phase_run(self) -> None:
+        if self._stop_requested is not None:
+            self._begin_stop(SessionState.stopped, 0, f"stop requested ({self._stop_requested})")
+            return
+        if self.state is SessionState.running and (self.k - self._run_k0) * self.dt_s >= self.duration_s:
+            self._begin_stop(SessionState.stopped, 0, f"duration {self.duration_s} s reached")
+            return
+        if self.state is SessionState.holding:
+            self._command_from(self._hold, enable=True)
+            return
+        self._command_from(self.controller, enable=True)
+
+    def _begin_stop(self, final: SessionState, exit_code: int, reason: str) -> None:
+        self.exit_code, self.reason = exit_code, reason
+        self._stop_target_state = final
+        if final is SessionState.faulted:
+            self._event("fault", "safety", reason)
+        # Category 1: hold where the arm is (ramp to rest), brake, then torque off.
+        self._hold = HoldController(self.profile, self.q)
+        self._control_all(codec.ControlCommand.BRAKE_ENGAGE)
+        self._enter(SessionState.stopping, reason)
+
+    def _phase_stop(self) -> None:
+        profile = self.profile
+        elapsed = self._elapsed_s()
+        engaged = all(f & codec.StatusFlag.BRAKE_ENGAGED for f, ok in zip(self.status_flags, self.feedback_seen) if ok)
+        brake_time = profile.emulator.brake_engage_s + 0.03
+        if self._phase_step == 0:
+            if (engaged and elapsed >= profile.emulator.brake_engage_s) or elapsed >= brake_time + ACK_TIMEOUT_S:
+                self._phase_step, self._step_k = 1, self.k
+            self._command_from(self._hold, enable=True)
+            return
+        if self._phase_step == 1:
+            ramp = 1.0 - (self.k - self._step_k) * self.dt_s / STOP_TORQUE_RAMP_S
+            if ramp > 0:
+                self._command_from(self._hold, enable=True, scale=ramp)
+                return
+            self.u_next, self.enable_next = [0.0] * self.n, [False] * self.n
+            self._control_all(codec.ControlCommand.DISABLE)
+            self._phase_step, self._step_k = 2, self.k
+            return
+        self.u_next, self.enable_next = [0.0] * self.n, [False] * self.n
+        if self._all_acked() or (self.k - self._step_k) * self.dt_s > ACK_TIMEOUT_S:
+            self.state = self._stop_target_state
+            self._event("state", "runtime", f"{self.state.value}: {self.reason}", self.state)
+
+    # =============================================================== controller
+    def _control_input(self) -> ControlInput:
+        return ControlInput(
+            period_index=self.k,
+            dt_s=self.dt_s,
+            q_rad=tuple(self.q),
+            qd_rad_s=tuple(self.qd),
+            theta_m_rad=tuple(self.theta_m),
+            theta_m_d_rad_s=tuple(self.md[i] * self.gammas[i] for i in range(self.n)),
+            torsion_rad=tuple(self.theta_m[i] / self.gammas[i] - self.q[i] for i in range(self.n)),
+            f_sensor_n=self.f_sensor,
+            last_torque_cmd_nm=tuple(self.u_sent),
+        )
+
+    def _command_from(self, controller, enable: bool, scale: float = 1.0) -> None:
+        inp = self._control_input()
+        out = controller.update(inp)
+        if self._core_hook is not None:
+            out = self._core_hook(self.k, out)
+        self._last_output = out if controller is self.controller else None
+        torques = list(out.torque_nm)
+        verdict = self.supervisor.finite(torques, "torque command")
+        if verdict.verdict is not Verdict.ok:
+            safe = self._safe_command()
+            self.u_next, self.enable_next = safe, [True] * self.n
+            if self.state not in (SessionState.stopping,):
+                self._react(verdict)
+            return
+        for i in range(self.n):
+            t = torques[i] * scale
+            lim = self.limits_nm[i]
+            if t > lim or t < -lim:
+                self.supervisor.saturated(i)
+                t = lim if t > 0 else -lim
+            torques[i] = t
+        self.u_next = torques
+        self.enable_next = [enable] * self.n
+        force = getattr(out, "interaction_force_n", None)
+        if force is not None and self.state is SessionState.running:
+            self.max_force_n = max(self.max_force_n, force)
+            d = self.supervisor.interaction_force(force)
+            if d.verdict is not Verdict.ok:
+                self._react(d)
+
+    def _safe_command(self) -> list[float]:
+        """Gravity hold from the nominal model: what the arm needs to stay put."""
+        tau_g = kinematics.gravity_torque(self.geometry, self.q)
+        return [max(-self.limits_nm[i], min(self.limits_nm[i], tau_g[i] / self.gammas[i])) for i in range(self.n)]
+
+    # ===================================================================== log
+    def _event(self, kind: str, source: str, message: str, state: SessionState | None = None) -> None:
+        if self._log is not None:
+            t = self.k * self.period_ns
+            self._log.write(topics.TOPIC_EVENTS, t, (t, kind, source, message, (state or self.state).value))
+
+    def _write_truth(self, t_ns: int, values: tuple) -> None:
+        self._log.write(topics.TOPIC_TRUTH, t_ns, values)
+
+    def _write_cycle(self, k: int, deadline: int, lateness: int, compute_ns: int, received: list[RawFrame]) -> None:
+        log = self._log
+        if log is None:
+            return
+        channel = f"{self.interface}:{self.channel}"
+        for raw in self._frames_tx:
+            log.write(topics.TOPIC_CAN, deadline, (deadline, raw.arbitration_id, False, len(raw.data), raw.data, "tx", channel, False))
+        for raw in received:
+            t = raw.timestamp_ns
+            log.write(topics.TOPIC_CAN, t, (t, raw.arbitration_id, raw.is_extended, len(raw.data), raw.data, "rx", channel, raw.is_error_frame))
+        out = getattr(self, "_last_output", None)
+        terms = self.controller.log_values(out)
+        record = (
+            k,
+            deadline,
+            lateness,
+            compute_ns,
+            self.skipped,
+            self.state.value,
+            list(self.q),
+            list(self.qd),
+            list(self.theta_m),
+            [self.theta_m[i] / self.gammas[i] - self.q[i] for i in range(self.n)],
+            list(self.u_sent),
+            list(self.feedback_ok),
+        ) + terms
+        log.write(topics.TOPIC_CYCLE, deadline, record)
+
+    def _stats(self) -> dict:
+        c = self.supervisor.counters
+        return {
+            "cycles": self.cycles,
+            "skipped_periods": self.skipped,
+            "feedback_lost": [j.lost_total for j in c.joints],
+            "frames_rejected": [j.rejected_total for j in c.joints],
+            "crc_errors": [j.crc_errors for j in c.joints],
+            "implausible_samples": [j.implausible_total for j in c.joints],
+            "torque_saturated_cycles": [j.saturated_total for j in c.joints],
+            "nonfinite_outputs": c.nonfinite_total,
+            "max_estimated_force_n": self.max_force_n,
+        }
+
+
+def _worse(a: Decision, b: Decision) -> Decision:
+    order = {Verdict.ok: 0, Verdict.hold: 1, Verdict.stop: 2, Verdict.bus_stop: 3}
+    return b if order[b.verdict] > order[a.verdict] else a

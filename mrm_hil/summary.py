@@ -1,0 +1,69 @@
+"""Human-readable summaries: the end-of-session table and `inspect`'s report."""
+
+from __future__ import annotations
+
+from rich.console import Console
+from rich.table import Table
+
+
+def session_summary(result) -> dict:
+    from mrm_hil.metrics import inspect_log
+
+    summary = {
+        "state": result.state.value,
+        "exit_code": result.exit_code,
+        "reason": result.reason,
+        "cycles": result.cycles,
+        "skipped_periods": result.skipped_periods,
+        "dropped_records": result.dropped_records,
+        "log": str(result.log_path) if result.log_path else None,
+        "stats": result.stats,
+    }
+    if result.log_path is not None and result.log_path.exists():
+        try:
+            summary["metrics"] = inspect_log(result.log_path).get("metrics", {})
+        except Exception as e:  # a summary must not hide the session's own outcome
+            summary["metrics_error"] = str(e)
+    return summary
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, list):
+        return ", ".join(_fmt(v) for v in value)
+    return str(value)
+
+
+def print_summary(summary: dict) -> None:
+    table = Table(title="mrm-hil session", show_header=False)
+    for key in ("state", "reason", "cycles", "skipped_periods", "dropped_records", "log"):
+        table.add_row(key, _fmt(summary.get(key)))
+    for key, value in summary.get("stats", {}).items():
+        table.add_row(key, _fmt(value))
+    for key, value in summary.get("metrics", {}).items():
+        table.add_row(key, _fmt(value))
+    Console(stderr=False).print(table)
+
+
+def print_inspect(report: dict) -> None:
+    console = Console()
+    table = Table(title=f"log {report['log']}", show_header=False)
+    for key in ("finished", "profile", "controller", "seed", "lockstep", "cycles", "duration_s", "overruns",
+                "gap_count", "final_state", "reason", "exit_code"):
+        if key in report:
+            table.add_row(key, _fmt(report[key]))
+    for topic, count in report.get("topics", {}).items():
+        table.add_row(f"topic {topic}", str(count))
+    if "time_span_s" in report:
+        table.add_row("time span s", _fmt(report["time_span_s"]))
+    for key in ("wake_lateness_us", "compute_us"):
+        if key in report:
+            table.add_row(key, ", ".join(f"{k} {v:.1f}" for k, v in report[key].items()))
+    for key, value in report.get("metrics", {}).items():
+        table.add_row(key, _fmt(value))
+    console.print(table)
+    for gap in report.get("gaps", [])[:10]:
+        console.print(f"gap: {gap['missing']} period(s) missing from index {gap['first_missing_period']}")
+    for fault in report.get("faults", []):
+        console.print(f"{fault['t_s']:9.3f} s  {fault['kind']:<8} {fault['source']}: {fault['message']}")

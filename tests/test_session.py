@@ -1,0 +1,65 @@
+"""End-to-end lock-step sessions on the virtual bus: the runtime against the emulated modules."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mrm_hil.emulator.faults import parse_fault
+from mrm_hil.log import topics
+from mrm_hil.log.reader import open_log
+from mrm_hil.runtime import Session, SessionOptions, SessionState
+
+
+def run_lockstep(profile, tmp_path, channel, **kw):
+    profile = profile.with_overrides(bus={"channel": channel})
+    opts = dict(controller="pd", duration_s=0.5, lockstep=True, log_path=tmp_path / "s.mcap", seed=1)
+    opts.update(kw)
+    return Session(profile, SessionOptions(**opts)).run()
+
+
+def test_pd_session_runs_every_phase_and_logs_every_cycle(mrm2, tmp_path, channel):
+    result = run_lockstep(mrm2, tmp_path, channel)
+    assert result.exit_code == 0, result.reason
+    assert result.state is SessionState.stopped
+    log = open_log(result.log_path)
+    assert log.finished
+    cyc = log.columns(topics.TOPIC_CYCLE)
+    assert len(cyc["period_index"]) == result.cycles
+    assert np.array_equal(np.asarray(cyc["period_index"]), np.arange(result.cycles))
+    states = list(dict.fromkeys(cyc["state"]))
+    assert states == ["discovering", "homing", "enabling", "running", "stopping", "stopped"][: len(states)]
+    assert "running" in states and "stopping" in states
+    running = np.asarray(cyc["state"]) == "running"
+    assert running.sum() == round(0.5 * mrm2.control.rate_hz)
+    # the arm is held: no fall when the brakes let go, torque off at the end
+    truth = log.columns(topics.TOPIC_TRUTH)
+    q = np.asarray(truth["q_rad"])
+    assert np.max(np.abs(q - np.asarray(mrm2.arm.start_pose_rad))) < 0.05
+    assert np.all(np.asarray(truth["brake_engaged"])[-1])
+    assert np.all(np.asarray(cyc["tau_cmd_nm"])[-1] == 0.0)
+
+
+def test_homing_torsion_matches_truth_within_two_link_counts(mrm2, tmp_path, channel):
+    result = run_lockstep(mrm2, tmp_path, channel, duration_s=0.1, human=False)
+    assert result.exit_code == 0, result.reason
+    log = open_log(result.log_path)
+    cyc, truth = log.columns(topics.TOPIC_CYCLE), log.columns(topics.TOPIC_TRUTH)
+    states = np.asarray(cyc["state"])
+    k = int(np.nonzero(states == "enabling")[0][0]) + 1  # first cycle after homing
+    tt = np.asarray(truth["t_ns"])
+    j = int(np.searchsorted(tt, np.asarray(cyc["t_ns"])[k]))
+    measured = np.asarray(cyc["torsion_rad"])[k]
+    true = np.asarray(truth["theta_m_rad"])[j] / 100.0 - np.asarray(truth["q_rad"])[j]
+    count = 2 * math.pi / 2**19
+    assert np.all(np.abs(measured - true) <= 2 * count), (measured, true)
+
+
+def test_missing_module_refuses_to_enable(mrm2, tmp_path, channel):
+    result = run_lockstep(mrm2, tmp_path, channel, faults=(parse_fault("never-appear:joint=2"),))
+    assert result.exit_code == 3
+    assert "joint 2 (elbow, node 2)" in result.reason and "refusing to enable" in result.reason
+    log = open_log(result.log_path)
+    assert "running" not in set(log.columns(topics.TOPIC_CYCLE)["state"])
