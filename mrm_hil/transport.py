@@ -11,9 +11,36 @@ import errno
 from dataclasses import dataclass
 from typing import Callable
 
+import queue
+
 import can
+from can.interfaces.virtual import VirtualBus
 
 from mrm_hil.errors import BusError
+
+
+class ZeroCopyVirtualBus(VirtualBus):
+    """python-can's virtual bus without the deep copy of every frame for every receiver.
+
+    VirtualBus.send deep-copies each Message per receiver (~10-15 us a frame on these VMs, most
+    of a lock-step cycle's bus cost) to protect receivers from a sender that mutates the object
+    afterwards. Transport builds a fresh Message for every send and never touches it again, and
+    receivers only read, so one shared object is safe. It joins the same channel registry, so a
+    plain `can.Bus(interface="virtual")` on the channel still sees every frame (and copies its own
+    sends as usual). Timestamps are left to the session clock (RawFrame), not time.time().
+    """
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._check_if_open()
+        msg.channel = self.channel_id
+        msg.is_rx = True
+        for bus_queue in self.channel:
+            if bus_queue is self.queue and not self.receive_own_messages:
+                continue
+            try:
+                bus_queue.put_nowait(msg)
+            except queue.Full:
+                raise can.CanOperationError("virtual bus: a receiver's queue is full") from None
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,6 +86,7 @@ class Transport:
         now_ns: Callable[[], int],
         receive_ids: list[int] | None = None,
         receive_own_messages: bool = False,
+        zero_copy: bool = True,
     ):
         self.interface = interface
         self.channel = default_channel(interface, channel)
@@ -71,7 +99,10 @@ class Transport:
         elif interface not in ("virtual", "udp_multicast"):
             kwargs["bitrate"] = bitrate_bps
         try:
-            self.bus = can.Bus(**kwargs)
+            if interface == "virtual" and zero_copy:
+                self.bus = ZeroCopyVirtualBus(channel=self.channel, receive_own_messages=receive_own_messages)
+            else:
+                self.bus = can.Bus(**kwargs)
         except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as e:
             raise BusError(f"cannot open CAN bus {interface}:{self.channel}: {e}") from e
         self.sent_frames = 0

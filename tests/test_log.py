@@ -667,3 +667,29 @@ def test_struct_layout_of_a_message_record_is_mcap(tmp_path):
     msgs = [r for r in StreamReader(open(path, "rb")).records if isinstance(r, Message)]
     assert [(m.sequence, m.log_time, m.publish_time) for m in msgs] == [(0, 100, 100), (1, 101, 101), (2, 102, 102)]
     assert struct.calcsize("<HIQQ") == 22
+
+
+def test_fork_start_method_works(tmp_path):
+    path = tmp_path / "fork.mcap"
+    with LogWriter(path, TYPES, META, start_method="fork", on_full="block") as w:
+        total = write_session(w, 300)
+    log = open_log(path)
+    assert log.finished and sum(log.topic_counts.values()) == total
+
+
+def test_dead_writer_process_is_a_log_error_not_silence(tmp_path):
+    path = tmp_path / "dead.mcap"
+    w = LogWriter(path, TYPES, META)
+    write_session(w, 100)
+    w.flush()
+    time.sleep(0.3)
+    os.kill(w.writer_pid, signal.SIGKILL)
+    time.sleep(0.1)
+    with pytest.raises(LogError, match="writer process is gone"):
+        write_session(w, 1000)
+    with pytest.raises(LogError):
+        w.close()
+    with pytest.raises(LogError):
+        w.close()  # still an error, not a hang
+    log = open_log(path)  # what the writer had finished is readable
+    assert not log.finished and log.session == META

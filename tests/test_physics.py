@@ -323,6 +323,24 @@ def test_energy_conserved_two_joint_vertical():
     assert drift <= 0.01 * peak
 
 
+def test_losses_make_the_arm_passive():
+    """Default friction, damping and link viscosity (hysteresis off: its state stores energy the
+    energy function does not count), 3 joints with kinematic error, no input, released from rest:
+    the mechanical energy never increases (beyond round-off) and ends far below where it started."""
+    params = default_plant_params(3, kinematic_error_rad=2.9e-4, kinematic_error_phase_rad=0.4,
+                                  hysteresis_nm=0.0, link_viscous_nms_per_rad=0.05)
+    plant = Plant(params, (-math.pi / 2 + 1.6, 0.5, 0.3))
+    e0 = e_prev = plant.energy_j()
+    worst_rise = 0.0
+    for _ in range(3000):
+        plant.advance(1e-3, (0.0, 0.0, 0.0), NO_BRAKE)
+        e = plant.energy_j()
+        worst_rise = max(worst_rise, e - e_prev)
+        e_prev = e
+    assert worst_rise < 1e-6
+    assert e_prev < e0 - 5.0
+
+
 def _crossing_times(ts, ys, level):
     """Times of upward crossings of level, linearly interpolated."""
     out = []

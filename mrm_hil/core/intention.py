@@ -30,6 +30,7 @@ damped second-order filter (omega_n ~30 rad/s) and returns q_hat, q_hat_d, q_hat
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -42,6 +43,8 @@ from mrm_hil.core.filters import (
     LowPassVector,
 )
 from mrm_hil.core.kinematics import ArmGeometry
+
+_mul = operator.mul
 
 __all__ = ["IntentionParams", "RBFAxis", "IntentionEstimator", "IntentionOutput", "IntentionReference"]
 
@@ -104,7 +107,8 @@ class RBFAxis:
 
     def _gauss(self, x: float) -> list[float]:
         k = self.inv_2b2
-        return [math.exp(-k * (x - c) * (x - c)) for c in self.centres]
+        exp = math.exp
+        return [exp(-k * (x - c) * (x - c)) for c in self.centres]
 
     def nodes(self, f: float, z: float, zd: float) -> list[float]:
         """H(l) for the raw inputs (force, position, velocity)."""
@@ -112,7 +116,8 @@ class RBFAxis:
         g0 = self._gauss(f * sc[0])
         g1 = self._gauss((z - self.z0) * sc[1])
         g2 = self._gauss(zd * sc[2])
-        return [a * b * c for a in g0 for b in g1 for c in g2]
+        ab = [a * b for a in g0 for b in g1]
+        return [x * c for x in ab for c in g2]
 
     def sum_h2(self, f: float, z: float, zd: float) -> float:
         sc = self.scales
@@ -127,33 +132,31 @@ class RBFAxis:
 
     def update(self, f: float, z: float, zd: float, gain: float) -> float:
         """One step: gain = alpha*dt. Returns z_Hd_hat for this axis."""
-        h = self.nodes(f, z, zd)
+        sc = self.scales
+        g0 = self._gauss(f * sc[0])
+        g1 = self._gauss((z - self.z0) * sc[1])
+        g2 = self._gauss(zd * sc[2])
+        ab = [a * b for a in g0 for b in g1]
+        h = [x * c for x in ab for c in g2]
+        # sum(H^2) of a separable basis is the product of the per-input sums
+        h2 = sum([v * v for v in g0]) * sum([v * v for v in g1]) * sum([v * v for v in g2])
         w = self.w
-        wh = 0.0
-        for i in range(len(w)):
-            wh += w[i] * h[i]
+        wh = sum(map(_mul, w, h))
         if self._rebase:
             self.offset = self.last - wh
             self._rebase = False
         k = gain * f
-        h2 = 0.0
-        for v in h:
-            h2 += v * v
-        out = self.offset + wh + k * h2
+        dk = k * h2
+        out = self.offset + wh + dk
         lo = self.z0 - self.max_offset
         hi = self.z0 + self.max_offset
-        if lo <= out <= hi:
-            for i in range(len(w)):
-                w[i] += k * h[i]
+        if lo <= out <= hi or (out > hi and dk < 0.0) or (out < lo and dk > 0.0):
+            if k != 0.0:
+                self.w = [wi + k * hi_ for wi, hi_ in zip(w, h)]
         else:
-            # at the bound: integrate only back inwards
-            out_old = self.offset + wh
-            if (out > hi and k * h2 < 0.0) or (out < lo and k * h2 > 0.0):
-                for i in range(len(w)):
-                    w[i] += k * h[i]
-            else:
-                out = out_old
-            out = hi if out > hi else (lo if out < lo else out)
+            # at the bound, pushing outward: W stops integrating (anti-windup)
+            out = self.offset + wh
+        out = hi if out > hi else (lo if out < lo else out)
         self.last = out
         return out
 

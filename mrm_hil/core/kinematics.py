@@ -321,7 +321,8 @@ def dls_solve_transpose(jac, tau, damping: float, manipulability_threshold: floa
 
     damping: lam (units of J, m for the position rows). With manipulability_threshold w0 > 0 the
     damping fades in only near singularities: lam^2 = damping^2 * (1 - (w/w0)^2) for w < w0 and 0
-    otherwise, w = sqrt(det(J J^T)); then a regular pose gets the exact J^-T tau.
+    otherwise, w = sqrt(det(J J^T)); then a regular pose gets the exact J^-T tau. A 1-joint arm
+    (J is 2 x 1, J J^T of rank 1) needs damping > 0: it then returns the minimum-norm force.
     """
     mrows = len(jac)
     n = len(tau)

@@ -30,6 +30,12 @@ StatusFlag = codec.StatusFlag
 FaultCode = codec.FaultCode
 
 STATUS_PERIOD_NS = 100_000_000
+_ENABLED = int(StatusFlag.ENABLED)
+_BRAKE = int(StatusFlag.BRAKE_ENGAGED)
+_FAULT = int(StatusFlag.FAULT)
+_HOMED = int(StatusFlag.HOMED)
+_TIMEOUT = int(StatusFlag.COMMAND_TIMEOUT)
+_LIMITED = int(StatusFlag.TORQUE_LIMITED)
 PROTOCOL_VERSION = 1
 BABBLE_ID = 0x001  # wins arbitration against every frame of the protocol
 BUS_FRAMES_PER_S_AT_1MBIT = 7400  # worst-case 8-byte frames (135 bits) at 1 Mbit/s
@@ -108,7 +114,7 @@ class EmulatedArm:
         self._sensor_bias_phase = self._sensor_rng.uniform(0, 2 * math.pi, 2)
         self._sensor_history: list[tuple[float, float]] = []
         self._fault_state: dict[int, int] = {}  # per fault index: frames affected so far
-        self._stuck_counts: dict[int, tuple[int, int]] = {}
+        self._stuck_counts: dict[int, int] = {}
         self._jumped: set[int] = set()
         self._last_applied = [0.0] * self.n
         self.frames_in = 0
@@ -116,6 +122,8 @@ class EmulatedArm:
 
     # ----------------------------------------------------------------- faults
     def _faults_of(self, kind: FaultKind, joint_index: int | None, t_s: float):
+        if not self.faults:
+            return
         for idx, f in enumerate(self.faults):
             if f.kind is kind and (joint_index is None or f.joint - 1 == joint_index) and f.active(t_s):
                 yield idx, f
@@ -161,18 +169,20 @@ class EmulatedArm:
 
     def _on_torque_command(self, cmd, now_ns: int, t_s: float) -> list[tuple[int, bytes]]:
         out = []
-        babbling = self._babbling(t_s)
+        faulty = bool(self.faults)  # the fault checks below cost more than the frame itself
+        babbling = faulty and self._babbling(t_s)
+        plant = self.plant
+        thetas, qs, brakes = plant.theta_m_rad, plant.q_rad, plant.brake_engaged
         for i, m in enumerate(self.modules):
-            slot = (m.node_id - 1) % 4
-            if (m.node_id - 1) // 4 != cmd.group or self._silent(i, t_s):
+            if (m.node_id - 1) // 4 != cmd.group:
                 continue
-            if self._take(FaultKind.drop_command, i, t_s):
+            if faulty and (self._silent(i, t_s) or self._take(FaultKind.drop_command, i, t_s)):
                 continue
-            accepted = m.last_cmd_counter is None or codec.counter_is_newer(cmd.counter, m.last_cmd_counter)
-            if accepted:
+            if m.last_cmd_counter is None or codec.counter_is_newer(cmd.counter, m.last_cmd_counter):
                 m.last_cmd_counter = cmd.counter
                 m.last_cmd_ns = now_ns
                 if m.state is ModuleState.ENABLED:
+                    slot = (m.node_id - 1) % 4
                     requested = cmd.torques_nm[slot]
                     m.torque_limited = abs(requested) > m.limit_nm
                     m.torque_nm = max(-m.limit_nm, min(m.limit_nm, requested))
@@ -180,13 +190,14 @@ class EmulatedArm:
                     m.command_timeout = False
             else:
                 m.rejected_commands += 1
+            fb = self._feedback(i, m, cmd.counter, t_s, thetas[i], qs[i], brakes[i], faulty)
+            if not faulty:
+                out.append(fb)
+                continue
             if m.held_frames:  # a delayed or reordered frame from an earlier cycle goes out now
                 out.extend(m.held_frames)
                 m.held_frames = []
-            fb = self._feedback(i, m, cmd.counter, t_s)
-            if fb is None or babbling:
-                continue
-            if self._take(FaultKind.drop_feedback, i, t_s):
+            if babbling or self._take(FaultKind.drop_feedback, i, t_s):
                 continue
             if self._take(FaultKind.corrupt, i, t_s):
                 fb = (fb[0], bytes([fb[1][0] ^ 0x01]) + fb[1][1:])
@@ -200,41 +211,34 @@ class EmulatedArm:
             out.append(self._ft_feedback(cmd.counter))
         return out
 
-    def _feedback(self, i: int, m: _Module, counter: int, t_s: float) -> tuple[int, bytes] | None:
-        motor_count, link_count = self._encoder_counts(i, m, t_s)
-        frame = codec.encode_feedback(m.node_id, motor_count, link_count, counter, self._flags(i, m))
+    def _feedback(self, i, m: _Module, counter: int, t_s: float, theta_m: float, q: float, brake: bool, faulty: bool):
+        motor = (math.floor(theta_m * m.counts_per_rev / (2 * math.pi)) + m.counter_offset) % (1 << 32)
+        if faulty:
+            for _, f in self._faults_of(FaultKind.encoder_jump, i, t_s):
+                q += f.size_rad
+        link_modulus = 1 << m.link_bits
+        link = (math.floor(q * link_modulus / (2 * math.pi)) + m.link_zero) % link_modulus
+        if faulty:
+            for idx, f in self._faults_of(FaultKind.stuck_encoder, i, t_s):
+                # the link encoder freezes at the value it had when the fault began
+                link = self._stuck_counts.setdefault(idx, link)
+        frame = codec.encode_feedback(m.node_id, motor, link, counter, self._flags(m, brake))
         return frame.arbitration_id, frame.data
 
-    def _encoder_counts(self, i: int, m: _Module, t_s: float) -> tuple[int, int]:
-        theta_m = float(self.plant.theta_m_rad[i])
-        q = float(self.plant.q_rad[i])
-        motor = (math.floor(theta_m * m.counts_per_rev / (2 * math.pi)) + m.counter_offset) % (1 << 32)
-        link_modulus = 1 << m.link_bits
-        for idx, f in self._faults_of(FaultKind.encoder_jump, i, t_s):
-            q += f.size_rad
-        link = (math.floor(q * link_modulus / (2 * math.pi)) + m.link_zero) % link_modulus
-        for idx, f in self._faults_of(FaultKind.stuck_encoder, i, t_s):
-            # the link encoder freezes at the value it had when the fault began
-            if idx not in self._stuck_counts:
-                self._stuck_counts[idx] = (motor, link)
-            link = self._stuck_counts[idx][1]
-        return motor, link
-
-    def _flags(self, i: int, m: _Module) -> int:
-        flags = 0
-        if m.state is ModuleState.ENABLED:
-            flags |= StatusFlag.ENABLED
-        if self.plant.brake_engaged[i]:
-            flags |= StatusFlag.BRAKE_ENGAGED
-        if m.state is ModuleState.FAULT:
-            flags |= StatusFlag.FAULT
+    def _flags(self, m: _Module, brake: bool) -> int:
+        flags = _BRAKE if brake else 0
+        state = m.state
+        if state is ModuleState.ENABLED:
+            flags |= _ENABLED
+        elif state is ModuleState.FAULT:
+            flags |= _FAULT
         if m.homed:
-            flags |= StatusFlag.HOMED
+            flags |= _HOMED
         if m.command_timeout:
-            flags |= StatusFlag.COMMAND_TIMEOUT
+            flags |= _TIMEOUT
         if m.torque_limited:
-            flags |= StatusFlag.TORQUE_LIMITED
-        return int(flags)
+            flags |= _LIMITED
+        return flags
 
     def _ft_feedback(self, counter: int) -> tuple[int, bytes]:
         fs = self.profile.emulator.force_sensor
@@ -309,13 +313,14 @@ class EmulatedArm:
         for i, m in enumerate(self.modules):
             if self._silent(i, t_s):
                 continue
-            key = (m.state, m.fault_code, self._flags(i, m))
+            flags = self._flags(m, self.plant.brake_engaged[i])
+            key = (m.state, m.fault_code, flags)
             if now_ns >= m.next_status_ns or key != m.last_status_key:
                 m.last_status_key = key
                 m.next_status_ns = now_ns + STATUS_PERIOD_NS
                 m.status_counter = (m.status_counter + 1) % 256
                 frame = codec.encode_status(
-                    m.node_id, m.state, m.fault_code, self._flags(i, m), now_ns // 1_000_000, m.status_counter
+                    m.node_id, m.state, m.fault_code, flags, now_ns // 1_000_000, m.status_counter
                 )
                 out.append((frame.arbitration_id, frame.data))
         for _, f in self._faults_of(FaultKind.babble, None, t_s):

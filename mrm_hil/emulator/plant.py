@@ -47,6 +47,11 @@ holds the rotor (stuck mode) unless the holding torque needed exceeds brake_hold
 then slips with friction equal to the holding torque. Commands take effect after
 brake_engage_delay_s / brake_release_delay_s; a command reverted before then is dropped.
 
+Kinematic error (optional, default 0): e_i = A sin(2 theta_m + phase). It forces the drive at
+twice the rotor speed, so it excites the drive resonance when 2*theta_m_d crosses it (rotor at
+~170-330 rad/s for 55-105 Hz): with 1 arcmin and the default 1 N·m·s/rad damping a free fall
+through that speed rang the 2-joint arm's drive to ~300 N·m, as a real lightly damped drive would.
+
 Hysteresis: Dahl torque state dz/dt = sigma dtheta_dot (1 - (z/H) sgn(dtheta_dot)), here sgn is
 tanh(dtheta_dot / 1e-6 rad/s): it is multiplied by dtheta_dot, so this adds no stiffness.
 
@@ -56,9 +61,14 @@ at a finite twist); the continuation only keeps the emulator finite and stable (
 ~1e6 N·m/rad, for RK4 at 0.2 ms) after a gross fault, never in normal operation.
 
 Integrator: classical RK4 on fixed sub-steps (default 0.2 ms, 5 per 1 ms control period). The
-drive modes are at 55-110 Hz (omega*h <= 0.14, RK4's amplitude error per step (omega h)^6/144
-~ 5e-8): tests/test_physics.py measures the energy drift (friction, damping, hysteresis off) of the
-2-joint vertical arm over 10 s, a large-amplitude pendulum period and the drive mode frequency.
+drive modes of the default 2-joint arm are ~55 Hz and 110-210 Hz depending on the pose (210 Hz
+with the arm hanging straight), omega*h <= 0.26. RK4 is 4th order and, on an oscillator, loses
+(omega h)^6/72 of the mode's energy per step: an equivalent damping ratio of ~1e-5 for the
+stiffest mode, 3 orders of magnitude below the structural damping's (~0.03), and its period
+error is smaller still. tests/test_physics.py measures it: the energy drift (friction, damping,
+hysteresis off) of the 2-joint vertical arm over 10 s (0.15 % of the peak kinetic + spring
+energy, 0.01 % at 0.1 ms: the h^4-h^5 convergence of truncation error), a large-amplitude
+pendulum period and the drive-mode frequency (errors ~1e-5 of the closed forms).
 
 Everything in the hot path is numba-compiled (@njit(cache=True)) and allocation-free: the Plant
 class preallocates every array once.

@@ -264,8 +264,8 @@ class LogFile:
         """Messages per topic actually readable in the file."""
         out = {c.topic: 0 for c in self._channels.values()}
         for cid, n in self._counts.items():
-            ch = self._channels.get(cid)
-            out[ch.topic if ch else f"<channel {cid}>"] = out.get(ch.topic if ch else f"<channel {cid}>", 0) + n
+            topic = self._channels[cid].topic if cid in self._channels else f"<channel {cid}>"
+            out[topic] = out.get(topic, 0) + n
         return out
 
     @property

@@ -859,6 +859,7 @@ class LogWriter:
         self._failed: LogError | None = None
         self._close_error: LogError | None = None
         self._closed = False
+        self._owner_pid = os.getpid()
 
         ctx = mp.get_context(start_method)
         data_r, data_w = ctx.Pipe(duplex=False)
@@ -957,14 +958,19 @@ class LogWriter:
     def in_flight_batches(self) -> int:
         return self._sent_batches - self._consumed[1]
 
-    def _send_batch(self) -> None:  # holds the lock
-        batch = self._batch
-        self._batch = []
+    def _pickle_batch(self, batch: list[tuple[int, int, tuple[Any, ...]]]) -> bytes:
         try:
-            payload = pickle.dumps((self._dropped, self._drop_t0, self._drop_t1, batch), 5)
+            return pickle.dumps((self._dropped, self._drop_t0, self._drop_t1, batch), 5)
         except Exception as e:
             self._count_dropped(batch)
             raise LogError(f"log {self.path}: a record cannot be serialized ({e}); {len(batch)} records dropped") from e
+
+    def _send_batch(self) -> None:  # holds the lock
+        if os.getpid() != self._owner_pid:
+            raise LogError(f"log {self.path}: written from a forked child; only the process that opened it may")
+        batch = self._batch
+        self._batch = []
+        payload = self._pickle_batch(batch)
         if self._try_send(_KIND_BATCH, payload):
             return
         if self._block and self._send_waiting(_KIND_BATCH, payload, float("inf")):
@@ -1051,9 +1057,14 @@ class LogWriter:
     def _close(self, final_metadata: Mapping[str, str] | None, timeout_s: float, reason: str) -> LogSummary:
         if self._closed:
             return self._closed_result()
+        if os.getpid() != self._owner_pid:
+            raise LogError(f"log {self.path}: close() called in a forked child; only the process that opened it may")
         final = _check_str_map(f"log {self.path}: final_metadata", final_metadata)
         deadline = time.monotonic() + timeout_s
-        with self._lock:
+        # a plain lock: close() from a signal handler that interrupted write() would deadlock
+        if not self._lock.acquire(timeout=5.0):
+            raise LogError(f"log {self.path}: close() cannot take the writer lock (called from a signal handler?)")
+        try:
             if self._closed:
                 return self._closed_result()
             self._closed = True
@@ -1061,8 +1072,11 @@ class LogWriter:
                 if self._batch:
                     batch = self._batch
                     self._batch = []
-                    payload = pickle.dumps((self._dropped, self._drop_t0, self._drop_t1, batch), 5)
-                    if not self._send_waiting(_KIND_BATCH, payload, deadline):
+                    try:
+                        payload: bytes | None = self._pickle_batch(batch)
+                    except LogError:
+                        payload = None  # counted as dropped; the end record says so
+                    if payload is not None and not self._send_waiting(_KIND_BATCH, payload, deadline):
                         self._count_dropped(batch)
                 payload = pickle.dumps((self._dropped, self._drop_t0, self._drop_t1, reason, final), 5)
                 if not self._send_waiting(_KIND_CLOSE, payload, deadline):
@@ -1086,6 +1100,8 @@ class LogWriter:
                 raise
             finally:
                 self._teardown(kill=self._summary is None)
+        finally:
+            self._lock.release()
         return self._summary
 
     def _closed_result(self) -> LogSummary:
@@ -1143,6 +1159,8 @@ def _grow_pipe(fd: int) -> int:
 @atexit.register
 def _close_all_at_exit() -> None:
     for w in list(_LIVE):
+        if w._owner_pid != os.getpid():  # a forked child exiting: not its log to close
+            continue
         try:
             w._close({}, 30.0, "atexit")
         except Exception:
@@ -1234,8 +1252,12 @@ def _writer_loop(sink: _Sink, fd: int, consumed: Any, parent_pid: int) -> LogSum
             end = pos + _FRAME.size + length
             if end > len(buf):
                 break
-            with memoryview(buf) as view:
-                payload = pickle.loads(view[pos + _FRAME.size : end])
+            try:
+                with memoryview(buf) as view:
+                    payload = pickle.loads(view[pos + _FRAME.size : end])
+            except Exception as e:  # a corrupt channel: keep what is written, finish the file
+                sink.event(sink._last_t, "log_channel_corrupt", f"log channel corrupt ({type(e).__name__}: {e})")
+                return sink.finish("channel_corrupt")
             if kind == _KIND_BATCH:
                 dropped, d0, d1, records = payload
                 sink.note_dropped(dropped, d0, d1)

@@ -1,0 +1,77 @@
+"""The CLI through typer's test runner: run -> inspect --json, busload, profile check, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from mrm_hil.cli import app
+
+runner = CliRunner()
+
+
+def test_run_lockstep_then_inspect_json(tmp_path):
+    log = tmp_path / "session.mcap"
+    result = runner.invoke(app, ["run", "mrm2", "--controller", "pd", "--lockstep", "--duration", "0.3", "--log", str(log), "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert summary["state"] == "stopped" and summary["exit_code"] == 0
+    result = runner.invoke(app, ["inspect", str(log), "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    for key in ("cycles", "duration_s", "controller", "overruns", "faults"):
+        assert key in report
+    assert report["controller"] == "pd"
+    assert report["cycles"] == summary["cycles"]
+    assert report["overruns"] == 0 and report["faults"] == []
+    assert report["final_state"] == "stopped" and report["finished"] is True
+    m = report["metrics"]
+    assert len(m["tracking_rms_rad"]) == 2 and m["force_peak_n"] > 0
+
+
+@pytest.mark.parametrize("name, joints, sensor_load_max", [("mrm2", 2, 0.70), ("mrm3", 3, 0.70)])
+def test_busload_on_shipped_profiles(name, joints, sensor_load_max):
+    result = runner.invoke(app, ["busload", name])
+    assert result.exit_code == 0, result.output
+    assert f"{joints} joints" in result.stdout
+    last = result.stdout.strip().splitlines()[-1]
+    load = float(last.split("worst-case load ")[1].split("%")[0]) / 100
+    assert 0.3 < load <= sensor_load_max
+    assert "FEEDBACK_1" in result.stdout and "FT_FEEDBACK" in result.stdout
+
+
+def test_profile_check_prints_the_resolved_profile():
+    result = runner.invoke(app, ["profile", "check", "mrm2"])
+    assert result.exit_code == 0
+    assert '"gear_ratio": 100.0' in result.stdout and "valid, 2 joints" in result.stdout
+
+
+@pytest.mark.parametrize(
+    "args, code, text",
+    [
+        (["run", "no-such-profile", "--lockstep"], 2, "not a file and not a shipped profile"),
+        (["run", "mrm2", "--lockstep", "--controller", "mpc"], 2, "--controller 'mpc'"),
+        (["run", "mrm2", "--lockstep", "--fault", "meteor"], 2, "unknown kind 'meteor'"),
+        (["run", "mrm2", "--lockstep", "--duration", "-1"], 2, "--duration"),
+        (["inspect", "missing.mcap"], 5, "no such log file"),
+        (["profile", "check", "nope.toml"], 2, "no such file"),
+    ],
+)
+def test_bad_input_is_one_line_and_a_code(tmp_path, args, code, text):
+    result = runner.invoke(app, args)
+    assert result.exit_code == code, result.output
+    assert text in result.output
+    assert "Traceback" not in result.output
+
+
+def test_inspect_rejects_non_mcap_and_empty_files(tmp_path):
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"this is not an mcap file at all" * 10)
+    for path in (empty, junk):
+        result = runner.invoke(app, ["inspect", str(path)])
+        assert result.exit_code == 5, result.output
+        assert "Traceback" not in result.output

@@ -1,0 +1,44 @@
+"""A wheel (not an editable install) carries the drivers, the DBC and the profiles, and runs."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_wheel_installs_and_runs_from_outside_the_checkout(tmp_path):
+    dist = tmp_path / "dist"
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w", str(dist), str(ROOT)],
+        check=True, capture_output=True, text=True,
+    )
+    wheel = next(dist.glob("mrm_hil-*.whl"))
+    env_dir = tmp_path / "venv"
+    # system site-packages: the dependencies already installed here, so no download is needed
+    venv.EnvBuilder(system_site_packages=True, with_pip=True).create(env_dir)
+    py = env_dir / "bin" / "python"
+    subprocess.run([str(py), "-m", "pip", "install", "--no-deps", "--force-reinstall", str(wheel)], check=True, capture_output=True)
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH",)}
+    where = subprocess.run(
+        [str(py), "-c", "import mrm_hil, mrm_hil.drivers.mrmcan as m; print(mrm_hil.__file__); print(m.PROTOCOL.dbc_path)"],
+        cwd=outside, env=env, check=True, capture_output=True, text=True,
+    ).stdout.split()
+    assert str(env_dir) in where[0], f"imported the checkout, not the wheel: {where[0]}"
+    assert where[1].endswith("mrmcan.dbc") and str(env_dir) in where[1]
+    run = subprocess.run(
+        [str(env_dir / "bin" / "mrm-hil"), "run", "mrm2", "--lockstep", "--duration", "1", "--controller", "pd"],
+        cwd=outside, env=env, capture_output=True, text=True, timeout=300,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    logs = list((outside / "logs").glob("mrm2-pd-*.mcap"))
+    assert len(logs) == 1
