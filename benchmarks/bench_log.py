@@ -145,9 +145,9 @@ def bench_throughput(n_cycles: int, tmp: Path) -> None:
     cycles = [synthetic_cycle(k, rng) for k in range(n_cycles)]
     n = sum(len(c) for c in cycles)
     print(f"\n== writer process throughput ({n} records, unpaced, on_full='block')")
-    for start in ("spawn", "fork"):
+    for run in (1, 2):
         t = time.perf_counter()
-        w = LogWriter(tmp / "thr.mcap", TYPES, {"bench": "1"}, on_full="block", start_method=start)
+        w = LogWriter(tmp / "thr.mcap", TYPES, {"bench": "1"}, on_full="block")
         t_start = time.perf_counter() - t
         t = time.perf_counter()
         for recs in cycles:
@@ -155,7 +155,7 @@ def bench_throughput(n_cycles: int, tmp: Path) -> None:
                 w.write(topic, tt, values)
         s = w.close()
         wall = time.perf_counter() - t
-        print(f"  start_method={start:5s}: start {t_start * 1e3:6.1f} ms; end to end {n / wall:9.0f} records/s "
+        print(f"  run {run}: writer process start {t_start * 1e3:6.1f} ms; end to end {n / wall:9.0f} records/s "
               f"({n_cycles / wall / 1000:5.1f}x real time at 1 kHz); writer busy {s.writer_busy_s:.3f} s -> "
               f"{n / s.writer_busy_s:9.0f} records/s ({s.writer_busy_s / n * 1e6:.2f} us/record)")
 
@@ -177,23 +177,44 @@ def bench_encode(n_cycles: int) -> None:
 
 
 def bench_compression(n_cycles: int, tmp: Path) -> None:
+    import lz4.frame
+    import zstandard
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
     rng = random.Random(4)
     cycles = [synthetic_cycle(k, rng) for k in range(n_cycles)]
     n = sum(len(c) for c in cycles)
-    print(f"\n== compression and chunk size ({n_cycles} cycles, InlineLogWriter, writer-side cost)")
+    print(f"\n== compression and chunk size ({n_cycles} cycles; file sizes, then compressor cost per chunk)")
     for comp, chunk in (("none", 32768), ("lz4", 32768), ("zstd", 32768), ("zstd", 16384), ("zstd", 65280)):
         path = tmp / f"comp_{comp}_{chunk}.mcap"
         w = InlineLogWriter(path, TYPES, {"bench": "1"}, compression=comp, chunk_size_bytes=chunk)
-        t = time.perf_counter_ns()
         for recs in cycles:
             for topic, tt, values in recs:
                 w.write(topic, tt, values)
         s = w.close()
-        dt = time.perf_counter_ns() - t
         size = os.path.getsize(path)
         print(f"  {comp:4s} chunk {chunk // 1024:2d} KiB: {size / 1e6:6.2f} MB, {size / n_cycles:6.0f} B/cycle, "
-              f"{s.chunks:4d} chunks ({n_cycles / s.chunks:5.1f} ms of log each), "
-              f"{dt / n / 1e3:5.2f} us/record total")
+              f"{s.chunks:4d} chunks ({n_cycles / s.chunks:5.1f} ms of log each)")
+    raw = [r.data for r in StreamReader(open(tmp / "comp_none_32768.mcap", "rb"), emit_chunks=True).records
+           if isinstance(r, Chunk)]
+    total = sum(map(len, raw))
+    for name, fn in (
+        ("lz4.frame", lz4.frame.compress),
+        ("zstd level 1", zstandard.ZstdCompressor(level=1).compress),
+        ("zstd level 3", zstandard.ZstdCompressor(level=3).compress),
+    ):
+        best = min(_time_all(fn, raw) for _ in range(3))
+        ratio = total / sum(len(fn(b)) for b in raw)
+        print(f"  {name:12s}: {best / len(raw) / 1e3:6.1f} us per {total / len(raw) / 1024:.0f} KiB chunk "
+              f"({best / n / 1e3:.2f} us/record), ratio {ratio:.2f}")
+
+
+def _time_all(fn, blobs) -> int:
+    t = time.perf_counter_ns()
+    for b in blobs:
+        fn(b)
+    return time.perf_counter_ns() - t
 
 
 def main(argv: list[str] | None = None) -> int:

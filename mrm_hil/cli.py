@@ -75,7 +75,9 @@ def run(
     log: Optional[Path] = typer.Option(None, "--log", help="MCAP log path (default logs/<profile>-<controller>-<time>.mcap)."),
     seed: int = typer.Option(0, "--seed", help="Seeds the human, the noise and fault timing."),
     no_human: bool = typer.Option(False, "--no-human", help="Run the emulated arm without the human."),
-    live: bool = typer.Option(False, "--live/--no-live", help="Live status while running."),
+    live: Optional[bool] = typer.Option(
+        None, "--live/--no-live", help="Live status while running (default: when stdout is a terminal and not --json)."
+    ),
     fifo: Optional[int] = typer.Option(None, "--fifo", min=1, max=99, help="SCHED_FIFO priority."),
     mlock: bool = typer.Option(False, "--mlock", help="mlockall the process."),
     cpu: Optional[int] = typer.Option(None, "--cpu", min=0, help="Pin to this CPU."),
@@ -97,6 +99,8 @@ def run(
     name = controller or prof.control.controller
     log_path = log or _default_log_path(prof.name, name)
     log_path.parent.mkdir(parents=True, exist_ok=True)
+    if live is None:
+        live = sys.stdout.isatty() and not json_out
     options = SessionOptions(
         controller=name,
         duration_s=duration,
@@ -110,7 +114,11 @@ def run(
         live_status=live,
         realtime=RealtimeOptions(fifo_priority=fifo, lock_memory=mlock, cpu=cpu, timer_slack_1ns=timer_slack),
     )
-    result = Session(prof, options).run()
+    from mrm_hil.live import live_status
+
+    title = f"{prof.name} / {name} / {bus or prof.bus.interface}"
+    with live_status(live, title, stream="stderr" if json_out else "stdout") as live_display:
+        result = Session(prof, options, status_sink=live_display.sink if live_display else None).run()
     from mrm_hil.summary import session_summary
 
     summary = session_summary(result)
@@ -160,6 +168,12 @@ def profile_check(profile: str = typer.Argument(..., help="Profile path or shipp
     prof = load_profile(profile)
     typer.echo(json.dumps(prof.model_dump(mode="json"), indent=2))
     typer.echo(f"profile {prof.name}: valid, {prof.n_joints} joints, hash {prof.hash}, plant hash {prof.plant_hash}")
+
+
+from mrm_hil.cli_realtime import register as _register_rt; _register_rt(app)
+
+
+from mrm_hil.cli_logs import register; register(app)
 
 
 def main() -> None:

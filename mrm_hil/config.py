@@ -175,6 +175,8 @@ class SafetyConfig(_Model):
     force_reaction: ForceReaction = ForceReaction.stop
     stop_ramp_s: PositiveFloat = 0.2
     stuck_torsion_margin: Annotated[float, Field(gt=1)] = 3.0
+    torque_mismatch_limit_nm: PositiveFloat = 20.0
+    torque_mismatch_cycles: Annotated[int, Field(ge=1, le=1000)] = 10
 
 
 class Profile(_Model):

@@ -69,7 +69,7 @@ class JointPdController:
 
     def reset(self, inp) -> None:
         self._t0_index = inp.period_index
-        self.q_ref = tuple(inp.q_rad)
+        self.q_ref = tuple(inp.theta_m_rad[i] / g for i, g in enumerate(self._hold.gammas))
         self._hold.q_hold = self.q_ref
 
     def update(self, inp) -> PdOutput:

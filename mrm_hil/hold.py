@@ -4,10 +4,13 @@ Used while enabling (the brake lets go under a torque that already carries the a
 controlled stop (ramp to rest before the brakes engage), and for a safe hold. It depends on
 nothing but the nominal model so that it works whatever controller the session runs:
 
-    tau_link = g(q) + K_p (q_hold - q) - K_d * v_motor,    v_motor = theta_m_d / gamma
+    tau_link = g(q_m) + K_p (q_hold - q_m) - K_d * v_m,    q_m = theta_m / gamma, v_m = theta_m_d / gamma
 
-The damping uses the motor encoder's velocity (collocated with the motor torque, METHOD.md 9.1);
-link-side velocity feedback through the drive spring is what destabilizes the paper's loop.
+Position and velocity come from the motor encoder, link-referred: collocated with the motor
+torque (link-side velocity feedback through the drive spring is what destabilizes the paper's
+loop, METHOD.md 9.1), and still valid when the link encoder is the thing that failed (a stuck
+link encoder would otherwise make the hold law let the arm sink). q_m differs from q by the
+drive's torsion (~1e-4 rad), which a hold does not care about.
 """
 
 from __future__ import annotations
@@ -41,10 +44,11 @@ class HoldController:
         pass
 
     def update(self, inp) -> HoldOutput:
-        g = kinematics.gravity_torque(self.geometry, inp.q_rad)
+        q_m = [inp.theta_m_rad[i] / gamma for i, gamma in enumerate(self.gammas)]
+        g = kinematics.gravity_torque(self.geometry, q_m)
         out = []
         for i, gamma in enumerate(self.gammas):
             v_motor = inp.theta_m_d_rad_s[i] / gamma
-            tau_link = g[i] + self.kp * (self.q_hold[i] - inp.q_rad[i]) - self.kd * v_motor
+            tau_link = g[i] + self.kp * (self.q_hold[i] - q_m[i]) - self.kd * v_motor
             out.append(tau_link / gamma)
         return HoldOutput(tuple(out))

@@ -51,3 +51,41 @@ def apply_realtime_options(opts: RealtimeOptions) -> list[str]:
         except (OSError, ValueError, AttributeError) as e:
             warnings.append(f"SCHED_FIFO priority {opts.fifo_priority} refused: {e}")
     return warnings
+
+
+PR_GET_TIMERSLACK = 30
+
+
+def get_timer_slack_ns() -> int | None:
+    """This thread's timer slack in ns (None where prctl is not available)."""
+    libc = _libc()
+    if libc is None:
+        return None
+    value = libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
+    return None if value < 0 else int(value)
+
+
+def set_timer_slack_ns(ns: int | None) -> bool:
+    """Set this thread's timer slack (>= 1 ns; None does nothing); True if the system took it."""
+    if ns is None:
+        return False
+    libc = _libc()
+    return libc is not None and libc.prctl(PR_SET_TIMERSLACK, max(1, int(ns)), 0, 0, 0) == 0
+
+
+def describe_realtime() -> dict:
+    """What the process runs with now: scheduling policy and priority, CPUs, timer slack."""
+    out: dict = {}
+    try:
+        policy = os.sched_getscheduler(0)
+        names = {getattr(os, n): n for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE") if hasattr(os, n)}
+        out["policy"] = names.get(policy, str(policy))
+        out["priority"] = os.sched_getparam(0).sched_priority
+    except (OSError, AttributeError):
+        pass
+    try:
+        out["cpus"] = sorted(os.sched_getaffinity(0))
+    except (OSError, AttributeError):
+        pass
+    out["timer_slack_ns"] = get_timer_slack_ns()
+    return out

@@ -62,6 +62,7 @@ class SessionOptions:
     live_status: bool = False
     realtime: RealtimeOptions = RealtimeOptions()
     calibration: object | None = None  # a TorqueDatabase; None: loaded by make_controller if needed
+    zero_copy_bus: bool = True  # in-process virtual bus without python-can's per-frame deepcopy
 
 
 @dataclass
@@ -80,10 +81,31 @@ class SessionResult:
 BRAKE_SETTLE_S = 0.05
 ACK_TIMEOUT_S = 0.1
 STOP_TORQUE_RAMP_S = 0.02
+STOP_TAIL_CYCLES = 3
+PHASE_BUDGET_S = 5.0
+STOP_REST_SPEED_RAD_S = 0.01  # link-referred motor speed below which the arm counts as at rest  # set-up and stop may take this long beyond the run's duration, no more
 
 
 class Session:
-    def __init__(self, profile: Profile, options: SessionOptions = SessionOptions(), *, clock=None, core_hook=None):
+    def __init__(
+        self,
+        profile: Profile,
+        options: SessionOptions = SessionOptions(),
+        *,
+        clock=None,
+        core_hook=None,
+        transport=None,
+        period_plan=None,
+        status_sink=None,
+        status_every: int = 100,
+        controller=None,
+    ):
+        """clock: a Clock (default from options.lockstep). core_hook(k, output) -> output: a test
+        double of the core (e.g. NaN injection). transport: an object with Transport's send /
+        receive / drain / close used instead of opening the bus (replay, bus-fault doubles); the
+        emulator still starts when options say so (pass emulate=False for replay). period_plan: iterator of the period indices to execute
+        (replay of a real-time log with skipped periods). status_sink(dict): called every
+        `status_every` cycles with the live status (rate, lateness, overruns, force, state)."""
         self.profile = profile
         self.options = options
         self.n = profile.n_joints
@@ -102,6 +124,11 @@ class Session:
             raise MrmHilError("--fault needs the in-process emulator (or give the faults to `mrm-hil emulate`)")
         self.clock = clock or (SteppedClock() if options.lockstep else RealTimeClock(int(profile.control.spin_window_s * 1e9)))
         self._core_hook = core_hook  # test double: may replace controller output (NaN injection)
+        self._injected_transport = transport
+        self._period_plan = iter(period_plan) if period_plan is not None else None
+        self._status_sink = status_sink
+        self._status_every = max(1, int(status_every))
+        self._injected_controller = controller  # calibration sweeps and tests bring their own
         self.state = SessionState.init
         self.reason = ""
         self.exit_code = 0
@@ -211,18 +238,27 @@ class Session:
         from mrm_hil.emulator.arm import EmulatedArm
         from mrm_hil.emulator.node import EmulatorNode
 
-        self.controller = make_controller(self.controller_name, self.profile, self.options.calibration)
+        self.controller = self._injected_controller or make_controller(
+            self.controller_name, self.profile, self.options.calibration
+        )
         receive_ids = [0x100 + j.node_id for j in self.profile.joints] + [0x280 + j.node_id for j in self.profile.joints]
         receive_ids += [0x300 + j.node_id for j in self.profile.joints]
         if self.sensor_node is not None:
             receive_ids.append(0x180 + self.sensor_node)
         self._open_log()
-        self._transport = Transport(
-            self.interface, self.channel, self.profile.bus.bitrate_bps, self.clock.now_ns, receive_ids=receive_ids
-        )
+        if self._injected_transport is not None:
+            self._transport = self._injected_transport
+        else:
+            self._transport = Transport(
+                self.interface, self.channel, self.profile.bus.bitrate_bps, self.clock.now_ns, receive_ids=receive_ids,
+                zero_copy=self.options.zero_copy_bus,
+            )
         if self.emulate:
             arm = EmulatedArm(self.profile, self.options.seed, self.options.faults, human=self.options.human)
-            emu_transport = Transport(self.interface, self.channel, self.profile.bus.bitrate_bps, self.clock.now_ns)
+            emu_transport = Transport(
+                self.interface, self.channel, self.profile.bus.bitrate_bps, self.clock.now_ns,
+                zero_copy=self.options.zero_copy_bus,
+            )
             sink = self._write_truth if self._log else None
             self._emu = EmulatorNode(arm, emu_transport, sink)
             if self.clock.is_realtime:
@@ -260,11 +296,20 @@ class Session:
             # Wall-clock start is metadata only; lock-step logs put it here and nowhere else.
             "start_wall_ns": "0" if self.options.lockstep else str(wall_time_ns()),
         }
+        if self.emulate:
+            from dataclasses import asdict
+
+            from mrm_hil.emulator.build import true_drives
+
+            metadata["emulator_true_drives"] = json.dumps([asdict(d) for d in true_drives(self.profile)])
         attachments = {}
         table = getattr(self.controller, "calibration_bytes", None)
         if table:
             attachments["calibration.npz"] = table
-        self._log = LogWriter(self.log_path, record_types, metadata, attachments)
+        # Lock-step must lose nothing and stay reproducible, so it waits for the writer when the
+        # channel is full; real time never blocks the loop: a full channel drops and counts.
+        on_full = "drop" if self.clock.is_realtime else "block"
+        self._log = LogWriter(self.log_path, record_types, metadata, attachments, on_full=on_full)
 
     def _teardown(self) -> None:
         self._emu_stop.set()
@@ -297,7 +342,10 @@ class Session:
             gc.disable()
         self._enter(SessionState.discovering, "session start")
         try:
+            limit_k = int((self.duration_s + PHASE_BUDGET_S) / self.dt_s)
             while self.state not in (SessionState.stopped, SessionState.faulted):
+                if self.k > limit_k and self.state is not SessionState.stopping:
+                    self._begin_stop(SessionState.faulted, 4, f"runtime: session still in {self.state.value} after {self.k} periods")
                 self._cycle()
         finally:
             if gc_was_enabled and not gc.isenabled():
@@ -335,20 +383,40 @@ class Session:
         self.cycles += 1
         compute_ns = perf_ns() - t_start
         self._write_cycle(k, deadline, lateness, compute_ns, received)
-        if self._emu is not None and not self.clock.is_realtime:
-            self._emu.advance_to(deadline + self.period_ns)
         # 5. Next period; a missed deadline is skipped and counted (ros2_control's policy).
         next_k = k + 1
-        if self.clock.is_realtime:
+        if self.state in (SessionState.stopped, SessionState.faulted):
+            self.k = next_k
+            return
+        if self._period_plan is not None:
+            next_k = next(self._period_plan, next_k)
+        else:
             now = self.clock.now_ns()
             if now > next_k * self.period_ns:
                 next_k = now // self.period_ns + 1
+        if self._emu is not None and not self.clock.is_realtime:
+            self._emu.advance_to(next_k * self.period_ns)
         skipped = next_k - (k + 1)
         self.skipped += skipped
         timing = self.supervisor.cycle_timing(skipped)
         if timing.verdict is not Verdict.ok:
             self._react(timing)
         self.k = next_k
+        if self._status_sink is not None and self.cycles % self._status_every == 0:
+            self._status_sink(self._live_status(lateness, compute_ns))
+
+    def _live_status(self, lateness_ns: int, compute_ns: int) -> dict:
+        return {
+            "period_index": self.k,
+            "cycles": self.cycles,
+            "state": self.state.value,
+            "rate_hz": self.profile.control.rate_hz,
+            "wake_lateness_us": lateness_ns / 1e3,
+            "compute_us": compute_ns / 1e3,
+            "overruns": self.skipped,
+            "force_n": getattr(self._last_output, "interaction_force_n", None) if self._last_output is not None else None,
+            "feedback_lost": [j.lost_total for j in self.supervisor.counters.joints],
+        }
 
     def _send(self, frame) -> None:
         raw = self._transport.send(frame.arbitration_id, frame.data)
@@ -380,6 +448,7 @@ class Session:
     def _process(self, frames: list[RawFrame]) -> Decision:
         worst: Decision = Decision(Verdict.ok)
         got = [False] * self.n
+        corrupt = [False] * self.n
         self.f_sensor_fresh = False
         for raw in frames:
             if raw.is_error_frame:
@@ -388,9 +457,10 @@ class Session:
             try:
                 msg = codec.decode(raw.arbitration_id, raw.data)
             except ProtocolError:
-                node = raw.arbitration_id & 0x7F
-                i = self.node_index.get(node) if (raw.arbitration_id & 0x780) in (0x100, 0x280, 0x300) else None
-                if i is not None or (raw.arbitration_id & 0x780) == 0x180:
+                base, node = raw.arbitration_id & 0x780, raw.arbitration_id & 0x7F
+                i = self.node_index.get(node) if base in (0x100, 0x280, 0x300) else None
+                if i is not None:
+                    corrupt[i] = corrupt[i] or base == 0x100
                     worst = _worse(worst, self.supervisor.crc_error(i))
                 continue  # frames of other nodes (a babbler, unknown ids) are not ours
             if isinstance(msg, codec.Feedback):
@@ -415,10 +485,17 @@ class Session:
                 if i is not None:
                     self.fault_codes[i] = int(msg.fault_code)
                     if msg.state == codec.ModuleState.FAULT and self._module_must_be_healthy():
-                        worst = _worse(worst, self.supervisor.module_fault(i, int(msg.fault_code), msg.fault_code.name))
+                        self.status_flags[i] |= _FAULT_FLAG
+        for i in range(self.n):
+            if self.status_flags[i] & _FAULT_FLAG and self._module_must_be_healthy():
+                code = self.fault_codes[i]
+                name = codec.FaultCode(code).name if code in _FAULT_NAMES else "unknown"
+                worst = _worse(worst, self.supervisor.module_fault(i, code, name))
         for i in range(self.n):
             if got[i]:
                 self.supervisor.feedback_ok(i)
+            elif corrupt[i]:
+                pass  # rejected for its checksum and counted there; the last value is held
             elif self.feedback_seen[i]:
                 worst = _worse(worst, self.supervisor.feedback_missing(i))
         self.feedback_ok = got
@@ -436,10 +513,6 @@ class Session:
         flags = int(msg.status_flags)
         self.status_flags[i] = flags
         decision = Decision(Verdict.ok)
-        if flags & codec.StatusFlag.FAULT and self._module_must_be_healthy():
-            code = self.fault_codes[i]
-            name = codec.FaultCode(code).name if code in codec.FaultCode._value2member_map_ else "unknown"
-            decision = self.supervisor.module_fault(i, code, name)
         theta_m, q = tracker.peek(msg.motor_count24, msg.link_count)
         if self._fresh_home[i]:
             self._fresh_home[i] = False
@@ -453,7 +526,10 @@ class Session:
         self.theta_m[i], self.q[i] = theta_m, q
         self.feedback_seen[i] = True
         if tracker.homed:
-            decision = _worse(decision, self.supervisor.torsion(i, theta_m / self.gammas[i] - q))
+            torsion = theta_m / self.gammas[i] - q
+            decision = _worse(decision, self.supervisor.torsion(i, torsion))
+            if self.state in (SessionState.running, SessionState.holding) and not flags & _BRAKE_FLAG:
+                decision = _worse(decision, self.supervisor.torque_consistency(i, torsion, self.u_sent[i]))
         return decision
 
     # ================================================================ reaction
@@ -465,7 +541,7 @@ class Session:
                 return
             if self.state is SessionState.running:
                 self._event("warning", "safety", decision.reason)
-                self._hold = HoldController(self.profile, self.q)
+                self._hold = HoldController(self.profile, self._motor_positions())
                 self._enter(SessionState.holding, decision.reason)
             return
         if self.state in (SessionState.stopping, SessionState.stopped, SessionState.faulted):
@@ -617,7 +693,7 @@ class Session:
                 failures = self._ack_failures()
                 if failures:
                     raise SafetyStop("enable refused: " + "; ".join(failures))
-                self._hold = HoldController(self.profile, self.q)
+                self._hold = HoldController(self.profile, self._motor_positions())
                 self._phase_step = 2
                 self._step_k = self.k
             elif self._elapsed_s() > ACK_TIMEOUT_S:
@@ -642,7 +718,7 @@ class Session:
         if self._stop_requested is not None:
             self._begin_stop(SessionState.stopped, 0, f"stop requested ({self._stop_requested})")
             return
-        if self.state is SessionState.running and (self.k - self._run_k0) * self.dt_s >= self.duration_s:
+        if (self.k - self._run_k0) * self.dt_s >= self.duration_s:
             self._begin_stop(SessionState.stopped, 0, f"duration {self.duration_s} s reached")
             return
         if self.state is SessionState.holding:
@@ -655,20 +731,27 @@ class Session:
         self._stop_target_state = final
         if final is SessionState.faulted:
             self._event("fault", "safety", reason)
-        # Category 1: hold where the arm is (ramp to rest), brake, then torque off.
-        self._hold = HoldController(self.profile, self.q)
-        self._control_all(codec.ControlCommand.BRAKE_ENGAGE)
+        # Category 1: ramp the motion to rest under the hold law, then brake, then torque off.
+        self._hold = HoldController(self.profile, self._motor_positions())
         self._enter(SessionState.stopping, reason)
 
     def _phase_stop(self) -> None:
         profile = self.profile
         elapsed = self._elapsed_s()
-        engaged = all(f & codec.StatusFlag.BRAKE_ENGAGED for f, ok in zip(self.status_flags, self.feedback_seen) if ok)
-        brake_time = profile.emulator.brake_engage_s + 0.03
         if self._phase_step == 0:
-            if (engaged and elapsed >= profile.emulator.brake_engage_s) or elapsed >= brake_time + ACK_TIMEOUT_S:
-                self._phase_step, self._step_k = 1, self.k
+            # at rest (motor-side speeds) or out of time: engage the brakes while still holding
+            at_rest = all(abs(v) < STOP_REST_SPEED_RAD_S for v in self.md)
             self._command_from(self._hold, enable=True)
+            if at_rest or elapsed >= profile.safety.stop_ramp_s:
+                self._control_all(codec.ControlCommand.BRAKE_ENGAGE)
+                self._phase_step, self._step_k = 4, self.k
+            return
+        if self._phase_step == 4:
+            since = (self.k - self._step_k) * self.dt_s
+            engaged = all(f & _BRAKE_FLAG for f, ok in zip(self.status_flags, self.feedback_seen) if ok)
+            self._command_from(self._hold, enable=True)
+            if (engaged and since >= profile.emulator.brake_engage_s) or since >= profile.emulator.brake_engage_s + ACK_TIMEOUT_S:
+                self._phase_step, self._step_k = 1, self.k
             return
         if self._phase_step == 1:
             ramp = 1.0 - (self.k - self._step_k) * self.dt_s / STOP_TORQUE_RAMP_S
@@ -680,7 +763,10 @@ class Session:
             self._phase_step, self._step_k = 2, self.k
             return
         self.u_next, self.enable_next = [0.0] * self.n, [False] * self.n
-        if self._all_acked() or (self.k - self._step_k) * self.dt_s > ACK_TIMEOUT_S:
+        if self._phase_step == 2 and (self._all_acked() or (self.k - self._step_k) * self.dt_s > ACK_TIMEOUT_S):
+            self._phase_step, self._step_k = 3, self.k
+        elif self._phase_step == 3 and self.k - self._step_k >= STOP_TAIL_CYCLES:
+            # the log's last cycles show the modules disabled, braked and torque-free
             self.state = self._stop_target_state
             self._event("state", "runtime", f"{self.state.value}: {self.reason}", self.state)
 
@@ -701,7 +787,7 @@ class Session:
     def _command_from(self, controller, enable: bool, scale: float = 1.0) -> None:
         inp = self._control_input()
         out = controller.update(inp)
-        if self._core_hook is not None:
+        if self._core_hook is not None and controller is self.controller:
             out = self._core_hook(self.k, out)
         self._last_output = out if controller is self.controller else None
         torques = list(out.torque_nm)
@@ -727,6 +813,10 @@ class Session:
             d = self.supervisor.interaction_force(force)
             if d.verdict is not Verdict.ok:
                 self._react(d)
+
+    def _motor_positions(self) -> list[float]:
+        """Link-referred motor angles theta_m/gamma: what the hold law holds (see hold.py)."""
+        return [self.theta_m[i] / self.gammas[i] for i in range(self.n)]
 
     def _safe_command(self) -> list[float]:
         """Gravity hold from the nominal model: what the arm needs to stay put."""
@@ -783,6 +873,11 @@ class Session:
             "nonfinite_outputs": c.nonfinite_total,
             "max_estimated_force_n": self.max_force_n,
         }
+
+
+_FAULT_FLAG = int(codec.StatusFlag.FAULT)
+_BRAKE_FLAG = int(codec.StatusFlag.BRAKE_ENGAGED)
+_FAULT_NAMES = {int(c) for c in codec.FaultCode}
 
 
 def _worse(a: Decision, b: Decision) -> Decision:

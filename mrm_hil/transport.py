@@ -3,20 +3,45 @@
 A Transport owns one python-can bus. It sends raw (id, data) frames and hands back what arrived,
 stamped with the session clock (python-can's virtual bus stamps with time.time(), which would
 make lock-step logs depend on the wall clock). Library errors become BusError.
+
+Interfaces and what the Transport does for each:
+
+- ``virtual``: in-process (tests, lock-step, the in-process emulator). ZeroCopyVirtualBus by default.
+- ``udp_multicast``: across processes (``mrm-hil emulate`` in another process on this machine).
+  The channel is a multicast group with an optional port: ``239.74.163.2``, ``239.74.163.2:43200``,
+  ``[ff15::1234]:43200`` or a bare IPv6 group; a symbolic name (a profile's ``channel = "mrm2"``)
+  means python-can's default group. Multicast loops every datagram back to the sender, and
+  python-can cannot turn that off (``receive_own_messages`` is "unsupported" there, i.e. always on):
+  the Transport filters the profile's receive ids in software and drops the echo of its own sends.
+  Sessions on one machine are kept apart by the *port* (Linux delivers a group joined by any socket
+  to every socket bound to the port, IP_MULTICAST_ALL), not by the group alone.
+- ``socketcan`` (the production path; vcan0/can0): kernel receive filters for the profile's ids
+  (CAN_RAW_FILTER; error frames pass by their own mask, CAN_RAW_ERR_FILTER, which python-can
+  opens), error frames decoded into ``bus_state`` (error-active / warning / passive / bus-off),
+  and a full transmit queue (ENOBUFS, or python-can's "Transmit buffer full") retried for at most
+  ``send_retry_s`` before it becomes a BusError. The bitrate of a SocketCAN device is the
+  system's business (``ip link set can0 type can bitrate 1000000``); mrm-hil never runs ip link.
+- any other python-can interface (pcan, kvaser, ixxat, ...): opened with the profile's bitrate;
+  filters are passed as python-can can_filters (the driver decides hardware or software).
 """
 
 from __future__ import annotations
 
 import errno
-from dataclasses import dataclass
-from typing import Callable
-
 import queue
+import time
+from collections import deque
+from dataclasses import dataclass
+from enum import Enum
+from typing import Callable
 
 import can
 from can.interfaces.virtual import VirtualBus
 
 from mrm_hil.errors import BusError
+
+UDP_DEFAULT_PORT = 43113  # python-can's UdpMulticastBus default
+DEFAULT_SEND_RETRY_S = 0.0005  # how long a full transmit queue may stay full before BusError
 
 
 class ZeroCopyVirtualBus(VirtualBus):
@@ -43,6 +68,121 @@ class ZeroCopyVirtualBus(VirtualBus):
                 raise can.CanOperationError("virtual bus: a receiver's queue is full") from None
 
 
+# ------------------------------------------------------------------------------ error frames
+# linux/can/error.h: the error class is in the can_id (python-can: arbitration_id of an error
+# frame), details in the data bytes.
+CAN_ERR_TX_TIMEOUT = 0x001
+CAN_ERR_LOSTARB = 0x002
+CAN_ERR_CRTL = 0x004
+CAN_ERR_PROT = 0x008
+CAN_ERR_TRX = 0x010
+CAN_ERR_ACK = 0x020
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_BUSERROR = 0x080
+CAN_ERR_RESTARTED = 0x100
+CAN_ERR_CNT = 0x200  # TX/RX error counters in data[6]/data[7]
+# data[1] when CAN_ERR_CRTL
+CAN_ERR_CRTL_RX_OVERFLOW = 0x01
+CAN_ERR_CRTL_TX_OVERFLOW = 0x02
+CAN_ERR_CRTL_RX_WARNING = 0x04
+CAN_ERR_CRTL_TX_WARNING = 0x08
+CAN_ERR_CRTL_RX_PASSIVE = 0x10
+CAN_ERR_CRTL_TX_PASSIVE = 0x20
+CAN_ERR_CRTL_ACTIVE = 0x40
+
+_CLASS_NAMES = (
+    (CAN_ERR_TX_TIMEOUT, "tx-timeout"),
+    (CAN_ERR_LOSTARB, "lost-arbitration"),
+    (CAN_ERR_CRTL, "controller"),
+    (CAN_ERR_PROT, "protocol-violation"),
+    (CAN_ERR_TRX, "transceiver"),
+    (CAN_ERR_ACK, "no-ack"),
+    (CAN_ERR_BUSOFF, "bus-off"),
+    (CAN_ERR_BUSERROR, "bus-error"),
+    (CAN_ERR_RESTARTED, "restarted"),
+    (CAN_ERR_CNT, "error-counters"),
+)
+_CRTL_NAMES = (
+    (CAN_ERR_CRTL_RX_OVERFLOW, "rx-overflow"),
+    (CAN_ERR_CRTL_TX_OVERFLOW, "tx-overflow"),
+    (CAN_ERR_CRTL_RX_WARNING, "rx-warning"),
+    (CAN_ERR_CRTL_TX_WARNING, "tx-warning"),
+    (CAN_ERR_CRTL_RX_PASSIVE, "rx-passive"),
+    (CAN_ERR_CRTL_TX_PASSIVE, "tx-passive"),
+    (CAN_ERR_CRTL_ACTIVE, "back-to-error-active"),
+)
+
+
+class BusState(str, Enum):
+    """ISO 11898 fault confinement state of this node's controller, as the error frames tell it."""
+
+    error_active = "error-active"
+    error_warning = "error-warning"  # an error counter >= 96: still active, but degrading
+    error_passive = "error-passive"  # an error counter >= 128: may not signal errors actively
+    bus_off = "bus-off"  # TEC > 255: the controller has left the bus
+
+    @property
+    def severity(self) -> int:
+        return _SEVERITY[self]
+
+
+_SEVERITY = {BusState.error_active: 0, BusState.error_warning: 1, BusState.error_passive: 2, BusState.bus_off: 3}
+
+
+@dataclass(frozen=True, slots=True)
+class CanErrorInfo:
+    """A decoded error frame (SocketCAN convention, which python-can keeps)."""
+
+    error_class: int  # CAN_ERR_* bits of the can_id
+    controller: int  # data[1] (CAN_ERR_CRTL_* bits) when CAN_ERR_CRTL, else 0
+    tx_error_count: int | None  # data[6] when CAN_ERR_CNT
+    rx_error_count: int | None  # data[7] when CAN_ERR_CNT
+    state: BusState | None  # the state this frame reports, None if it reports none
+
+    @property
+    def is_bus_off(self) -> bool:
+        return self.state is BusState.bus_off
+
+    @property
+    def fatal(self) -> bool:
+        """Bus-off: the controller left the bus; nothing more can be sent or trusted."""
+        return self.is_bus_off
+
+    def describe(self) -> str:
+        parts = [name for bit, name in _CLASS_NAMES if self.error_class & bit]
+        crtl = [name for bit, name in _CRTL_NAMES if self.controller & bit]
+        text = "CAN error frame: " + (", ".join(parts) or f"class 0x{self.error_class:03X}")
+        if crtl:
+            text += f" ({', '.join(crtl)})"
+        if self.tx_error_count is not None:
+            text += f", TEC {self.tx_error_count} REC {self.rx_error_count}"
+        if self.state is not None:
+            text += f" -> {self.state.value}"
+        return text
+
+
+def decode_error_frame(error_class: int, data: bytes) -> CanErrorInfo:
+    """Decode an error frame: `error_class` is python-can's arbitration_id of the error frame."""
+    data = bytes(data) + bytes(max(0, 8 - len(data)))
+    controller = data[1] if error_class & CAN_ERR_CRTL else 0
+    tec = rec = None
+    if error_class & CAN_ERR_CNT:
+        tec, rec = data[6], data[7]
+    state: BusState | None = None
+    if error_class & CAN_ERR_BUSOFF:
+        state = BusState.bus_off
+    elif controller & (CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE):
+        state = BusState.error_passive
+    elif controller & (CAN_ERR_CRTL_RX_WARNING | CAN_ERR_CRTL_TX_WARNING):
+        state = BusState.error_warning
+    elif controller & CAN_ERR_CRTL_ACTIVE or error_class & CAN_ERR_RESTARTED:
+        state = BusState.error_active
+    elif tec is not None:
+        worst = max(tec, rec or 0)
+        state = BusState.error_passive if worst >= 128 else BusState.error_warning if worst >= 96 else BusState.error_active
+    return CanErrorInfo(error_class, controller, tec, rec, state)
+
+
 @dataclass(frozen=True, slots=True)
 class RawFrame:
     """A frame as it crossed the bus, with the session time at which this side saw it."""
@@ -53,8 +193,10 @@ class RawFrame:
     is_rx: bool
     is_error_frame: bool = False
     is_extended: bool = False
+    error: CanErrorInfo | None = None  # decoded, for error frames
 
 
+# ---------------------------------------------------------------------------- bus addressing
 def parse_bus_spec(spec: str) -> tuple[str, str | None]:
     """'INTERFACE[:CHANNEL]' -> (interface, channel or None)."""
     interface, _, channel = spec.partition(":")
@@ -66,17 +208,79 @@ def parse_bus_spec(spec: str) -> tuple[str, str | None]:
 def default_channel(interface: str, channel: str) -> str:
     # udp_multicast channels are multicast group addresses; a profile's symbolic channel name
     # (e.g. "mrm2") means "the default group" there.
-    if interface == "udp_multicast" and not _looks_like_address(channel):
-        return can.interfaces.udp_multicast.UdpMulticastBus.DEFAULT_GROUP_IPv6
+    if interface == "udp_multicast":
+        group, port = parse_udp_channel(channel)
+        return group if port == UDP_DEFAULT_PORT else _format_udp(group, port)
     return channel
+
+
+def parse_udp_channel(channel: str | None) -> tuple[str, int]:
+    """A udp_multicast channel -> (group, port). Symbolic names mean python-can's default group."""
+    from can.interfaces.udp_multicast import UdpMulticastBus
+
+    default_group = UdpMulticastBus.DEFAULT_GROUP_IPv6
+    text = (channel or "").strip()
+    port = UDP_DEFAULT_PORT
+    if text.startswith("["):  # [IPv6]:port
+        group, sep, rest = text[1:].partition("]")
+        if not sep:
+            raise BusError(f"udp_multicast channel {channel!r}: missing ']' after the IPv6 group")
+        text = group
+        if rest:
+            port = _port(rest.lstrip(":"), channel)
+    elif text.count(":") == 1:  # IPv4:port or :port
+        text, _, p = text.partition(":")
+        port = _port(p, channel)
+    if not text or not _looks_like_address(text):
+        text = default_group
+    return text, port
+
+
+def _port(text: str, channel: str | None) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise BusError(f"udp_multicast channel {channel!r}: port {text!r} is not a number") from None
+    if not 1 <= port <= 65535:
+        raise BusError(f"udp_multicast channel {channel!r}: port {port} out of range 1..65535")
+    return port
+
+
+def _format_udp(group: str, port: int) -> str:
+    return f"[{group}]:{port}" if ":" in group else f"{group}:{port}"
 
 
 def _looks_like_address(channel: str) -> bool:
     return ":" in channel or channel.replace(".", "").isdigit()
 
 
+def host_receive_ids(profile) -> list[int]:
+    """The ids a host listens to for a profile: FEEDBACK, CONTROL_ACK, STATUS, FT_FEEDBACK."""
+    nodes = [j.node_id for j in profile.joints]
+    ids = [0x100 + n for n in nodes] + [0x280 + n for n in nodes] + [0x300 + n for n in nodes]
+    fs = profile.emulator.force_sensor
+    if fs.present:
+        ids.append(0x180 + fs.node_id)
+    return ids
+
+
+def module_receive_ids(profile) -> list[int]:
+    """The ids the modules of a profile listen to: TORQUE_CMD groups, CONTROL, HOST_HEARTBEAT."""
+    nodes = [j.node_id for j in profile.joints]
+    groups = sorted({(n - 1) // 4 for n in nodes})
+    return [0x080 + g for g in groups] + [0x200 + n for n in nodes] + [0x700]
+
+
+_ECHO_TTL_NS = 1_000_000_000  # an own frame not looped back within 1 s is forgotten
+
+
 class Transport:
-    """One python-can bus. `now_ns` is the session clock used to stamp frames."""
+    """One python-can bus. `now_ns` is the session clock used to stamp frames.
+
+    receive_ids: the 11-bit ids this side wants (None: everything). Kernel filters on SocketCAN,
+    python-can's software filters on udp_multicast (there they also drop our own looped-back
+    frames) and other interfaces; ignored on the in-process virtual bus, where nobody else talks.
+    """
 
     def __init__(
         self,
@@ -87,53 +291,135 @@ class Transport:
         receive_ids: list[int] | None = None,
         receive_own_messages: bool = False,
         zero_copy: bool = True,
+        *,
+        send_retry_s: float = DEFAULT_SEND_RETRY_S,
     ):
         self.interface = interface
         self.channel = default_channel(interface, channel)
         self._now_ns = now_ns
+        self.receive_ids = None if receive_ids is None else sorted(set(receive_ids))
+        self.send_retry_s = send_retry_s
+        self.bus_state = BusState.error_active
+        self.last_error: CanErrorInfo | None = None
+        self.sent_frames = 0
+        self.received_frames = 0
+        self.error_frames = 0
+        self.tx_queue_full = 0  # sends that found the transmit queue full (ENOBUFS) and retried
+        self.echo_dropped = 0  # our own frames looped back by udp_multicast, dropped
+        self._closed = False
+        filters = None
+        if self.receive_ids is not None:
+            filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.receive_ids]
         kwargs: dict = {"interface": interface, "channel": self.channel, "receive_own_messages": receive_own_messages}
-        if interface == "socketcan":
-            # Hardware filters for the profile's ids keep other traffic out of the socket queue;
-            # error frames are asked for so that bus-off and error-passive are seen.
-            kwargs["can_filters"] = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in receive_ids or []]
-        elif interface not in ("virtual", "udp_multicast"):
+        # udp_multicast always loops our sends back; we drop them ourselves (see _receive_udp)
+        self._echo: deque | None = None
+        self._echo_ids: frozenset[int] = frozenset()
+        if interface == "udp_multicast":
+            group, port = parse_udp_channel(channel)
+            kwargs = {"interface": interface, "channel": group, "port": port, "can_filters": filters}
+            if not receive_own_messages:
+                self._echo = deque()
+                # only frames that pass our own filter can come back to us
+                self._echo_ids = frozenset(self.receive_ids) if self.receive_ids is not None else frozenset(range(0x800))
+        elif interface == "socketcan":
+            kwargs["can_filters"] = filters  # kernel CAN_RAW_FILTER; error frames pass by their mask
+        elif interface != "virtual":
             kwargs["bitrate"] = bitrate_bps
+            if filters is not None:
+                kwargs["can_filters"] = filters
         try:
             if interface == "virtual" and zero_copy:
                 self.bus = ZeroCopyVirtualBus(channel=self.channel, receive_own_messages=receive_own_messages)
             else:
                 self.bus = can.Bus(**kwargs)
-        except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as e:
-            raise BusError(f"cannot open CAN bus {interface}:{self.channel}: {e}") from e
-        self.sent_frames = 0
-        self.received_frames = 0
-        self._closed = False
+        except (can.CanError, OSError, ValueError, ImportError, NotImplementedError, TypeError) as e:
+            raise BusError(f"cannot open CAN bus {interface}:{self.channel}: {_why(e)}") from e
 
+    # ------------------------------------------------------------------------------- send
     def send(self, arbitration_id: int, data: bytes) -> RawFrame:
         msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, check=False)
-        try:
-            self.bus.send(msg)
-        except can.CanOperationError as e:
-            if getattr(e, "error_code", None) == errno.ENOBUFS:
-                raise BusError(f"CAN transmit queue full on {self.interface}:{self.channel} (ENOBUFS)") from e
-            raise BusError(f"CAN send failed on {self.interface}:{self.channel}: {e}") from e
-        except (can.CanError, OSError) as e:
-            raise BusError(f"CAN send failed on {self.interface}:{self.channel}: {e}") from e
+        retry_until: int | None = None
+        while True:
+            try:
+                self.bus.send(msg)
+                break
+            except can.CanOperationError as e:
+                if not _queue_full(e):
+                    raise BusError(f"CAN send failed on {self.interface}:{self.channel}: {_why(e)}") from e
+                # A full transmit queue: frames are leaving slower than they come (or not at all: no
+                # node acknowledges, the controller is bus-off). Wait a little, then give up.
+                self.tx_queue_full += 1
+                now = time.monotonic_ns()
+                if retry_until is None:
+                    retry_until = now + int(self.send_retry_s * 1e9)
+                if now >= retry_until:
+                    raise BusError(
+                        f"CAN transmit queue full on {self.interface}:{self.channel} (ENOBUFS) for "
+                        f"{self.send_retry_s * 1e3:g} ms: no node acknowledges, or the bus is off "
+                        f"(state {self.bus_state.value})"
+                    ) from e
+                time.sleep(20e-6)
+            except (can.CanError, OSError) as e:
+                raise BusError(f"CAN send failed on {self.interface}:{self.channel}: {_why(e)}") from e
         self.sent_frames += 1
+        if self._echo is not None and arbitration_id in self._echo_ids:
+            now = time.monotonic_ns()
+            self._echo.append((arbitration_id, bytes(data), now + _ECHO_TTL_NS))
         return RawFrame(self._now_ns(), arbitration_id, bytes(data), False)
 
+    # ---------------------------------------------------------------------------- receive
     def receive(self, timeout_s: float) -> RawFrame | None:
         """One frame, or None when nothing arrives within timeout_s (0 polls)."""
+        if self._echo:
+            return self._receive_dropping_echo(timeout_s)
+        return self._receive_one(timeout_s)
+
+    def _receive_one(self, timeout_s: float) -> RawFrame | None:
         try:
             msg = self.bus.recv(timeout=timeout_s)
         except (can.CanError, OSError) as e:
-            raise BusError(f"CAN receive failed on {self.interface}:{self.channel}: {e}") from e
+            raise BusError(f"CAN receive failed on {self.interface}:{self.channel}: {_why(e)}") from e
         if msg is None:
             return None
         self.received_frames += 1
+        error = None
+        if msg.is_error_frame:
+            error = self._on_error_frame(msg)
         return RawFrame(
-            self._now_ns(), msg.arbitration_id, bytes(msg.data), True, bool(msg.is_error_frame), bool(msg.is_extended_id)
+            self._now_ns(), msg.arbitration_id, bytes(msg.data), True, bool(msg.is_error_frame),
+            bool(msg.is_extended_id), error,
         )
+
+    def _receive_dropping_echo(self, timeout_s: float) -> RawFrame | None:
+        end = time.monotonic_ns() + int(max(0.0, timeout_s) * 1e9)
+        while True:
+            frame = self._receive_one(max(0.0, (end - time.monotonic_ns()) * 1e-9))
+            if frame is None or not self._is_echo(frame):
+                return frame
+
+    def _is_echo(self, frame: RawFrame) -> bool:
+        echo = self._echo
+        now = time.monotonic_ns()
+        while echo and echo[0][2] < now:  # never looped back (lost datagram): forget it
+            echo.popleft()
+        for n, (aid, data, _) in enumerate(echo):
+            if aid == frame.arbitration_id and data == frame.data and not frame.is_error_frame:
+                del echo[n]
+                self.echo_dropped += 1
+                self.received_frames -= 1
+                return True
+        return False
+
+    def _on_error_frame(self, msg: can.Message) -> CanErrorInfo:
+        self.error_frames += 1
+        info = decode_error_frame(msg.arbitration_id, bytes(msg.data))
+        self.last_error = info
+        if info.state is not None:
+            if self.bus_state is BusState.bus_off and info.state is not BusState.error_active:
+                pass  # only a restart (error-active again) leaves bus-off
+            else:
+                self.bus_state = info.state
+        return info
 
     def drain(self) -> list[RawFrame]:
         """Everything already waiting, without blocking."""
@@ -141,6 +427,18 @@ class Transport:
         while (frame := self.receive(0.0)) is not None:
             frames.append(frame)
         return frames
+
+    # ------------------------------------------------------------------------------ misc
+    def stats(self) -> dict:
+        return {
+            "bus": f"{self.interface}:{self.channel}",
+            "sent_frames": self.sent_frames,
+            "received_frames": self.received_frames,
+            "error_frames": self.error_frames,
+            "tx_queue_full": self.tx_queue_full,
+            "echo_dropped": self.echo_dropped,
+            "bus_state": self.bus_state.value,
+        }
 
     def close(self) -> None:
         if not self._closed:
@@ -155,3 +453,17 @@ class Transport:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _queue_full(e: can.CanOperationError) -> bool:
+    return getattr(e, "error_code", None) == errno.ENOBUFS or "Transmit buffer full" in str(e)
+
+
+def _why(e: BaseException) -> str:
+    text = str(e) or type(e).__name__
+    cause = e.__cause__ or e.__context__
+    if cause is not None and str(cause) and str(cause) not in text:
+        text += f" ({cause})"
+    if isinstance(e, OSError) and e.errno == errno.EAFNOSUPPORT or "Address family not supported" in text:
+        text += "; this kernel has no CAN (AF_CAN) support: use udp_multicast here, socketcan on a machine with vcan/can0"
+    return text

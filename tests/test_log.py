@@ -9,7 +9,6 @@ from __future__ import annotations
 import math
 import os
 import signal
-import struct
 import subprocess
 import sys
 import textwrap
@@ -94,6 +93,17 @@ def write_session(w, cycles: int, can_per_cycle: int = 5, truth: bool = True, t0
             w.write("/truth", t, truth_values(t))
             n += 1
     return n
+
+
+def stream_records(path: Path, **kw) -> list:
+    """Every record as mcap's own StreamReader sees it."""
+    with open(path, "rb") as f:
+        return list(StreamReader(f, **kw).records)
+
+
+def mcap_summary(path: Path):
+    with open(path, "rb") as f:
+        return make_reader(f).get_summary()
 
 
 @pytest.fixture(params=["process", "inline"])
@@ -252,7 +262,7 @@ def test_metadata_first_attachments_early_and_small_chunks(tmp_path):
     path = tmp_path / "layout.mcap"
     with LogWriter(path, TYPES, META, ATTACH, on_full="block") as w:  # unpaced: wait, never drop
         total = write_session(w, 2000)
-    records = list(StreamReader(open(path, "rb"), emit_chunks=True, validate_crcs=True).records)
+    records = stream_records(path, emit_chunks=True, validate_crcs=True)
     assert isinstance(records[0], Header)
     assert isinstance(records[1], Metadata) and records[1].name == "mrm_hil"
     assert records[1].metadata["profile"] == "mrm2"
@@ -271,14 +281,15 @@ def test_metadata_first_attachments_early_and_small_chunks(tmp_path):
     assert len(ends) == 1 and ends[0].metadata["log.end_reason"] == "closed"
 
     # the summary, as a seeking reader sees it
-    reader = make_reader(open(path, "rb"))
-    summary = reader.get_summary()
-    assert summary is not None
-    assert max(ci.chunk_length for ci in summary.chunk_indexes) <= 64 * 1024
-    assert summary.statistics.message_count == total
-    n_messages = sum(1 for _ in reader.iter_messages())
-    assert n_messages == total
-    assert [m.name for m in reader.iter_metadata()] == ["mrm_hil", "mrm_hil.end"]
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        assert max(ci.chunk_length for ci in summary.chunk_indexes) <= 64 * 1024
+        assert summary.statistics.message_count == total
+        n_messages = sum(1 for _ in reader.iter_messages())
+        assert n_messages == total
+        assert [m.name for m in reader.iter_metadata()] == ["mrm_hil", "mrm_hil.end"]
 
 
 def test_generic_protobuf_reader_decodes_from_the_schema_alone(tmp_path):
@@ -286,9 +297,10 @@ def test_generic_protobuf_reader_decodes_from_the_schema_alone(tmp_path):
     with LogWriter(path, TYPES, META) as w:
         w.write("/cycle", 5 * MS, SPECIAL_CYCLE)
         w.write("/can", 5 * MS, SPECIAL_CAN[0])
-    reader = make_reader(open(path, "rb"))
+    with open(path, "rb") as f:
+        messages = list(make_reader(f).iter_messages())
     decoded = {}
-    for schema, channel, message in reader.iter_messages():
+    for schema, channel, message in messages:
         assert schema is not None and schema.encoding == "protobuf" and channel.message_encoding == "protobuf"
         fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
         pool = descriptor_pool.DescriptorPool()  # nothing of mrm_hil in it
@@ -428,6 +440,7 @@ def _start_runtime(tmp_path: Path) -> tuple[subprocess.Popen, int, Path]:
     path = tmp_path / "killed.mcap"
     proc = subprocess.Popen([sys.executable, str(script), str(path)], stdout=subprocess.PIPE, text=True)
     line = proc.stdout.readline()
+    proc.stdout.close()
     assert line.strip().isdigit(), f"runtime did not start: {line!r}"
     return proc, int(line), path
 
@@ -492,12 +505,13 @@ def test_sigkill_of_runtime_and_writer_leaves_a_stream_readable_file(tmp_path):
 def _mcap_stream_count(path: Path, topic_channel: int) -> int:
     """How many messages of a channel mcap's own StreamReader yields before it stops."""
     n = 0
-    try:
-        for r in StreamReader(open(path, "rb"), validate_crcs=True).records:
-            if isinstance(r, Message) and r.channel_id == topic_channel:
-                n += 1
-    except Exception:
-        pass
+    with open(path, "rb") as f:
+        try:
+            for r in StreamReader(f, validate_crcs=True).records:
+                if isinstance(r, Message) and r.channel_id == topic_channel:
+                    n += 1
+        except Exception:
+            pass
     return n
 
 
@@ -507,9 +521,7 @@ def test_truncated_file_reads_as_a_stream_up_to_the_cut(tmp_path, compression):
     with InlineLogWriter(full, TYPES, META, ATTACH, chunk_size_bytes=4096, compression=compression) as w:
         write_session(w, 1000)
     data = full.read_bytes()
-    cycle_channel = next(
-        c.id for c in make_reader(open(full, "rb")).get_summary().channels.values() if c.topic == "/cycle"
-    )
+    cycle_channel = next(c.id for c in mcap_summary(full).channels.values() if c.topic == "/cycle")
     for fraction in (0.2, 0.5, 0.77, 0.999):
         cut = tmp_path / f"cut{fraction}.mcap"
         cut.write_bytes(data[: int(len(data) * fraction)])
@@ -530,7 +542,7 @@ def test_damaged_chunk_stops_the_stream_there(tmp_path):
     path = tmp_path / "flipped.mcap"
     with InlineLogWriter(path, TYPES, META, chunk_size_bytes=4096) as w:
         write_session(w, 500)
-    chunks = make_reader(open(path, "rb")).get_summary().chunk_indexes
+    chunks = mcap_summary(path).chunk_indexes
     middle = chunks[len(chunks) // 2]
     data = bytearray(path.read_bytes())
     data[middle.chunk_start_offset + middle.chunk_length - 20] ^= 0xFF  # inside its compressed data
@@ -658,23 +670,31 @@ def test_numpy_scalars_and_arrays_are_accepted(tmp_path, writer_cls):
     assert rec["q_rad"][0] == 0.5 and math.isnan(rec["q_rad"][1])
 
 
-def test_struct_layout_of_a_message_record_is_mcap(tmp_path):
+def test_message_records_carry_sequence_and_times(tmp_path):
     """Our message records, read by mcap's StreamReader, carry channel, sequence and times."""
     path = tmp_path / "seq.mcap"
     with InlineLogWriter(path, TYPES, META) as w:
         for k in range(3):
             w.write("/cycle", 100 + k, cycle_values(k, 100 + k))
-    msgs = [r for r in StreamReader(open(path, "rb")).records if isinstance(r, Message)]
+    msgs = [r for r in stream_records(path) if isinstance(r, Message)]
     assert [(m.sequence, m.log_time, m.publish_time) for m in msgs] == [(0, 100, 100), (1, 101, 101), (2, 102, 102)]
-    assert struct.calcsize("<HIQQ") == 22
 
 
-def test_fork_start_method_works(tmp_path):
-    path = tmp_path / "fork.mcap"
-    with LogWriter(path, TYPES, META, start_method="fork", on_full="block") as w:
-        total = write_session(w, 300)
+def test_writer_process_needs_no_main_guard(tmp_path):
+    """A script without `if __name__ == "__main__"` (multiprocessing spawn would re-run it)."""
+    script = tmp_path / "plain.py"
+    path = tmp_path / "plain.mcap"
+    script.write_text(textwrap.dedent(f"""
+        from mrm_hil.log import LogWriter, session_record_types
+        print("top level ran", flush=True)
+        with LogWriter({str(path)!r}, session_record_types(2), {{"k": "v"}}) as w:
+            w.event(5, "state", "runtime", "enabled", "RUNNING")
+    """))
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.count("top level ran") == 1
     log = open_log(path)
-    assert log.finished and sum(log.topic_counts.values()) == total
+    assert log.finished and log.topic_counts["/events"] == 1
 
 
 def test_dead_writer_process_is_a_log_error_not_silence(tmp_path):
@@ -686,7 +706,9 @@ def test_dead_writer_process_is_a_log_error_not_silence(tmp_path):
     os.kill(w.writer_pid, signal.SIGKILL)
     time.sleep(0.1)
     with pytest.raises(LogError, match="writer process is gone"):
-        write_session(w, 1000)
+        for _ in range(500):  # the sender thread notices, the next hand-over raises
+            write_session(w, 20)
+            time.sleep(0.01)
     with pytest.raises(LogError):
         w.close()
     with pytest.raises(LogError):

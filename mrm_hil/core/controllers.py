@@ -34,14 +34,16 @@ from __future__ import annotations
 
 import abc
 import enum
+import itertools
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
 from mrm_hil.core import kinematics
 from mrm_hil.core.compliance import DriveParams
-from mrm_hil.core.estimator import TorqueDatabase, TorqueEstimator
+from mrm_hil.core.estimator import InverseDynamics, TorqueDatabase, TorqueEstimator
 from mrm_hil.core.intention import IntentionParams, IntentionReference
 from mrm_hil.core.kinematics import ArmGeometry
 from mrm_hil.core.stability import LinearJointLaw
@@ -49,6 +51,7 @@ from mrm_hil.core.stability import LinearJointLaw
 __all__ = [
     "VelocitySource",
     "MotorParams",
+    "force_dead_zone",
     "ControlInput",
     "ControlOutput",
     "Controller",
@@ -124,12 +127,28 @@ class ControlOutput(NamedTuple):
     interaction_force_n: float | None = None
 
 
+_mul = operator.mul
+
+
 def _sat(x: float) -> float:
     return 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
 
 
 def _sgn(x: float) -> float:
     return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
+
+
+def force_dead_zone(f: tuple[float, ...], f_safe_n: float) -> tuple[tuple[float, ...], float]:
+    """(f_d, |f|): f_d = f * min(1, F_safe/|f|) with |f| the norm of the force components (x, y);
+    a moment component (3 joints) passes unchanged. Returns f itself (same object) inside the band.
+    """
+    f0 = f[0]
+    f1 = f[1]
+    fn = math.sqrt(f0 * f0 + f1 * f1)
+    if fn > f_safe_n:
+        sc = f_safe_n / fn
+        return (f0 * sc, f1 * sc) + tuple(f[2:]), fn
+    return f, fn
 
 
 def _axis_names(prefix: str, dim: int) -> tuple[str, ...]:
@@ -269,6 +288,7 @@ class _InteractionBase(Controller):
         self.dt_s = float(dt_s)
         self.torque_estimator = TorqueEstimator(drives, estimator_iterations)
         self.reference = IntentionReference(geometry, intention, self.dt_s)
+        self._invdyn = InverseDynamics(geometry)
         self._im = tuple(m.motor_inertia_kg_m2 for m in self.motors)
         self._img = tuple(m.motor_inertia_kg_m2 * g for m, g in zip(self.motors, self.gammas))
         self._sat_prev = (False,) * self.n
@@ -288,10 +308,11 @@ class _InteractionBase(Controller):
         return kinematics.gravity_torque(self.geometry, q)
 
     def _reset_common(self, inp: ControlInput) -> None:
+        alpha = self.reference.estimator.alpha  # keep a gain set by set_alpha across resets
         if inp.dt_s != self.dt_s:
+            # filter coefficients follow the period given at reset (updates assume it stays)
             self.dt_s = float(inp.dt_s)
             self.reference = IntentionReference(self.geometry, self.intention_params, self.dt_s)
-        alpha = self.reference.estimator.alpha
         self.reference.reset(inp.q_rad)
         self.reference.set_alpha(alpha)
         self.torque_estimator.reset(inp.torsion_rad)
@@ -314,8 +335,9 @@ class ProposedController(_InteractionBase):
 
         tau_f_hat  eq. 13, tau_w = previous tau_f_hat/gamma            (estimator.TorqueEstimator)
         tau_ext    tau_db(q, q_d) - (tau_f_hat - M(q) q_hat_dd - C(q, q_d) q_d)   (q_hat_dd of the
-                   previous cycle: the reference of this cycle depends on f_ext)
-        f_ext      J^-T tau_ext (DLS), low-passed 5 Hz -> f
+                   previous cycle: the reference of this cycle depends on f_ext; one recursive
+                   pass, estimator.InverseDynamics)
+        f_ext      J^-T tau_ext (DLS), low-passed (8 Hz) -> f
         q_hat...   intention(f, z, z_dot) -> IK -> critically damped filter
         f_d        f * min(1, F_safe/|f|)   (norm of the force components; a moment passes)
         e_tau      [J^T (f_d - f)]_i        (zero inside the band: force dead zone)
@@ -323,12 +345,14 @@ class ProposedController(_InteractionBase):
         s          e_q_d + kp e_q + k_tau int(e_tau)
         u1         b v + (f_c + f_s exp(-f_tau v^2)) sat(v/eps_v)
                    + kappa tau_f_hat/gamma + (1-kappa) tau_model/gamma
-                   tau_model = tau_db (+ M q_hat_dd + C q_d with inertial_feedforward)
+                   tau_model = tau_db (+ the same M q_hat_dd + C q_d with inertial_feedforward)
         u2         - K s                                           (documented linear option)
                    - (rho_b|v| + rho_c + rho_s exp(-f_tau v^2)) sat(s/eps_s)   (friction, robust)
                    + Y(v) . theta_hat,  theta_hat_dot = -k (.) Y(v) s,  |theta_hat_j| <= rho_j
                    - (rho_z + rho_z_hat) sat(s/eps_s),  rho_z_hat_dot = k_z|s| - leak rho_z_hat
-                   + I_m w sum_{j<i} q_hat_dd_j                    (rotor coupling compensator)
+                   + I_m w sum_{j<i} q_hat_dd_j                    (rotor coupling compensator;
+                   w = coupling_feedforward_weight = 1: the rotor's coupling I_m sum_{j<i} q_dd_j
+                   has no factor gamma in the Lagrangian form the emulator implements)
                    Y(v) = (v, sat(v/eps_v), exp(-f_tau v^2) sat(v/eps_v))
         u3         I_m gamma (q_hat_dd - kp e_q_d - k_tau e_tau)           (eq. 51 without
                    "- tau_ext": that compensated the double-counted eq. 17 term, and u1 already
@@ -338,7 +362,9 @@ class ProposedController(_InteractionBase):
     The robust/adaptive part u2 is a reconstruction of eqs. 42-48 in this form (the paper's
     equations for them are only summarized in METHOD.md). All integrals (int e_tau, theta_hat,
     rho_z_hat, the intention weights) are frozen for a joint while its torque saturates (the
-    intention is frozen while any joint saturates).
+    intention is held, from the next cycle on, while any joint saturates).
+    The velocity of s is theta_m_d/gamma by default (VelocitySource.LINK gives the paper's
+    literal q_d, which the stability analysis shows unstable); the position error stays on q.
     Sign of the force term: e_tau = J^T(f_d - f) makes an excess push move the arm along the
     push (it yields), METHOD.md 5.
     """
@@ -366,6 +392,7 @@ class ProposedController(_InteractionBase):
             _axis_names("f_ext", m) + _axis_names("f_d", m) + _axis_names("z", m) + _axis_names("z_hd_hat", m)
             + ("f_norm", "force_limited", "eq13_clamped")
         )
+        self._precompute()
         self._reset_states()
 
     def _reset_states(self) -> None:
@@ -391,6 +418,23 @@ class ProposedController(_InteractionBase):
             "rho_z_hat": tuple(self._rz),
         }
 
+    def _precompute(self) -> None:
+        gn = self.gains
+        self._pj = tuple(
+            (
+                g,
+                1.0 / g,
+                mo.viscous_nm_s_per_rad,
+                mo.coulomb_nm,
+                mo.stribeck_nm,
+                mo.stribeck_s2_per_rad2,
+                mo.torque_limit_nm,
+                mo.motor_inertia_kg_m2 * gn.coupling_feedforward_weight,
+                mo.motor_inertia_kg_m2 * g,
+            )
+            for g, mo in zip(self.gammas, self.motors)
+        )
+
     def update(self, inp: ControlInput) -> ControlOutput:
         gn = self.gains
         geom = self.geometry
@@ -400,50 +444,41 @@ class ProposedController(_InteractionBase):
         q = inp.q_rad
         qd = inp.qd_rad_s
         tmd = inp.theta_m_d_rad_s
-        gam = self.gammas
 
         # --- estimation (METHOD.md 4.1-4.4)
         tau = self.torque_estimator.update(inp.torsion_rad)
         tdb = self._static(q, qd)
-        mm = kinematics.mass_matrix(geom, q)
-        cq = kinematics.coriolis_times_qd(geom, q, qd)
-        qhdd_prev = self._qhdd
-        model = []
-        for i in range(n):
-            row = mm[i]
-            acc = cq[i]
-            for j in range(n):
-                acc += row[j] * qhdd_prev[j]
-            model.append(acc)
+        # model torque M(q) q_hat_dd + C(q, q_d) q_d with the previous cycle's q_hat_dd (the
+        # reference of this cycle depends on f_ext); the same term feeds the feed-forward
+        model = self._invdyn(q, qd, self._qhdd)
         if gn.model_inertia_in_f_ext:
-            text = tuple(tdb[i] - tau[i] + model[i] for i in range(n))
+            text = tuple([tdb[i] - tau[i] + model[i] for i in range(n)])
         else:
-            text = tuple(tdb[i] - tau[i] for i in range(n))
+            text = tuple([tdb[i] - tau[i] for i in range(n)])
         jac = kinematics.jacobian(geom, q)
         f_raw = kinematics.dls_solve_transpose(jac, text, gn.dls_damping_m, gn.dls_manipulability_threshold_m2)
         z = kinematics.forward_kinematics(geom, q)
-        zd = tuple(sum(jac[k][j] * qd[j] for j in range(n)) for k in range(m))
+        zd = tuple([sum(map(_mul, row, qd)) for row in jac])
 
         # --- intention -> reference (frozen while a torque saturates)
-        learn = not any(self._sat_prev)
-        ref = self.reference.update(f_raw, z, zd, learn)
+        ref = self.reference.update(f_raw, z, zd, not (True in self._sat_prev))
         f = ref.f_filtered
         qh = ref.q_hat
         qhd = ref.q_hat_d
         qhdd = ref.q_hat_dd
 
         # --- force dead zone with norm saturation
-        fnorm = math.sqrt(f[0] * f[0] + f[1] * f[1])
-        fsafe = gn.f_safe_n
-        if fnorm > fsafe:
-            sc = fsafe / fnorm
-            fd = (f[0] * sc, f[1] * sc) + tuple(f[2:])
+        fd, fnorm = force_dead_zone(f, gn.f_safe_n)
+        if fd is not f:
             limited = 1.0
+            d0 = fd[0] - f[0]
+            d1 = fd[1] - f[1]
+            r0 = jac[0]
+            r1 = jac[1]
+            etau = tuple([r0[i] * d0 + r1[i] * d1 for i in range(n)])
         else:
-            fd = tuple(f)
             limited = 0.0
-        df = [fd[k] - f[k] for k in range(m)]
-        etau = tuple(sum(jac[k][i] * df[k] for k in range(m)) for i in range(n))
+            etau = (0.0,) * n
 
         # --- per joint law
         kp = gn.kp_per_s
@@ -455,84 +490,98 @@ class ProposedController(_InteractionBase):
         inv_ev = 1.0 / gn.eps_v_rad_per_s
         motor_vel = gn.velocity_source is VelocitySource.MOTOR
         inertial_ff = gn.inertial_feedforward
-        wc = gn.coupling_feedforward_weight
-        rho_b, rho_c, rho_s = gn.rho_viscous_nm_s_per_rad, gn.rho_coulomb_nm, gn.rho_stribeck_nm
+        rho_b = gn.rho_viscous_nm_s_per_rad
+        rho_c = gn.rho_coulomb_nm
+        rho_s = gn.rho_stribeck_nm
         rho_z = gn.rho_coupling_nm
-        sat_prev = []
-        u_out = []
-        t_eq, t_eqd, t_s, t_u1, t_u2, t_u3 = [], [], [], [], [], []
+        ka_b = gn.k_adapt_viscous_nm_s2_per_rad3 * dt
+        ka_c = gn.k_adapt_coulomb_nm_per_rad * dt
+        ka_s = gn.k_adapt_stribeck_nm_per_rad * dt
+        ka_z = gn.k_adapt_coupling_nm_per_rad * dt
+        leak = gn.adapt_leak_per_s * dt
+        rmax = gn.rho_coupling_adapt_max_nm
+        imax = gn.int_e_tau_max_nm_s
         int_e = self._int_etau
-        th_b, th_c, th_s, rz = self._th_b, self._th_c, self._th_s, self._rz
+        th_b = self._th_b
+        th_c = self._th_c
+        th_s = self._th_s
+        rz = self._rz
+        sat_l = [False] * n
+        u_l = [0.0] * n
+        e_l = [0.0] * n
+        ed_l = [0.0] * n
+        s_l = [0.0] * n
+        u1_l = [0.0] * n
+        u2_l = [0.0] * n
+        u3_l = [0.0] * n
         coupling = 0.0
+        pj = self._pj
         for i in range(n):
-            mo = self.motors[i]
-            g = gam[i]
-            v = tmd[i] / g
-            vs = v if motor_vel else qd[i]
+            g, inv_g, b_v, f_c, f_s, f_tau, lim, im_c, img = pj[i]
+            v = tmd[i] * inv_g
             e = q[i] - qh[i]
-            ed = vs - qhd[i]
+            ed = (v if motor_vel else qd[i]) - qhd[i]
             s = ed + kp * e + ktau * int_e[i]
             sv = v * inv_ev
-            sv = 1.0 if sv > 1.0 else (-1.0 if sv < -1.0 else sv)
-            ex = math.exp(-mo.stribeck_s2_per_rad2 * v * v)
-            if inertial_ff:
-                row = mm[i]
-                tmod = tdb[i] + cq[i]
-                for j in range(n):
-                    tmod += row[j] * qhdd[j]
-            else:
-                tmod = tdb[i]
-            u1 = (
-                mo.viscous_nm_s_per_rad * v
-                + (mo.coulomb_nm + mo.stribeck_nm * ex) * sv
-                + (kap * tau[i] + kap1 * tmod) / g
-            )
+            if sv > 1.0:
+                sv = 1.0
+            elif sv < -1.0:
+                sv = -1.0
+            ex = math.exp(-f_tau * v * v)
+            tmod = tdb[i] + model[i] if inertial_ff else tdb[i]
+            u1 = b_v * v + (f_c + f_s * ex) * sv + (kap * tau[i] + kap1 * tmod) * inv_g
             ss = s * inv_es
-            ss = 1.0 if ss > 1.0 else (-1.0 if ss < -1.0 else ss)
+            if ss > 1.0:
+                ss = 1.0
+            elif ss < -1.0:
+                ss = -1.0
+            av = v if v >= 0.0 else -v
             u2 = (
                 -klin * s
-                - (rho_b * abs(v) + rho_c + rho_s * ex + rho_z + rz[i]) * ss
+                - (rho_b * av + rho_c + rho_s * ex + rho_z + rz[i]) * ss
                 + th_b[i] * v + (th_c[i] + th_s[i] * ex) * sv
-                + self._im[i] * wc * coupling
+                + im_c * coupling
             )
             coupling += qhdd[i]
-            u3 = self._img[i] * (qhdd[i] - kp * ed - ktau * etau[i])
+            u3 = img * (qhdd[i] - kp * ed - ktau * etau[i])
             u = u1 + u2 + u3
-            lim = mo.torque_limit_nm
-            saturated = u > lim or u < -lim
-            if saturated:
-                u = lim if u > 0.0 else -lim
+            if u > lim:
+                u = lim
+                sat_l[i] = True
+            elif u < -lim:
+                u = -lim
+                sat_l[i] = True
             else:
-                # conditional integration (anti-windup): only while not saturated
-                ie = int_e[i] + etau[i] * dt
-                imax = gn.int_e_tau_max_nm_s
-                int_e[i] = imax if ie > imax else (-imax if ie < -imax else ie)
-                b = th_b[i] - gn.k_adapt_viscous_nm_s2_per_rad3 * v * s * dt
-                th_b[i] = rho_b if b > rho_b else (-rho_b if b < -rho_b else b)
-                c = th_c[i] - gn.k_adapt_coulomb_nm_per_rad * sv * s * dt
-                th_c[i] = rho_c if c > rho_c else (-rho_c if c < -rho_c else c)
-                st = th_s[i] - gn.k_adapt_stribeck_nm_per_rad * ex * sv * s * dt
-                th_s[i] = rho_s if st > rho_s else (-rho_s if st < -rho_s else st)
-                r = rz[i] + (gn.k_adapt_coupling_nm_per_rad * abs(s) - gn.adapt_leak_per_s * rz[i]) * dt
-                rmax = gn.rho_coupling_adapt_max_nm
-                rz[i] = rmax if r > rmax else (0.0 if r < 0.0 else r)
-            sat_prev.append(saturated)
-            u_out.append(u)
-            t_eq.append(e)
-            t_eqd.append(ed)
-            t_s.append(s)
-            t_u1.append(u1)
-            t_u2.append(u2)
-            t_u3.append(u3)
-        self._sat_prev = tuple(sat_prev)
+                # conditional integration (anti-windup): integrals move only while not saturated
+                x = int_e[i] + etau[i] * dt
+                int_e[i] = imax if x > imax else (-imax if x < -imax else x)
+                vs_ = v * s
+                x = th_b[i] - ka_b * vs_
+                th_b[i] = rho_b if x > rho_b else (-rho_b if x < -rho_b else x)
+                svs = sv * s
+                x = th_c[i] - ka_c * svs
+                th_c[i] = rho_c if x > rho_c else (-rho_c if x < -rho_c else x)
+                x = th_s[i] - ka_s * ex * svs
+                th_s[i] = rho_s if x > rho_s else (-rho_s if x < -rho_s else x)
+                x = rz[i] + ka_z * (s if s >= 0.0 else -s) - leak * rz[i]
+                rz[i] = rmax if x > rmax else (0.0 if x < 0.0 else x)
+            u_l[i] = u
+            e_l[i] = e
+            ed_l[i] = ed
+            s_l[i] = s
+            u1_l[i] = u1
+            u2_l[i] = u2
+            u3_l[i] = u3
+        sat = tuple(sat_l)
+        self._sat_prev = sat
         self._qhdd = qhdd
         clamped = self.torque_estimator.clamped
         terms = (
-            tau, tdb, text, qh, qhd, qhdd, tuple(t_eq), tuple(t_eqd), etau, tuple(int_e),
-            tuple(t_s), tuple(t_u1), tuple(t_u2), tuple(t_u3),
+            tau, tdb, text, qh, qhd, qhdd, tuple(e_l), tuple(ed_l), etau, tuple(int_e),
+            tuple(s_l), tuple(u1_l), tuple(u2_l), tuple(u3_l),
         )
-        scalars = tuple(f) + fd + tuple(z) + ref.z_hd_hat + (fnorm, limited, float(sum(clamped)))
-        return ControlOutput(tuple(u_out), terms, scalars, self._sat_prev, fnorm)
+        scalars = f + fd + z + ref.z_hd_hat + (fnorm, limited, float(sum(clamped)))
+        return ControlOutput(tuple(u_l), terms, scalars, sat, fnorm)
 
     def linear_law(
         self,
@@ -789,9 +838,13 @@ class DISMC(_InteractionBase):
             u3 = self._img[i] * (qhdd[i] - kp * ed - ki * e)
             u = u1 + u2 + u3
             lim = mo.torque_limit_nm
-            st = u > lim or u < -lim
-            if st:
-                u = lim if u > 0.0 else -lim
+            st = False
+            if u > lim:
+                u = lim
+                st = True
+            elif u < -lim:
+                u = -lim
+                st = True
             else:
                 ie = self._int_e[i] + e * dt
                 im = gn.int_e_q_max_rad_s
@@ -945,8 +998,6 @@ def calibration_waypoints(
         if not others:
             pts += [(lo[0],), (hi[0],), (lo[0],)]
             continue
-        import itertools
-
         for combo in itertools.product(*[levels[d] for d in others]):
             base = [0.0] * n
             for d, val in zip(others, combo):

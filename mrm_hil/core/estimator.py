@@ -53,6 +53,7 @@ from mrm_hil.core.kinematics import ArmGeometry
 from mrm_hil.errors import ConfigError
 
 __all__ = [
+    "InverseDynamics",
     "TorqueEstimator",
     "TorqueDatabase",
     "DatabaseRecorder",
@@ -67,6 +68,79 @@ __all__ = [
 
 DB_FORMAT = "mrm-hil/torque-db"
 DB_VERSION = 1
+
+
+# =============================================================================== model torque
+
+
+class InverseDynamics:
+    """tau = M(q) q_dd + C(q, q_d) q_d for the planar arm (gravity excluded), one recursive pass.
+
+    Not in mrm_hil.core.kinematics (which gives M and C q_d separately, ~8 us together for two
+    joints); this computes the same sum over the same mass points (uniform rods about their
+    centre, tip point masses) from the absolute accelerations of the points, ~3x faster:
+    tau_j = sum_{b on links >= j} m_b (P_b - p_j) x a_b + sum_{links i >= j} I_i alpha_i.
+    Checked against kinematics.mass_matrix/coriolis_times_qd in tests/test_estimator.py.
+    """
+
+    __slots__ = ("n", "_links")
+
+    def __init__(self, geometry: ArmGeometry):
+        self.n = geometry.n
+        links = []
+        for i in range(self.n):
+            l = geometry.link_length_m[i]
+            m_rod = geometry.link_mass_kg[i]
+            links.append((l, m_rod, 0.5 * l, m_rod * l * l / 12.0, geometry.tip_mass_kg[i]))
+        self._links = tuple(links)
+
+    def __call__(self, q: Sequence[float], qd: Sequence[float], qdd: Sequence[float]) -> tuple[float, ...]:
+        n = self.n
+        cos = math.cos
+        sin = math.sin
+        a = 0.0
+        w = 0.0
+        al = 0.0
+        px = py = 0.0  # joint position
+        ax = ay = 0.0  # joint acceleration
+        # per mass point: (link, x, y, ax, ay, m); per link: I*alpha
+        pts = []
+        rot = []
+        jx = []
+        jy = []
+        for i in range(n):
+            l, m_rod, h, inertia, m_tip = self._links[i]
+            a += q[i]
+            w += qd[i]
+            al += qdd[i]
+            c = cos(a)
+            s = sin(a)
+            # d2/dt2 of r*(c, s) with r fixed: r*(alpha*(-s, c) - w^2*(c, s))
+            ex = -al * s - w * w * c
+            ey = al * c - w * w * s
+            jx.append(px)
+            jy.append(py)
+            if m_rod > 0.0:
+                pts.append((i, px + h * c, py + h * s, ax + h * ex, ay + h * ey, m_rod))
+            rot.append(inertia * al)
+            px += l * c
+            py += l * s
+            ax += l * ex
+            ay += l * ey
+            if m_tip > 0.0:
+                pts.append((i, px, py, ax, ay, m_tip))
+        out = [0.0] * n
+        for j in range(n):
+            xj = jx[j]
+            yj = jy[j]
+            t = 0.0
+            for (i, x, y, bx, by, mb) in pts:
+                if i >= j:
+                    t += mb * ((x - xj) * by - (y - yj) * bx)
+            for i in range(j, n):
+                t += rot[i]
+            out[j] = t
+        return tuple(out)
 
 
 # =============================================================================== eq. 13
@@ -295,6 +369,8 @@ class TorqueDatabase:
         static_velocity_rad_s: float = 0.005,
         blend_velocity_rad_s: float = 0.02,
         fill_iterations: int = 500,
+        refine_iterations: int = 30,
+        min_node_weight: float = 3.0,
     ) -> "TorqueDatabase":
         """Build the table from a calibration run's samples (arrays of shape (N, n)).
 
@@ -302,9 +378,12 @@ class TorqueDatabase:
         sample first (qdd: the reference acceleration of the sweep; zeros if None), and nodes that
         got no data are filled with the gravity model plus the neighbours' mean residual;
         without it they are filled from their neighbours only. A sample whose joint-i speed is
-        below ``static_velocity_rad_s`` counts for both directions of joint i. Each sample is
-        spread on the 2^n surrounding nodes with its multilinear weights (the transpose of
-        ``lookup``), and a node's value is the weighted mean.
+        below ``static_velocity_rad_s`` counts for both directions of joint i. The residual
+        against the gravity model (zero model without geometry) is fitted on the nodes by
+        ``refine_iterations`` of SIRT, i.e. least squares through the multilinear interpolation
+        of ``lookup`` (the first iteration is the weighted mean of the samples around a node);
+        a node whose summed sample weight is below ``min_node_weight`` (~samples) counts as
+        having no data and is filled from its neighbours.
         """
         q = np.atleast_2d(np.asarray(q, dtype=float))
         qd = np.atleast_2d(np.asarray(qd, dtype=float))
@@ -339,6 +418,24 @@ class TorqueDatabase:
             prior = np.array([kinematics.gravity_torque(geometry, tuple(row)) for row in mesh])  # (nodes, n)
         else:
             prior = np.zeros((n_nodes, n))
+        if geometry is not None:
+            g_samples = np.array([kinematics.gravity_torque(geometry, tuple(row)) for row in q])
+        else:
+            g_samples = np.zeros_like(q)
+        # corner offsets and multilinear weights of every sample (the rows of the lookup operator)
+        offs = []
+        wts = []
+        for mask in range(1 << n):
+            off = (idx * strides).sum(axis=1)
+            wt = np.ones(q.shape[0])
+            for d in range(n):
+                if mask >> (n - 1 - d) & 1:
+                    off = off + strides[d]
+                    wt = wt * fr[:, d]
+                else:
+                    wt = wt * (1.0 - fr[:, d])
+            offs.append(off)
+            wts.append(wt)
         tables = []
         coverage = []
         for sign in (1.0, -1.0):
@@ -346,27 +443,32 @@ class TorqueDatabase:
             got_any = np.zeros(n_nodes, dtype=bool)
             for i in range(n):
                 sel = (sign * qd[:, i] > 0.0) | (np.abs(qd[:, i]) < static_velocity_rad_s)
-                num = np.zeros(n_nodes)
-                den = np.zeros(n_nodes)
-                for mask in range(1 << n):
-                    off = (idx[sel] * strides).sum(axis=1)
-                    wt = np.ones(int(sel.sum()))
-                    for d in range(n):
-                        if mask >> (n - 1 - d) & 1:
-                            off = off + strides[d]
-                            wt = wt * fr[sel, d]
-                        else:
-                            wt = wt * (1.0 - fr[sel, d])
-                    np.add.at(num, off, wt * tau[sel, i])
-                    np.add.at(den, off, wt)
-                have = den > 1e-9
-                got_any |= have
-                resid = np.zeros(n_nodes)
-                resid[have] = num[have] / den[have] - prior[have, i]
-                if not np.any(have):
+                if not np.any(sel):
                     tab[i] = prior[:, i]
                     continue
-                tab[i] = prior[:, i] + _fill(resid.reshape(shape), have.reshape(shape), fill_iterations).ravel()
+                o = [x[sel] for x in offs]
+                w = [x[sel] for x in wts]
+                den = np.zeros(n_nodes)
+                for oc, wc in zip(o, w):
+                    np.add.at(den, oc, wc)
+                have = den >= min_node_weight
+                got_any |= have
+                # residual against the gravity model, fitted by SIRT (a least-squares fit of the
+                # node values through the interpolation): exact for a residual that is
+                # multilinear in q, unlike a plain weighted mean of nearby samples
+                r_s = tau[sel, i] - g_samples[sel, i]
+                resid = np.zeros(n_nodes)
+                for _ in range(refine_iterations):
+                    pred = np.zeros(len(r_s))
+                    for oc, wc in zip(o, w):
+                        pred += wc * resid[oc]
+                    err = r_s - pred
+                    num = np.zeros(n_nodes)
+                    for oc, wc in zip(o, w):
+                        np.add.at(num, oc, wc * err)
+                    resid[have] += num[have] / (den[have] + 0.5 * min_node_weight)
+                filled = _fill(resid.reshape(shape), have.reshape(shape), fill_iterations).ravel()
+                tab[i] = prior[:, i] + filled
             tables.append(tab.reshape(n, *shape))
             coverage.append(float(got_any.mean()))
         return cls(q_min, q_max, shape, tables[0], tables[1], profile_hash, blend_velocity_rad_s, tuple(coverage))
@@ -504,11 +606,8 @@ def interaction_torque(
     n = len(q)
     if qdd_ref is None:
         return tuple(tau_db[i] - tau_f_hat[i] for i in range(n))
-    m = kinematics.mass_matrix(geometry, q)
-    c = kinematics.coriolis_times_qd(geometry, q, qd)
-    return tuple(
-        tau_db[i] - tau_f_hat[i] + sum(m[i][j] * qdd_ref[j] for j in range(n)) + c[i] for i in range(n)
-    )
+    model = InverseDynamics(geometry)(q, qd, qdd_ref)
+    return tuple(tau_db[i] - tau_f_hat[i] + model[i] for i in range(n))
 
 
 def interaction_force(
@@ -557,6 +656,7 @@ class InteractionEstimator:
         self.torque = TorqueEstimator(drives, iterations)
         self.database = database
         self.model_inertia = model_inertia
+        self._invdyn = InverseDynamics(geometry)
         self.dls_damping_m = dls_damping_m
         self.dls_manipulability_threshold = dls_manipulability_threshold
 
@@ -579,7 +679,11 @@ class InteractionEstimator:
         g = self.geometry
         tau = self.torque.update(torsion_rad)
         tdb = self.static_torque(q, qd)
-        text = interaction_torque(g, q, qd, tau, tdb, qdd_ref if self.model_inertia else None)
+        if self.model_inertia and qdd_ref is not None:
+            model = self._invdyn(q, qd, qdd_ref)
+            text = tuple([tdb[i] - tau[i] + model[i] for i in range(len(q))])
+        else:
+            text = tuple([tdb[i] - tau[i] for i in range(len(q))])
         j = kinematics.jacobian(g, q) if jac is None else jac
         f = kinematics.dls_solve_transpose(j, text, self.dls_damping_m, self.dls_manipulability_threshold)
         return InteractionEstimate(tau, tdb, text, f, self.torque.clamped)
@@ -698,36 +802,45 @@ class StiffnessIdentifier:
         resolved = False
         msg = ""
         if nh >= 4:
-            # Gauss-Newton on (s, offset, c_f) from the linear solution
-            x = np.array([s, off, cf])
-            for _ in range(30):
-                f0 = x[0] * shape(x[2]) + x[1]
-                h = max(1e-6, 1e-4 * abs(x[2]))
-                dcf = x[0] * (shape(x[2] + h) - shape(x[2] - h)) / (2 * h)
-                jm = np.column_stack([shape(x[2]), np.ones(nh), dcf])
+            # Gauss-Newton on (s, offset, u = ln c_f) from the linear solution (c_f stays positive)
+            x = np.array([s, off, math.log(cf)])
+            ok = True
+            for _ in range(40):
+                c_now = math.exp(x[2])
+                f0 = x[0] * shape(c_now) + x[1]
+                h = 1e-4
+                dcf = x[0] * (shape(c_now * math.exp(h)) - shape(c_now * math.exp(-h))) / (2 * h)
+                jm = np.column_stack([shape(c_now), np.ones(nh), dcf])
                 step, *_ = np.linalg.lstsq(jm, y - f0, rcond=None)
+                step[2] = max(-1.0, min(1.0, step[2]))  # at most a factor e per step in c_f
                 x = x + step
-                if x[2] <= 0:
-                    x[2] = 1e-6
+                if not (-12.0 < x[2] < 2.0):  # c_f outside 6e-6..7 1/(N*m): not identifiable
+                    ok = False
+                    break
                 if np.all(np.abs(step) <= 1e-12 * (1 + np.abs(x))):
                     break
-            f0 = x[0] * shape(x[2]) + x[1]
-            res_nl = y - f0
-            sigma_nl = max(math.sqrt(float(res_nl @ res_nl) / max(nh - 3, 1)), self.torsion_noise_rad)
-            h = max(1e-6, 1e-4 * abs(x[2]))
-            jm = np.column_stack([shape(x[2]), np.ones(nh), x[0] * (shape(x[2] + h) - shape(x[2] - h)) / (2 * h)])
-            cov_nl = sigma_nl**2 * np.linalg.pinv(jm.T @ jm)
-            cf_std = math.sqrt(max(float(cov_nl[2, 2]), 0.0))
-            if x[2] > 0 and cf_std < self.cf_resolution_rel * x[2]:
+            if ok:
+                c_fit = math.exp(x[2])
+                f0 = x[0] * shape(c_fit) + x[1]
+                res_nl = y - f0
+                sigma_nl = max(math.sqrt(float(res_nl @ res_nl) / max(nh - 3, 1)), self.torsion_noise_rad)
+                h = 1e-4
+                dcf = x[0] * (shape(c_fit * math.exp(h)) - shape(c_fit * math.exp(-h))) / (2 * h)
+                jm = np.column_stack([shape(c_fit), np.ones(nh), dcf])
+                cov_nl = sigma_nl**2 * np.linalg.pinv(jm.T @ jm)
+                cf_std = c_fit * math.sqrt(max(float(cov_nl[2, 2]), 0.0))  # std of c_f from std of ln c_f
+            else:
+                c_fit = math.nan
+            if ok and cf_std < self.cf_resolution_rel * c_fit:
                 resolved = True
-                s, off, cf = float(x[0]), float(x[1]), float(x[2])
+                s, off, cf = float(x[0]), float(x[1]), c_fit
                 cov_s, cov_off = float(cov_nl[0, 0]), float(cov_nl[1, 1])
                 res = res_nl
                 msg = f"c_f resolved: {cf:.4g} +- {cf_std:.2g} 1/(N*m)"
             else:
                 msg = (
                     f"c_f not resolved by torques {rng[0]:.2f}..{rng[1]:.2f} N*m "
-                    f"(std {cf_std:.2g} vs value {x[2]:.3g}); kept nominal {p0.c_f_per_nm:.4g}"
+                    f"(std {cf_std:.2g} vs value {c_fit:.3g}); kept nominal {p0.c_f_per_nm:.4g}"
                 )
         else:
             msg = f"c_f not fitted: {nh} holds (4 or more needed); kept nominal {p0.c_f_per_nm:.4g}"

@@ -52,8 +52,11 @@ DEFAULT_MOTOR_VELOCITY_CUTOFF_HZ = 200.0
 #: link-side velocity feedback in the analysis.
 DEFAULT_LINK_VELOCITY_CUTOFF_HZ = 50.0
 DEFAULT_VELOCITY_CUTOFF_HZ = DEFAULT_MOTOR_VELOCITY_CUTOFF_HZ
-#: First-order low-pass on the estimated interaction force (METHOD.md 9.3: ~5 Hz).
-DEFAULT_FORCE_CUTOFF_HZ = 5.0
+#: First-order low-pass on the estimated interaction force (METHOD.md 9.3: "near 5 Hz"). 8 Hz:
+#: the intention loop's phase margin at the default human is ~27 deg (5 Hz: ~21 deg,
+#: stability.intention_loop_margins) and in the emulated handshake force and intention errors
+#: were slightly lower; with the RBF weights' leak the faster filter kept the loop bounded.
+DEFAULT_FORCE_CUTOFF_HZ = 8.0
 #: Natural frequency of the critically damped joint-reference filter (METHOD.md 9.3).
 DEFAULT_REFERENCE_OMEGA_RAD_S = 30.0
 

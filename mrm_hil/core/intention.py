@@ -4,14 +4,23 @@ Per task-space axis k an RBF network estimates where the human wants the hand to
 
     l_k          = (f_k / force_scale, (z_k - z0_k) / position_scale, z_dot_k / velocity_scale)
     H_n(l_k)     = exp(-|l_k - c_n|^2 / (2 b^2)),  c_n in {-1, 0, 1}^3 (27 nodes), b = 1.5
-    W_k_dot      = + alpha * f_k * H(l_k)                  (sign corrected, METHOD.md 4.5)
+    W_k_dot      = + alpha * f_k * H(l_k) - leak * W_k      (sign corrected, METHOD.md 4.5; leak below)
     z_Hd_hat_k   = offset_k + W_k . H(l_k),  offset_k = z_k(t0)   (offset form)
 
-f_k is the estimated interaction force (N) after a first-order low-pass (~5 Hz, METHOD.md 9.3),
+f_k is the estimated interaction force (N) after a first-order low-pass (8 Hz, filters.DEFAULT_FORCE_CUTOFF_HZ),
 so alpha is an admittance gain in m/(N*s) per unit of H; the loop's effective admittance is
 alpha_eff = alpha * sum(H^2) (~0.12 m/(N*s) at l = 0 with the defaults), see
 :meth:`IntentionEstimator.effective_admittance` and :func:`mrm_hil.core.stability.intention_loop_margins`.
 The offset form starts the estimate at the hand (W = 0 at t0), not at the base.
+
+Leakage (sigma-modification, a deviation from the paper's pure integral, default 0.5 1/s):
+``W_dot = alpha f H - leak W``. Because f is also an input of H, E[f H_n(f)] is not zero for an
+oscillating force (nodes on the +f side see mostly positive f), so the pure law grows W without
+bound and with it the network's direct feed-through dz_Hd_hat/df = W.dH/df; in the reference
+simulation (emulated plant, hysteresis, 10 % stiffness error) the intention error then grew from
+~5 mm to ~25 mm and the force left the safe band after ~8 s. With the leak W stays bounded; its
+cost is a sustained force of leak*d/alpha_eff (~0.2 N for a 5 cm displaced intention).
+``input_force_cutoff_hz`` optionally low-passes the force the nodes see separately (off).
 
 Holding and freezing (the intention is an integral, so it gets anti-windup too):
 ``update(..., learn=False)`` (e.g. while a joint torque saturates) and ``alpha = 0`` hold the
@@ -61,6 +70,11 @@ class IntentionParams:
     velocity_scale_m_per_s: float = 1.0
     max_offset_m: float = 0.5
     force_cutoff_hz: float = DEFAULT_FORCE_CUTOFF_HZ
+    # force in the RBF's input l (its direct feed-through to z_Hd_hat, METHOD.md 9.3); None: the
+    # same low-passed force as the update law
+    input_force_cutoff_hz: float | None = None
+    # sigma-modification W_dot = alpha f H - leak W: bounds W (see the module docstring)
+    leak_per_s: float = 0.5
     reference_omega_rad_s: float = DEFAULT_REFERENCE_OMEGA_RAD_S
     # orientation axis (3 joints only)
     rotational: bool = False
@@ -77,8 +91,12 @@ class IntentionParams:
             v = getattr(self, name)
             if not (v > 0.0 and math.isfinite(v)):
                 raise ValueError(f"IntentionParams.{name} must be positive, got {v!r}")
+        if self.leak_per_s < 0.0:
+            raise ValueError("IntentionParams.leak_per_s must be >= 0")
         if self.alpha_m_per_n_s < 0.0 or self.alpha_rot_rad_per_nm_s < 0.0:
             raise ValueError("alpha must be >= 0")
+        if self.input_force_cutoff_hz is not None and not self.input_force_cutoff_hz > 0.0:
+            raise ValueError("IntentionParams.input_force_cutoff_hz must be positive or None")
         if len(self.rbf_centres) < 1:
             raise ValueError("rbf_centres needs at least one centre")
 
@@ -130,10 +148,13 @@ class RBFAxis:
         self._rebase = True
         return self.last
 
-    def update(self, f: float, z: float, zd: float, gain: float) -> float:
-        """One step: gain = alpha*dt. Returns z_Hd_hat for this axis."""
+    def update(
+        self, f: float, z: float, zd: float, gain: float, f_input: float | None = None, decay: float = 1.0
+    ) -> float:
+        """One step: gain = alpha*dt; f drives the update, f_input (default f) is the node input;
+        decay = 1 - leak*dt multiplies W (sigma-modification). Returns z_Hd_hat for this axis."""
         sc = self.scales
-        g0 = self._gauss(f * sc[0])
+        g0 = self._gauss((f if f_input is None else f_input) * sc[0])
         g1 = self._gauss((z - self.z0) * sc[1])
         g2 = self._gauss(zd * sc[2])
         ab = [a * b for a in g0 for b in g1]
@@ -146,16 +167,26 @@ class RBFAxis:
             self.offset = self.last - wh
             self._rebase = False
         k = gain * f
-        dk = k * h2
+        dk = k * h2 - (1.0 - decay) * wh
         out = self.offset + wh + dk
         lo = self.z0 - self.max_offset
         hi = self.z0 + self.max_offset
         if lo <= out <= hi or (out > hi and dk < 0.0) or (out < lo and dk > 0.0):
-            if k != 0.0:
+            if decay != 1.0:
+                self.w = [decay * wi + k * hi_ for wi, hi_ in zip(w, h)]
+            elif k != 0.0:
                 self.w = [wi + k * hi_ for wi, hi_ in zip(w, h)]
         else:
-            # at the bound, pushing outward: W stops integrating (anti-windup)
-            out = self.offset + wh
+            # reaching the bound while pushing outward: integrate only up to it (anti-windup)
+            room = (hi if out > hi else lo) - (self.offset + wh)
+            frac = room / dk if (dk != 0.0 and room * dk > 0.0) else 0.0
+            if frac > 0.0:
+                kk = frac * k
+                dec = 1.0 - frac * (1.0 - decay)
+                self.w = [dec * wi + kk * hi_ for wi, hi_ in zip(w, h)]
+                out = self.offset + wh + frac * dk
+            else:
+                out = self.offset + wh
         out = hi if out > hi else (lo if out < lo else out)
         self.last = out
         return out
@@ -203,21 +234,30 @@ class IntentionEstimator:
         return tuple(out)
 
     def update(
-        self, f: Sequence[float], z: Sequence[float], z_dot: Sequence[float], dt_s: float, learn: bool = True
+        self,
+        f: Sequence[float],
+        z: Sequence[float],
+        z_dot: Sequence[float],
+        dt_s: float,
+        learn: bool = True,
+        f_input: Sequence[float] | None = None,
     ) -> tuple[float, ...]:
-        """One period with the filtered force f (task space), hand pose z and velocity z_dot."""
+        """One period with the filtered force f (task space), hand pose z and velocity z_dot;
+        f_input (default f) is the force the nodes see."""
         out = []
         a = self.alpha
+        fi = f if f_input is None else f_input
+        decay = 1.0 - self.params.leak_per_s * dt_s
         for k in range(2):
             ax = self.axes[k]
             if learn and a > 0.0:
-                out.append(ax.update(f[k], z[k], z_dot[k], a * dt_s))
+                out.append(ax.update(f[k], z[k], z_dot[k], a * dt_s, fi[k], decay))
             else:
                 out.append(ax.hold())
         if self.rot_axis is not None:
             ar = self.alpha_rot
             if learn and ar > 0.0:
-                out.append(self.rot_axis.update(f[2], z[2], z_dot[2], ar * dt_s))
+                out.append(self.rot_axis.update(f[2], z[2], z_dot[2], ar * dt_s, fi[2], decay))
             else:
                 out.append(self.rot_axis.hold())
         self.z_hd_hat = tuple(out)
@@ -252,6 +292,10 @@ class IntentionReference:
             raise ValueError("the intention reference needs 2 or 3 joints (J square)")
         self.estimator = IntentionEstimator(params, self.task_dim)
         self.force_filter = LowPassVector(self.task_dim, params.force_cutoff_hz, self.dt_s)
+        self.input_filter = (
+            None if params.input_force_cutoff_hz is None
+            else LowPassVector(self.task_dim, params.input_force_cutoff_hz, self.dt_s)
+        )
         self.ref_filter = CriticalFilter2Vector(self.n, params.reference_omega_rad_s, self.dt_s)
         self.q_target: tuple[float, ...] = (0.0,) * self.n
         self.last: IntentionOutput | None = None
@@ -261,6 +305,8 @@ class IntentionReference:
         z0 = kinematics.forward_kinematics(self.geometry, q0)
         self.estimator.reset(z0)
         self.force_filter.reset()
+        if self.input_filter is not None:
+            self.input_filter.reset()
         self.ref_filter.reset(q0)
         self.q_target = q0
         zero = (0.0,) * self.n
@@ -271,7 +317,8 @@ class IntentionReference:
 
     def update(self, f_ext: Sequence[float], z: Sequence[float], z_dot: Sequence[float], learn: bool = True) -> IntentionOutput:
         ff = self.force_filter.update(f_ext)
-        zh = self.estimator.update(ff, z, z_dot, self.dt_s, learn)
+        fin = None if self.input_filter is None else self.input_filter.update(f_ext)
+        zh = self.estimator.update(ff, z, z_dot, self.dt_s, learn, fin)
         qt = kinematics.inverse_kinematics(self.geometry, zh, self.q_target)
         self.q_target = qt
         qh, qhd, qhdd = self.ref_filter.update(qt)

@@ -41,6 +41,7 @@ class JointCounters:
     consecutive_implausible: int = 0
     implausible_total: int = 0
     saturated_total: int = 0
+    consecutive_mismatch: int = 0
 
 
 @dataclass
@@ -65,10 +66,12 @@ class Supervisor:
         # The most the drive can twist: the torsion at the torque the motor can deliver, with a
         # margin; a larger disagreement between the encoders is a stuck or slipped encoder.
         self.max_torsion_rad = []
+        self.low_stiffness = []
         for j in profile.joints:
             p = compliance.DriveParams(
                 j.gear_ratio, j.drive.k_f0_nm_per_rad, j.drive.c_f_per_nm, j.drive.k_w0_nm_per_rad, j.drive.c_w_per_nm
             )
+            self.low_stiffness.append(compliance.low_torque_stiffness(p))
             self.max_torsion_rad.append(
                 self.s.stuck_torsion_margin * compliance.torsion_from_torque(p, j.gear_ratio * j.torque_limit_nm)
             )
@@ -81,7 +84,8 @@ class Supervisor:
         if c.consecutive_lost > self.s.feedback_loss_limit:
             return Decision(
                 Verdict.stop,
-                f"{self.names[i]}: feedback lost {c.consecutive_lost} cycles in a row (limit {self.s.feedback_loss_limit})",
+                f"{self.names[i]}: no feedback for {c.consecutive_lost} cycles in a row (limit {self.s.feedback_loss_limit}): "
+                "module silent or its commands lost",
             )
         return OK
 
@@ -135,6 +139,26 @@ class Supervisor:
                 f"{self.names[i]}: motor and link encoders disagree by {torsion_rad:+.5f} rad, more than the drive "
                 f"can twist ({self.max_torsion_rad[i]:.5f} rad): stuck or slipped encoder",
             )
+        return OK
+
+    def torque_consistency(self, i: int, torsion_rad: float, motor_torque_nm: float) -> Decision:
+        """The drive's torsion must carry roughly the torque the motor applies (gamma * u, within
+        friction and the rotor's inertial torque). An encoder that freezes or slips while the arm
+        moves breaks this at once; a gravity hold (torsion matching the holding torque) does not."""
+        j = self.profile.joints[i]
+        tau_drive = self.low_stiffness[i] * torsion_rad
+        mismatch = abs(tau_drive - j.gear_ratio * motor_torque_nm)
+        c = self.counters.joints[i]
+        if mismatch > self.s.torque_mismatch_limit_nm:
+            c.consecutive_mismatch += 1
+            if c.consecutive_mismatch >= self.s.torque_mismatch_cycles:
+                return Decision(
+                    Verdict.stop,
+                    f"{self.names[i]}: encoders disagree with the motor torque by {mismatch:.1f} N*m for "
+                    f"{c.consecutive_mismatch} cycles (torsion {torsion_rad:+.2e} rad): stuck or slipped encoder",
+                )
+        else:
+            c.consecutive_mismatch = 0
         return OK
 
     def module_fault(self, i: int, fault_code: int, fault_name: str) -> Decision:

@@ -579,15 +579,18 @@ def intention_loop_margins(
     position_bandwidth_rad_s: float = 60.0,
     delay_s: float = 2e-3,
     include_reference_filter: bool = True,
+    leak_per_s: float = 0.0,
 ) -> IntentionLoopResult:
     """Return ratio of the intention loop, one task axis, continuous-time estimate:
 
-        L(jw) = alpha_eff (G_H + C_H jw)/(jw) * F(jw) * R(jw) * P(jw) * exp(-jw delay)
+        L(jw) = alpha_eff (G_H + C_H jw)/(jw + leak) * F(jw) * R(jw) * P(jw) * exp(-jw delay)
 
     F the first-order force low-pass, R the critically damped reference filter, P the position
-    loop: ``position_loop(freqs_hz)`` if given (e.g. :func:`tracking_response` without its own
-    reference filter, then pass include_reference_filter=False), else a first-order lag at
-    position_bandwidth_rad_s. The RBF's direct feed-through of f (METHOD.md 9.3) is left out.
+    loop: ``position_loop(freqs_hz)`` if given (e.g. :func:`tracking_response`, which contains the
+    reference filter: then pass include_reference_filter=False), else a first-order lag at
+    position_bandwidth_rad_s; ``leak_per_s`` the sigma-modification of the weights. Left out: the
+    RBF's direct feed-through of f, z, z_dot (METHOD.md 9.3), whose gain grows with W (bounded by
+    the leakage), and the compliance of the position loop to the human's force.
     """
     a = alpha_eff_m_per_ns
     gh = human_stiffness_n_per_m
@@ -595,7 +598,7 @@ def intention_loop_margins(
 
     def lfun(w: np.ndarray) -> np.ndarray:
         s = 1j * w
-        val = a * (gh + ch * s) / s / (1 + s / (2 * math.pi * force_cutoff_hz))
+        val = a * (gh + ch * s) / (s + leak_per_s) / (1 + s / (2 * math.pi * force_cutoff_hz))
         if include_reference_filter:
             val = val * (reference_omega_rad_s / (s + reference_omega_rad_s)) ** 2
         if position_loop is None:

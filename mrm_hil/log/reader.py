@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import io
 import json
+import operator
 import os
 import struct
 import zlib
@@ -348,54 +349,55 @@ class LogFile:
     def messages(self, topic: str) -> Iterator[dict[str, Any]]:
         """Decoded records in file (write) order: {"log_time_ns": t, field: value, ...};
         repeated fields as lists."""
-        fields_of: dict[int, list[tuple[str, bool]]] = {}
+        for _cid, t, names, reps, row in self._rows(topic):
+            rec: dict[str, Any] = {"log_time_ns": t}
+            for name, rep, v in zip(names, reps, row):
+                rec[name] = list(v) if rep else v
+            yield rec
+
+    def _rows(self, topic: str) -> Iterator[tuple[int, int, tuple[str, ...], tuple[bool, ...], tuple[Any, ...]]]:
+        """(channel id, log time, field names, repeated flags, field values) per message."""
+        shapes: dict[int, tuple[Any, tuple[str, ...], tuple[bool, ...], Any]] = {}
         for cid, t, data in self.raw_messages(topic):
-            cls = self._class(cid)
-            fields = fields_of.get(cid)
-            if fields is None:
-                fields = [(fd.name, _is_repeated(fd)) for fd in cls.DESCRIPTOR.fields]
-                fields_of[cid] = fields
+            shape = shapes.get(cid)
+            if shape is None:
+                cls = self._class(cid)
+                fds = list(cls.DESCRIPTOR.fields)
+                names = tuple(fd.name for fd in fds)
+                shape = (cls, names, tuple(_is_repeated(fd) for fd in fds), operator.attrgetter(*names))
+                shapes[cid] = shape
+            cls, names, reps, getter = shape
             try:
                 msg = cls.FromString(data)
             except Exception as e:
                 raise LogError(f"{self.path}: a {topic} message at log time {t} does not decode ({e})") from e
-            rec: dict[str, Any] = {"log_time_ns": t}
-            for name, rep in fields:
-                v = getattr(msg, name)
-                rec[name] = list(v) if rep else v
-            yield rec
+            row = getter(msg)
+            yield cid, t, names, reps, row if len(names) > 1 else (row,)
 
     def columns(self, topic: str) -> dict[str, Any]:
         """Every field of a topic as a numpy array: scalars 1-D (n,), repeated fields 2-D
         (n, size) (a 1-D object array of lists if their lengths vary); strings and bytes as
         object arrays; plus "log_time_ns" (int64)."""
+        import numpy as np
+
         kinds: dict[str, tuple[str, bool, int]] = {}
         try:
             rt = self.record_type(topic)
             kinds = {f.name: (f.kind, f.repeated, f.size) for f in rt.fields}
         except LogError:
             pass
-        cols: dict[str, list[Any]] = {"log_time_ns": []}
-        first = True
-        for rec in self.messages(topic):
-            if first:
-                for name in rec:
-                    cols.setdefault(name, [])
-                first = False
-            for name, v in rec.items():
-                cols[name].append(v)
-        if first:  # no messages: typed empty columns from the declaration
-            for name, (kind, rep, size) in kinds.items():
-                cols[name] = []
-        import numpy as np
-
-        out: dict[str, Any] = {"log_time_ns": np.asarray(cols.pop("log_time_ns"), dtype=np.int64)}
-        for name, values in cols.items():
-            kind, rep, size = kinds.get(name, ("", False, 0))
-            dtype = _DTYPES.get(kind)
-            if values and isinstance(values[0], list):
-                rep = True
-            out[name] = _column(values, dtype, rep, size)
+        times: list[int] = []
+        rows: list[tuple[Any, ...]] = []
+        names: tuple[str, ...] = tuple(kinds)
+        reps: tuple[bool, ...] = tuple(k[1] for k in kinds.values())
+        for _cid, t, names, reps, row in self._rows(topic):
+            times.append(t)
+            rows.append(row)
+        out: dict[str, Any] = {"log_time_ns": np.asarray(times, dtype=np.int64)}
+        for i, (name, rep) in enumerate(zip(names, reps)):
+            kind, _rep, size = kinds.get(name, ("", rep, 0))
+            values = [list(r[i]) for r in rows] if rep else [r[i] for r in rows]
+            out[name] = _column(values, _DTYPES.get(kind), rep, size)
         return out
 
 

@@ -1,44 +1,54 @@
 """MCAP session log writers: the control thread never touches MCAP or protobuf.
 
-:class:`LogWriter` (production) splits the work in two:
+:class:`LogWriter` (production) splits the work three ways:
 
-* the calling (control) thread: ``write(topic, log_time_ns, values)`` appends a tuple to a local
-  batch (~0.3 us). Every ``batch_max_records`` records, or once the log time has advanced by
-  ``batch_interval_ns`` (10 ms) since the batch's first record, the batch is pickled and written
-  to a pipe with one non-blocking ``writev`` (~30 us for a 10 ms batch of a 2-joint session,
-  i.e. ~3 us a cycle amortized). The channel is bounded (in-flight batches and bytes, checked
-  against counters the writer process publishes in shared memory): if it is full the batch is
-  dropped and its records counted in ``dropped_records``; the next batch that gets through tells
-  the writer process, which writes an ``/events`` record (kind ``log_drop``). Never blocks, never
-  silent.
-* a writer process (multiprocessing, ``spawn`` by default) encodes protobuf, builds MCAP chunks
-  (<= ``chunk_size_bytes``, finished early once ``flush_interval_ns`` of log or wall time has
-  passed) and hands every finished chunk to the OS at once. It notices the death of its producer
-  (EOF on the pipe, or its parent pid changing) and finishes the file by itself, with
-  ``log.producer_lost = "true"`` in the end metadata: a SIGKILLed runtime loses only its local
-  batch (<= 10 ms); the bytes already in the pipe survive the producer and are written.
+* the calling (control) thread: ``write(topic, log_time_ns, values)`` appends a tuple to a
+  deque (~0.3 us). Once the log time has advanced by ``batch_interval_ns`` (10 ms), or
+  ``batch_max_records`` records are waiting, it wakes the sender thread (a SimpleQueue put).
+* a sender thread in the same process: drains the deque, pickles frames of at most
+  ``batch_max_records`` records (~25 us for 10 ms of a 2-joint session) and writes each with
+  one non-blocking ``writev`` into a pipe. It runs while the control thread sleeps until its next
+  deadline, so the pickling costs the control loop nothing in real time. The channel is
+  bounded (frames in flight and bytes, checked against counters the writer process publishes in
+  shared memory): if it is full the frame is dropped and its records counted in
+  ``dropped_records``; the next frame that gets through tells the writer process, which writes
+  an ``/events`` record (kind ``log_drop``). Never blocks, never silent. (``on_full="block"``
+  waits instead, for lock-step runs.)
+* a writer process (a fresh interpreter started with subprocess, holding only its own pipe
+  ends) encodes protobuf, builds MCAP chunks (<= ``chunk_size_bytes``, finished early once
+  ``flush_interval_ns`` of log or wall time has passed) and hands every finished chunk to the OS
+  at once. It notices the death of its producer (EOF on the pipe, or its parent pid changing) and
+  finishes the file by itself, with ``log.producer_lost = "true"`` in the end metadata: a
+  SIGKILLed runtime loses only what had not reached the pipe (<= one batch interval, 10 ms);
+  bytes already in the pipe survive the producer and are written.
 
 :class:`InlineLogWriter` has the same API and does everything in the calling thread (tests,
 tools, comparisons).
 
 File layout: Header, Metadata "mrm_hil" (the session: caller's keys plus ``log.*`` keys holding the
-record descriptions and units as JSON), the attachments, then chunks (schemas and channels in the
-first one), then Metadata "mrm_hil.end" (counts, end reason, the caller's final keys), then the
-summary (schemas, channels, statistics, chunk/attachment/metadata indexes) and the footer.
+record descriptions and units as JSON), the attachments, the schemas (protobuf
+FileDescriptorSets) and channels, then chunks with their message indexes, then Metadata
+"mrm_hil.end" (counts, end reason, the caller's final keys), then the summary (schemas,
+channels, statistics, chunk/attachment/metadata indexes), summary offsets and the footer.
 """
 
 from __future__ import annotations
 
 import atexit
+import collections
+import ctypes
 import json
-import multiprocessing as mp
-import multiprocessing.connection
+import mmap
 import operator
 import os
 import pickle
+import queue
 import select
 import signal
 import struct
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 import weakref
@@ -46,7 +56,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
-
 import zlib
 from array import array
 
@@ -232,9 +241,6 @@ def _os_reason(e: OSError) -> str:
 
 
 # --------------------------------------------------------------------------------------------
-# the MCAP side: protobuf encoding and chunking (writer process, or InlineLogWriter's thread)
-
-# --------------------------------------------------------------------------------------------
 # a small chunked MCAP writer. mcap.writer.Writer spends ~4 us of Python per message (a record
 # builder call per field); here a message is one struct.pack into the open chunk, and the other
 # records (few) are written with mcap's own record classes. Layout as the MCAP spec gives it.
@@ -244,13 +250,14 @@ _MSG_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, seque
 _MSG_FIXED = 2 + 4 + 8 + 8
 _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
 _INDEX_HEAD = struct.Struct("<BQHI")  # opcode, length, channel id, records byte length
+_BIG_ENDIAN = sys.byteorder != "little"
 
 
 def _compressor(name: str) -> Any:
     if name == "zstd":
         import zstandard
 
-        return zstandard.ZstdCompressor(level=3).compress
+        return zstandard.ZstdCompressor(level=1).compress  # ratio of level 3 within 1 %, 30 % faster (bench_log)
     if name == "lz4":
         import lz4.frame
 
@@ -390,6 +397,8 @@ class _McapFile:
             n = len(idx) // 2
             self._counts[cid] = self._counts.get(cid, 0) + n
             self._message_count += n
+            if _BIG_ENDIAN:  # MCAP is little-endian
+                idx.byteswap()
             rec = _INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 2 + 4 + 16 * n, cid, 16 * n) + idx.tobytes()
             offsets[cid] = pos
             pos += len(rec)
@@ -468,6 +477,10 @@ class _McapFile:
         self._f.flush()
 
 
+# --------------------------------------------------------------------------------------------
+# the MCAP side: protobuf encoding and chunking (writer process, or InlineLogWriter's thread)
+
+
 class _BadRecord(Exception):
     pass
 
@@ -486,20 +499,20 @@ class _Encoder:
         self.seq = 0
 
     def encode(self, values: tuple[Any, ...]) -> bytes:
-        if len(values) != self.n:
-            raise _BadRecord(f"{self.topic}: {len(values)} values for {self.n} fields")
-        kw = dict(zip(self.names, values))
-        for i in self.bytes_idx:
-            v = values[i]
-            if isinstance(v, (bytearray, memoryview)):
-                kw[self.names[i]] = bytes(v)
-        for i, size in self.sized:
-            if len(values[i]) != size:
-                raise _BadRecord(f"{self.topic}.{self.names[i]}: {len(values[i])} values, expected {size}")
         try:
+            if len(values) != self.n:
+                raise _BadRecord(f"{self.topic}: {len(values)} values for {self.n} fields")
+            kw = dict(zip(self.names, values))
+            for i in self.bytes_idx:
+                v = values[i]
+                if isinstance(v, (bytearray, memoryview)):
+                    kw[self.names[i]] = bytes(v)
+            for i, size in self.sized:
+                if len(values[i]) != size:
+                    raise _BadRecord(f"{self.topic}.{self.names[i]}: {len(values[i])} values, expected {size}")
             return self.cls(**kw).SerializeToString()
-        except (TypeError, ValueError, OverflowError) as e:
-            raise _BadRecord(f"{self.topic}: {e}") from None
+        except (TypeError, ValueError, OverflowError, AttributeError) as e:
+            raise _BadRecord(f"{self.topic}: {type(e).__name__}: {e}"[:500]) from None
 
 
 class _Sink:
@@ -566,6 +579,8 @@ class _Sink:
     def add_reporting(self, ti: int, t: Any, values: tuple[Any, ...]) -> None:
         """add(), but a bad record is counted and reported on /events instead of raised."""
         try:
+            if values.__class__ is str:  # the producer could not serialize it; says why
+                raise _BadRecord(f"{self.spec.topics[ti] if 0 <= ti < len(self.spec.topics) else ti}: {values}")
             self.add(ti, t, values)
         except _BadRecord as e:
             self.bad_records += 1
@@ -574,13 +589,18 @@ class _Sink:
                 self.event(t, "log_bad_record", f"record not written: {e}{more}")
 
     def event(self, t: Any, kind: str, message: str) -> None:
+        """An /events record from the log itself (source "log")."""
         try:
             t = operator.index(t)
             if not 0 <= t < 1 << 64:
                 raise TypeError
         except TypeError:
             t = self._last_t
-        self.add(self._events_ti, t, (t, kind, "log", message, ""))
+        message = message[:1000].encode("utf-8", "replace").decode("utf-8")
+        try:
+            self.add(self._events_ti, t, (t, kind, "log", message, ""))
+        except _BadRecord:  # pragma: no cover - only strings and an int
+            pass
 
     def note_dropped(self, dropped_total: int, t_first: int, t_last: int) -> None:
         """The producer says it has dropped dropped_total records so far: report the news."""
@@ -734,8 +754,9 @@ class InlineLogWriter:
     def summary(self) -> LogSummary | None:
         return self._summary
 
-    def close(self, final_metadata: Mapping[str, str] | None = None) -> LogSummary:
-        """Finish the file (idempotent: a second call returns the first summary)."""
+    def close(self, final_metadata: Mapping[str, str] | None = None, timeout_s: float = 60.0) -> LogSummary:
+        """Finish the file (idempotent: a second call returns the first summary). timeout_s is
+        accepted for parity with LogWriter.close and not needed here."""
         if self._summary is not None:
             return self._summary
         if self._closed:
@@ -744,7 +765,6 @@ class InlineLogWriter:
         self._closed = True
         self._topic_info = {}
         self._summary = self._sink.finish("closed", final)
-        self._topic_info = {}
         return self._summary
 
     def __enter__(self) -> InlineLogWriter:
@@ -779,10 +799,22 @@ def _close_on_exit(writer: Any, exc_type: Any, exc: BaseException | None) -> Non
 _KIND_BATCH = 1
 _KIND_CLOSE = 2
 _FRAME = struct.Struct("<II")  # payload length, kind
+_COUNTERS = struct.Struct("<QQ")  # bytes, batches the writer process has taken in
 _PAGE = 4096
 _F_SETPIPE_SZ = 1031
 _F_GETPIPE_SZ = 1032
 _WANTED_PIPE_BYTES = 1 << 20
+_WAKE_DATA = 1
+_WAKE_STOP = 2
+
+# The writer process is a fresh interpreter started with subprocess, given exactly its three
+# file descriptors. Unlike multiprocessing's spawn it does not re-run the parent's __main__
+# module (no `if __name__ == "__main__"` guard needed, no CLI imports repeated), and unlike fork
+# it is safe with threads and inherits no other descriptor, so EOF on its pipe means what it says.
+_CHILD_CODE = (
+    "import sys, json; sys.path[:0] = json.loads(sys.stdin.buffer.readline()); "
+    "from mrm_hil.log.writer import _child_main; _child_main()"
+)
 
 _LIVE: weakref.WeakSet[LogWriter] = weakref.WeakSet()
 
@@ -802,10 +834,10 @@ class LogWriter:
     max_inflight_batches: bound of the channel (batches sent, not yet written).
     on_full: "drop" (default, real time: drop the batch, count it, report it) or "block" (lock-step:
         wait for room, so that a session faster than the writer still logs every record).
-    start_method: "spawn" (default: safe with threads; ~80 ms to start) or "fork" (~2 ms; only
-        before any other thread exists, and only on Linux/macOS).
-    start_timeout_s: how long construction waits for the writer process to be ready.
+    start_timeout_s: how long construction waits for the writer process to be ready (~0.1 s).
 
+    Thread safety: write() may be called from several threads (a deque append is atomic);
+    close() blocks and must not be called from a signal handler (set a flag, close from the loop).
     ``write()`` keeps references to the values until the batch is sent (<= batch_interval_ns of
     log time): pass tuples or fresh lists, never a buffer you mutate afterwards.
     """
@@ -824,30 +856,32 @@ class LogWriter:
         batch_max_records: int = DEFAULT_BATCH_MAX_RECORDS,
         max_inflight_batches: int = DEFAULT_MAX_INFLIGHT_BATCHES,
         on_full: Literal["drop", "block"] = "drop",
-        start_method: Literal["spawn", "fork"] = "spawn",
         start_timeout_s: float = 30.0,
     ) -> None:
-        spec = _make_spec(path, record_types, metadata, attachments, chunk_size_bytes, compression, flush_interval_ns)
-        self.path = spec.path
+        spec = _make_spec(
+            os.path.abspath(os.fspath(path)), record_types, metadata, attachments,
+            chunk_size_bytes, compression, flush_interval_ns,
+        )
+        self.path = os.fspath(path)
         self._batch_ns = _check_int("batch_interval_ns", batch_interval_ns, 1)
         self._batch_max = _check_int("batch_max_records", batch_max_records, 1)
         max_inflight = _check_int("max_inflight_batches", max_inflight_batches, 1)
         if on_full not in ("drop", "block"):
             raise LogError(f"log writer: on_full must be 'drop' or 'block', got {on_full!r}")
         self._block = on_full == "block"
-        if start_method not in ("spawn", "fork"):
-            raise LogError(f"log writer: start_method must be 'spawn' or 'fork', got {start_method!r}")
         # fail at construction if the file cannot be created (the writer process recreates it)
         try:
             with open(spec.path, "wb"):
                 pass
         except OSError as e:
-            raise LogError(f"cannot create log {spec.path}: {_os_reason(e)}") from e
+            raise LogError(f"cannot create log {self.path}: {_os_reason(e)}") from e
 
         self._topics = spec.topics
         self._topic_info = {t: (i, len(rt.fields)) for i, (t, rt) in enumerate(zip(spec.topics, spec.types))}
-        self._lock = threading.Lock()
-        self._batch: list[tuple[int, int, tuple[Any, ...]]] = []
+        self._buf: collections.deque[tuple[int, int, tuple[Any, ...]]] = collections.deque()
+        self._wake: queue.SimpleQueue[int] = queue.SimpleQueue()
+        self._block_records = 8 * self._batch_max
+        self._close_deadline = float("inf")
         self._batch_t0 = 0
         self._dropped = 0
         self._unreported = 0
@@ -860,51 +894,74 @@ class LogWriter:
         self._close_error: LogError | None = None
         self._closed = False
         self._owner_pid = os.getpid()
-
-        ctx = mp.get_context(start_method)
-        data_r, data_w = ctx.Pipe(duplex=False)
-        res_r, res_w = ctx.Pipe(duplex=False)
-        self._consumed = ctx.RawArray("Q", 2)  # bytes, batches the writer process has taken in
-        close_in_child: list[int] = []
-        if start_method == "fork":  # the child must not hold any producer's write end
-            close_in_child = [data_w.fileno(), res_r.fileno()]
-            for other in list(_LIVE):
-                close_in_child.extend(other._child_must_close())
-        self._proc = ctx.Process(
-            target=_writer_main,
-            args=(spec, data_r, res_w, self._consumed, os.getpid(), close_in_child),
-            name=f"mrm-hil-log:{Path(spec.path).name}",
-            daemon=False,
-        )
-        try:
-            self._proc.start()
-        except OSError as e:
-            raise LogError(f"log {spec.path}: cannot start the writer process: {_os_reason(e)}") from e
-        data_r.close()
-        res_w.close()
-        self._data = data_w
-        self._res = res_r
-        self._fd = data_w.fileno()
-        ok = False
-        try:
-            if not res_r.poll(start_timeout_s):
-                raise LogError(f"log {spec.path}: writer process not ready after {start_timeout_s} s")
-            msg = res_r.recv()
-            if msg[0] != "ready":
-                raise LogError(msg[1])
-            ok = True
-        except (EOFError, OSError) as e:
-            raise LogError(f"log {spec.path}: writer process died at start (exit code {self._proc.exitcode})") from e
-        finally:
-            if not ok:
-                self._kill_child()
-        self.writer_pid: int = msg[1]
+        self._fd = -1
+        self._res_fd = -1
+        self._res_buf = bytearray()
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._start_child(spec, start_timeout_s)
         capacity = _grow_pipe(self._fd)
         os.set_blocking(self._fd, False)
         # a write into a pipe can waste up to a page per write; keep that much room spare
         self._max_inflight = max(1, min(max_inflight, capacity // (4 * _PAGE)))
         self._budget = capacity - (self._max_inflight + 2) * _PAGE
+        self._sender = threading.Thread(
+            target=self._send_loop, name=f"mrm-hil-log-sender:{Path(self.path).name}", daemon=True
+        )
+        self._sender.start()
         _LIVE.add(self)
+
+    def _start_child(self, spec: _Spec, timeout_s: float) -> None:
+        if not sys.executable:
+            raise LogError(f"log {self.path}: no Python executable to start the writer process")
+        data_r, data_w = os.pipe()
+        res_r, res_w = os.pipe()
+        counters = tempfile.TemporaryFile()  # noqa: SIM115 - mapped, closed with the writer
+        try:
+            os.ftruncate(counters.fileno(), _PAGE)
+            self._counters_map = mmap.mmap(counters.fileno(), _PAGE)
+            self._consumed = (ctypes.c_uint64 * 2).from_buffer(self._counters_map)
+            boot = pickle.dumps(
+                {"spec": spec, "data": data_r, "result": res_w, "counters": counters.fileno(), "parent": os.getpid()}
+            )
+            paths = [os.path.abspath(p) if p else os.getcwd() for p in sys.path]
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", _CHILD_CODE],
+                stdin=subprocess.PIPE,
+                pass_fds=(data_r, res_w, counters.fileno()),
+                close_fds=True,
+            )
+            assert self._proc.stdin is not None
+            self._proc.stdin.write(json.dumps(paths).encode() + b"\n" + boot)
+            self._proc.stdin.close()
+        except OSError as e:
+            self._kill_child()
+            for fd in (data_r, data_w, res_r, res_w):
+                os.close(fd)
+            counters.close()
+            raise LogError(f"log {self.path}: cannot start the writer process: {_os_reason(e)}") from e
+        os.close(data_r)
+        os.close(res_w)
+        counters.close()  # the mapping stays valid
+        self._fd = data_w
+        self._res_fd = res_r
+        msg = self._recv_result(timeout_s)
+        if msg is None or msg[0] != "ready":
+            if msg is None:
+                try:
+                    code = self._proc.wait(1.0)
+                except subprocess.TimeoutExpired:
+                    code = None
+                why = (
+                    f"exited with code {code} at start" if code is not None else f"not ready after {timeout_s} s"
+                )
+                err = LogError(f"log {self.path}: the writer process {why}")
+            else:
+                err = LogError(msg[1])
+            self._kill_child()
+            os.close(self._fd)
+            os.close(self._res_fd)
+            raise err
+        self.writer_pid: int = self._proc.pid
 
     # ---- control thread
 
@@ -913,32 +970,39 @@ class LogWriter:
         return self._topics
 
     def write(self, topic: str, log_time_ns: int, values: tuple[Any, ...]) -> None:
-        """Log one record (values in field order). Cheap; never blocks; never raises for a full
-        channel (the batch is dropped and counted). LogError for an unknown topic, a wrong
-        number of values, or once the writer process is gone."""
+        """Log one record (values in field order): one deque append (~0.3 us); once per batch
+        interval also a wake-up of the sender thread. Never blocks (unless on_full="block").
+        LogError for an unknown topic, a wrong number of values, or once the log has failed."""
         info = self._topic_info.get(topic)
         if info is None:
             raise _unknown_topic(self.path, topic, self._closed)
         if len(values) != info[1]:
             raise LogError(f"log {self.path}: {topic} takes {info[1]} values, got {len(values)}")
-        with self._lock:
-            batch = self._batch
-            batch.append((info[0], log_time_ns, values))
-            if len(batch) == 1:
-                self._batch_t0 = log_time_ns
-            elif len(batch) >= self._batch_max or log_time_ns - self._batch_t0 >= self._batch_ns:
-                self._send_batch()
+        buf = self._buf
+        buf.append((info[0], log_time_ns, values))
+        if log_time_ns - self._batch_t0 >= self._batch_ns or len(buf) >= self._batch_max:
+            self._hand_over(log_time_ns)
+
+    def _hand_over(self, log_time_ns: int) -> None:
+        self._batch_t0 = log_time_ns
+        if self._failed is not None:
+            raise self._failed
+        if os.getpid() != self._owner_pid:
+            raise LogError(f"log {self.path}: written from a forked child; only the process that opened it may")
+        if self._block:
+            while len(self._buf) > self._block_records and self._failed is None and self._sender.is_alive():
+                time.sleep(0.0002)  # lock-step: let the sender catch up
+        self._wake.put(_WAKE_DATA)
 
     def event(self, log_time_ns: int, kind: str, source: str, message: str, state: str = "") -> None:
         """Convenience: one /events record."""
         self.write(TOPIC_EVENTS, log_time_ns, (log_time_ns, kind, source, message, state))
 
     def flush(self) -> None:
-        """Hand the local batch over now (non-blocking; dropped and counted if the channel is
-        full). The writer process then writes it into the open chunk."""
-        with self._lock:
-            if self._batch and not self._closed:
-                self._send_batch()
+        """Hand everything written so far to the sender thread now (it sends without blocking;
+        a full channel drops and counts, as always)."""
+        if not self._closed:
+            self._hand_over(self._batch_t0)
 
     @property
     def dropped_records(self) -> int:
@@ -956,44 +1020,88 @@ class LogWriter:
 
     @property
     def in_flight_batches(self) -> int:
+        """Frames in the pipe or in the writer process, not yet written."""
         return self._sent_batches - self._consumed[1]
 
-    def _pickle_batch(self, batch: list[tuple[int, int, tuple[Any, ...]]]) -> bytes:
+    # ---- sender thread: pickles what write() queued and puts it into the pipe
+
+    def _send_loop(self) -> None:
+        wake = self._wake
         try:
-            return pickle.dumps((self._dropped, self._drop_t0, self._drop_t1, batch), 5)
-        except Exception as e:
-            self._count_dropped(batch)
-            raise LogError(f"log {self.path}: a record cannot be serialized ({e}); {len(batch)} records dropped") from e
+            while True:
+                item = wake.get()  # sleeps without the GIL
+                stop = item == _WAKE_STOP
+                while True:  # one drain for all wake-ups so far
+                    try:
+                        stop = wake.get_nowait() == _WAKE_STOP or stop
+                    except queue.Empty:
+                        break
+                self._drain(self._close_deadline if stop else None)
+                if stop:
+                    return
+        except LogError as e:
+            self._failed = e
+        except BaseException as e:  # never die silently
+            self._failed = LogError(f"log {self.path}: sender thread failed: {type(e).__name__}: {e}")
 
-    def _send_batch(self) -> None:  # holds the lock
-        if os.getpid() != self._owner_pid:
-            raise LogError(f"log {self.path}: written from a forked child; only the process that opened it may")
-        batch = self._batch
-        self._batch = []
-        payload = self._pickle_batch(batch)
-        if self._try_send(_KIND_BATCH, payload):
-            return
-        if self._block and self._send_waiting(_KIND_BATCH, payload, float("inf")):
-            return
-        self._count_dropped(batch)
+    def _drain(self, deadline: float | None) -> None:
+        """Send everything queued, in frames of at most batch_max_records records. deadline:
+        None = real time (drop a frame the channel has no room for); else wait until then."""
+        buf = self._buf
+        pop = buf.popleft
+        may_drop = deadline is None and not self._block
+        while buf:
+            records: list[tuple[int, int, Any]] = []
+            try:
+                for _ in range(self._batch_max):
+                    records.append(pop())
+            except IndexError:
+                pass
+            if may_drop and self._sent_batches - self._consumed[1] >= self._max_inflight:
+                self._count_dropped(records)  # no room: do not even pickle it
+                continue
+            payload = self._pickle_records(records)
+            if self._try_send(_KIND_BATCH, payload):
+                continue
+            if deadline is None and self._block:
+                deadline = float("inf")
+            if deadline is not None and self._send_waiting(_KIND_BATCH, payload, deadline):
+                continue
+            self._count_dropped(records)
 
-    def _count_dropped(self, batch: list[tuple[int, int, tuple[Any, ...]]]) -> None:
+    def _pickle_records(self, records: list[tuple[int, int, Any]]) -> bytes:
+        head = (self._dropped, self._drop_t0, self._drop_t1)
+        try:
+            return pickle.dumps((*head, records), 5)
+        except Exception:
+            # a value that cannot be pickled: send the others, and a marker the writer
+            # process turns into a counted, reported bad record
+            fixed = []
+            for ti, t, values in records:
+                try:
+                    pickle.dumps(values, 5)
+                except Exception as e:
+                    values = f"value not serializable: {type(e).__name__}: {e}"
+                fixed.append((ti, t, values))
+            return pickle.dumps((*head, fixed), 5)
+
+    def _count_dropped(self, records: list[tuple[int, int, Any]]) -> None:
         if self._unreported == 0:  # log-time range of the drops the writer has not heard of yet
-            self._drop_t0 = batch[0][1]
-        self._drop_t1 = batch[-1][1]
-        self._unreported += len(batch)
-        self._dropped += len(batch)
+            self._drop_t0 = records[0][1]
+        self._drop_t1 = records[-1][1]
+        self._unreported += len(records)
+        self._dropped += len(records)
 
     def _try_send(self, kind: int, payload: bytes) -> bool:
         """One non-blocking frame write; False if the channel has no room (nothing written)."""
-        if self._failed is not None:
-            raise self._failed
         n = _FRAME.size + len(payload)
         consumed = self._consumed
         if (
             self._sent_batches - consumed[1] >= self._max_inflight
             or self._sent_bytes - consumed[0] + n > self._budget
         ):
+            if n > self._budget:
+                raise LogError(f"log {self.path}: a batch of {n} bytes exceeds the channel ({self._budget} bytes)")
             return False
         header = _FRAME.pack(len(payload), kind)
         try:
@@ -1001,8 +1109,7 @@ class LogWriter:
         except BlockingIOError:
             return False
         except OSError as e:  # BrokenPipeError: the writer process is gone
-            self._failed = LogError(f"log {self.path}: the writer process is gone ({self._child_reason(e)})")
-            raise self._failed from e
+            raise LogError(f"log {self.path}: the writer process is gone ({self._child_reason()})") from e
         if done < n:  # cannot happen within the budget; finish the frame rather than corrupt it
             self._write_rest(memoryview(header + payload)[done:])
         self._sent_bytes += n
@@ -1015,43 +1122,69 @@ class LogWriter:
         while rest:
             left = deadline - time.monotonic()
             if left <= 0 or not select.select([], [self._fd], [], left)[1]:
-                self._failed = LogError(f"log {self.path}: the writer process stopped reading (channel stuck)")
-                raise self._failed
+                raise LogError(f"log {self.path}: the writer process stopped reading (channel stuck)")
             try:
-                rest = rest[os.write(self._fd, rest):]
+                rest = rest[os.write(self._fd, rest) :]
             except BlockingIOError:
                 continue
             except OSError as e:
-                self._failed = LogError(f"log {self.path}: the writer process is gone ({self._child_reason(e)})")
-                raise self._failed from e
+                raise LogError(f"log {self.path}: the writer process is gone ({self._child_reason()})") from e
 
     def _send_waiting(self, kind: int, payload: bytes, deadline: float) -> bool:
         while True:
             if self._try_send(kind, payload):
                 return True
-            if time.monotonic() >= deadline or not self._proc.is_alive():
+            if time.monotonic() >= deadline or self._proc is None or self._proc.poll() is not None:
                 return False
             time.sleep(0.0002)
 
-    def _child_reason(self, e: BaseException | None = None) -> str:
+    # ---- results from the writer process (small pickled frames on a second pipe)
+
+    def _recv_result(self, timeout_s: float) -> Any:
+        deadline = time.monotonic() + timeout_s
+        buf = self._res_buf
+        while True:
+            if len(buf) >= _FRAME.size:
+                length, _kind = _FRAME.unpack_from(buf, 0)
+                if len(buf) >= _FRAME.size + length:
+                    msg = pickle.loads(bytes(buf[_FRAME.size : _FRAME.size + length]))
+                    del buf[: _FRAME.size + length]
+                    return msg
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([self._res_fd], [], [], left)[0]:
+                return None
+            try:
+                chunk = os.read(self._res_fd, 65536)
+            except OSError:
+                return None
+            if not chunk:
+                return None  # the writer process closed its end (exited)
+            buf += chunk
+
+    def _child_reason(self) -> str:
+        msg = None
         try:
-            if self._res.poll(0.5):
-                msg = self._res.recv()
-                if msg[0] == "error":
-                    return msg[1]
-        except (EOFError, OSError):
+            msg = self._recv_result(0.5)
+        except Exception:
             pass
-        self._proc.join(0.5)
-        code = self._proc.exitcode
-        return f"exit code {code}" if code is not None else (str(e) if e else "no answer")
+        if msg is not None and msg[0] == "error":
+            return msg[1]
+        code = None
+        if self._proc is not None:
+            try:
+                code = self._proc.wait(0.5)
+            except subprocess.TimeoutExpired:
+                pass
+        return f"exit code {code}" if code is not None else "no answer"
 
     # ---- end of session
 
     def close(self, final_metadata: Mapping[str, str] | None = None, timeout_s: float = 60.0) -> LogSummary:
         """Send what is left, let the writer process write "mrm_hil.end" (counts, end reason,
         plus final_metadata) and the summary, and wait for it. Idempotent: later calls return
-        the first summary. Not for the control thread (it blocks, up to timeout_s).
-        LogError if the writer process failed (the file is then readable as a stream)."""
+        the first summary (or raise the first error). Blocks (up to timeout_s): not for the
+        control loop, and not from a signal handler. LogError if the writer process failed
+        (the file is then readable as a stream up to its last chunk)."""
         return self._close(final_metadata, timeout_s, "closed")
 
     def _close(self, final_metadata: Mapping[str, str] | None, timeout_s: float, reason: str) -> LogSummary:
@@ -1060,80 +1193,64 @@ class LogWriter:
         if os.getpid() != self._owner_pid:
             raise LogError(f"log {self.path}: close() called in a forked child; only the process that opened it may")
         final = _check_str_map(f"log {self.path}: final_metadata", final_metadata)
+        self._closed = True
         deadline = time.monotonic() + timeout_s
-        # a plain lock: close() from a signal handler that interrupted write() would deadlock
-        if not self._lock.acquire(timeout=5.0):
-            raise LogError(f"log {self.path}: close() cannot take the writer lock (called from a signal handler?)")
         try:
-            if self._closed:
-                return self._closed_result()
-            self._closed = True
-            try:
-                if self._batch:
-                    batch = self._batch
-                    self._batch = []
-                    try:
-                        payload: bytes | None = self._pickle_batch(batch)
-                    except LogError:
-                        payload = None  # counted as dropped; the end record says so
-                    if payload is not None and not self._send_waiting(_KIND_BATCH, payload, deadline):
-                        self._count_dropped(batch)
-                payload = pickle.dumps((self._dropped, self._drop_t0, self._drop_t1, reason, final), 5)
-                if not self._send_waiting(_KIND_CLOSE, payload, deadline):
-                    raise LogError(f"log {self.path}: the writer process did not take the close request")
-                msg = None
-                left = max(0.0, deadline - time.monotonic())
-                if self._res.poll(left):
-                    msg = self._res.recv()
-                if msg is None:
-                    raise LogError(f"log {self.path}: the writer process did not finish within {timeout_s} s")
-                if msg[0] != "done":
-                    raise LogError(msg[1])
-                self._summary = msg[1]
-            except (EOFError, OSError) as e:
-                self._close_error = LogError(
-                    f"log {self.path}: the writer process died while closing ({self._child_reason(e)})"
-                )
-                raise self._close_error from e
-            except LogError as e:
-                self._close_error = e
-                raise
-            finally:
-                self._teardown(kill=self._summary is None)
+            self._close_deadline = deadline
+            self._wake.put(_WAKE_STOP)  # the sender drains everything, waiting for room
+            self._sender.join(max(0.0, deadline - time.monotonic()))
+            if self._sender.is_alive():
+                raise LogError(f"log {self.path}: the sender thread did not finish within {timeout_s} s")
+            if self._failed is not None and self._proc is not None and self._proc.poll() is not None:
+                raise self._failed  # the writer process is gone: nothing can finish the file
+            payload = pickle.dumps((self._dropped, self._drop_t0, self._drop_t1, reason, final), 5)
+            if not self._send_waiting(_KIND_CLOSE, payload, deadline):
+                raise LogError(f"log {self.path}: the writer process did not take the close request")
+            msg = self._recv_result(max(0.0, deadline - time.monotonic()))
+            if msg is None:
+                raise LogError(f"log {self.path}: the writer process did not finish ({self._child_reason()})")
+            if msg[0] != "done":
+                raise LogError(msg[1])
+            self._summary = msg[1]
+            if self._failed is not None:  # the file is finished, but the session lost records
+                raise self._failed
+        except LogError as e:
+            self._close_error = e
+            raise
         finally:
-            self._lock.release()
+            self._teardown(kill=self._summary is None)
         return self._summary
 
     def _closed_result(self) -> LogSummary:
+        if self._close_error is not None:
+            raise self._close_error
         if self._summary is None:
-            raise self._close_error or LogError(f"log {self.path}: close failed earlier")
+            raise LogError(f"log {self.path}: close failed earlier")
         return self._summary
 
     def _teardown(self, kill: bool) -> None:
         self._topic_info = {}
         _LIVE.discard(self)
-        for conn in (self._data, self._res):
+        for fd in (self._fd, self._res_fd):
             try:
-                conn.close()
+                os.close(fd)
             except OSError:
                 pass
         if kill:
             self._kill_child()
-        else:
-            self._proc.join(10)
-            if self._proc.is_alive():
+        elif self._proc is not None:
+            try:
+                self._proc.wait(10)
+            except subprocess.TimeoutExpired:
                 self._kill_child()
 
     def _kill_child(self) -> None:
-        if self._proc.is_alive():
+        if self._proc is not None and self._proc.poll() is None:
             self._proc.kill()
-        self._proc.join(5)
-
-    def _child_must_close(self) -> list[int]:
-        try:
-            return [self._data.fileno(), self._res.fileno()]
-        except OSError:
-            return []
+            try:
+                self._proc.wait(5)
+            except subprocess.TimeoutExpired:  # pragma: no cover
+                pass
 
     def __enter__(self) -> LogWriter:
         return self
@@ -1172,34 +1289,44 @@ def _close_all_at_exit() -> None:
 _POLL_S = 0.05
 
 
-def _writer_main(
-    spec: _Spec,
-    data: mp.connection.Connection,
-    result: mp.connection.Connection,
-    consumed: Any,
-    parent_pid: int,
-    close_fds: list[int],
-) -> None:
-    # Ctrl-C reaches the whole process group: the runtime stops gracefully and closes the log;
-    # this process must not die first. It ends on close, on EOF, or when its parent is gone.
+def _send_msg(fd: int, msg: Any) -> None:
+    payload = pickle.dumps(msg, 5)
+    data = memoryview(_FRAME.pack(len(payload), 0) + payload)
+    while data:
+        data = data[os.write(fd, data) :]
+
+
+def _send_quietly(fd: int, msg: Any) -> None:
+    try:
+        _send_msg(fd, msg)
+    except OSError:
+        pass  # the producer is gone; the file says everything
+
+
+def _child_main() -> None:
+    """Entry point of the writer process (see _CHILD_CODE)."""
+    # Ctrl-C and a group SIGTERM reach this process too: the runtime stops gracefully and closes
+    # the log, so this process must not die first. It ends on close, on EOF, or when its parent
+    # is gone.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    for fd in close_fds:
-        try:
-            os.close(fd)
-        except OSError:
-            pass
+    boot = pickle.loads(sys.stdin.buffer.read())
+    spec: _Spec = boot["spec"]
+    result: int = boot["result"]
+    counters_map = mmap.mmap(boot["counters"], _PAGE)
+    os.close(boot["counters"])
+    consumed = (ctypes.c_uint64 * 2).from_buffer(counters_map)
     try:
         sink = _Sink(spec)
     except LogError as e:
-        result.send(("error", str(e)))
-        return
+        _send_quietly(result, ("error", str(e)))
+        raise SystemExit(1) from None
     except Exception as e:  # pragma: no cover - report anything rather than die silently
-        result.send(("error", f"log {spec.path}: writer process failed at start: {type(e).__name__}: {e}"))
-        return
-    result.send(("ready", os.getpid()))
+        _send_quietly(result, ("error", f"log {spec.path}: writer process failed at start: {type(e).__name__}: {e}"))
+        raise SystemExit(1) from None
+    _send_quietly(result, ("ready", os.getpid()))
     try:
-        summary = _writer_loop(sink, data.fileno(), consumed, parent_pid)
+        summary = _writer_loop(sink, boot["data"], consumed, boot["parent"])
     except LogError as e:
         sink.abort()
         _send_quietly(result, ("error", str(e)))
@@ -1209,13 +1336,6 @@ def _writer_main(
         _send_quietly(result, ("error", f"log {spec.path}: writer process failed: {type(e).__name__}: {e}"))
         raise
     _send_quietly(result, ("done", summary))
-
-
-def _send_quietly(conn: mp.connection.Connection, msg: Any) -> None:
-    try:
-        conn.send(msg)
-    except OSError:
-        pass  # the producer is gone; the file says everything
 
 
 def _writer_loop(sink: _Sink, fd: int, consumed: Any, parent_pid: int) -> LogSummary:

@@ -1,0 +1,100 @@
+"""CLI commands of the real-time path: `mrm-hil emulate` and `mrm-hil bench`.
+
+register(app) adds them to the main typer app (cli.py calls it once).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    from mrm_hil.cli import _fail, handles_errors
+
+    @app.command()
+    @handles_errors
+    def emulate(
+        profile: str = typer.Argument(..., help="Profile path or shipped name (mrm2, mrm3, mrm2-vm)."),
+        bus: Optional[str] = typer.Option(
+            None, "--bus", help="INTERFACE[:CHANNEL]: udp_multicast[:GROUP[:PORT]], socketcan:vcan0, ... (default: the profile's)."
+        ),
+        fault: List[str] = typer.Option([], "--fault", help="KIND[:key=value,...] (repeatable); at= counts from the host session's start."),
+        truth: Optional[Path] = typer.Option(None, "--truth", help="Write ground truth (/truth, /events) to this MCAP file."),
+        seed: int = typer.Option(0, "--seed", help="Seeds the human, the sensor noise and fault timing."),
+        duration: Optional[float] = typer.Option(None, "--duration", "-d", help="Stop after S seconds (default: until Ctrl-C)."),
+        no_human: bool = typer.Option(False, "--no-human", help="No human at the hand."),
+        timer_slack: bool = typer.Option(False, "--timer-slack", help="Timer slack 1 ns."),
+        cpu: Optional[int] = typer.Option(None, "--cpu", min=0, help="Pin to this CPU."),
+        fifo: Optional[int] = typer.Option(None, "--fifo", min=1, max=99, help="SCHED_FIFO priority."),
+        json_out: bool = typer.Option(False, "--json", help="Print the end summary as one JSON object on stdout."),
+    ) -> None:
+        """Run the emulated modules of PROFILE on a CAN bus as their own process, in real time,
+        until stopped (Ctrl-C / SIGTERM: clean stop, exit 0). `mrm-hil run PROFILE --bus ...` drives it."""
+        from mrm_hil.config import load_profile
+        from mrm_hil.emulate import EmulateOptions, Emulator, describe_result
+        from mrm_hil.emulator.faults import parse_fault
+        from mrm_hil.errors import ConfigError
+        from mrm_hil.realtime import RealtimeOptions
+
+        prof = load_profile(profile)
+        if duration is not None and not duration > 0:
+            raise ConfigError(f"--duration {duration}: must be > 0")
+        faults = tuple(parse_fault(f) for f in fault)
+        options = EmulateOptions(
+            bus=bus,
+            faults=faults,
+            truth_path=truth,
+            seed=seed,
+            duration_s=duration,
+            human=False if no_human else None,
+            realtime=RealtimeOptions(fifo_priority=fifo, cpu=cpu, timer_slack_1ns=timer_slack, gc_freeze=False),
+        )
+        result = Emulator(prof, options).run()
+        if json_out:
+            typer.echo(json.dumps(result.as_dict()))
+        typer.echo(describe_result(result), err=True)
+        if result.exit_code != 0:
+            _fail(result.reason, result.exit_code)
+
+    @app.command()
+    @handles_errors
+    def bench(
+        duration: float = typer.Option(4.0, "--duration", "-d", help="Seconds of each real-time session."),
+        buses: str = typer.Option("virtual,udp_multicast", "--buses", help="Comma-separated: virtual, udp_multicast."),
+        controller: str = typer.Option("proposed", "--controller", "-c", help="Controller of the sessions."),
+        lockstep_s: float = typer.Option(3.0, "--lockstep-s", help="Simulated seconds of each lock-step run (0: skip)."),
+        wake_cycles: int = typer.Option(3000, "--wake-cycles", help="Periods of each wake-lateness method."),
+        soak: float = typer.Option(0.0, "--soak", help="Also run a SOAK-second udp_multicast session against an emulator process (e.g. 60)."),
+        soak_profile: str = typer.Option("mrm2-vm", "--soak-profile", help="Profile of the soak session."),
+        port: int = typer.Option(47610, "--port", help="First UDP port the benchmark uses (loopback multicast)."),
+        out: Optional[Path] = typer.Option(None, "--out", help="Also append the JSON line to this file."),
+    ) -> None:
+        """Benchmark the real-time path: wake lateness (sleep-then-spin vs plain sleep), compute
+        per cycle against the bus I/O floor, logging cost, lock-step speed (2 and 3 joints), for
+        the virtual and udp_multicast buses; with --soak, a long session against an emulator
+        process (records lost, stalls). One JSON line on stdout, a table on stderr."""
+        from mrm_hil.bench import render_report, run_benchmark
+        from mrm_hil.errors import ConfigError
+
+        names = tuple(b.strip() for b in buses.split(",") if b.strip())
+        bad = [b for b in names if b not in ("virtual", "udp_multicast")]
+        if bad:
+            raise ConfigError(f"--buses: unknown {', '.join(bad)} (virtual, udp_multicast)")
+        if controller not in ("proposed", "drc", "dismc", "pd"):
+            raise ConfigError(f"--controller {controller!r}: choose proposed, drc, dismc or pd")
+        report = run_benchmark(
+            duration_s=duration, buses=names, controller=controller, lockstep_s=lockstep_s,
+            wake_cycles=wake_cycles, soak_s=soak, soak_profile=soak_profile, port=port,
+            progress=lambda line: print(f"bench: {line}", file=sys.stderr, flush=True),
+        )
+        line = json.dumps(report, allow_nan=False, default=str)
+        typer.echo(line)
+        if out is not None:
+            with open(out, "a") as f:
+                f.write(line + "\n")
+        typer.echo(render_report(report), err=True)

@@ -1,0 +1,210 @@
+"""The fault matrix of TARGETS.md in lock-step: one case per row, each asserting the detection time
+(cycles), the outcome (continue, or a controlled stop with brakes engaged and torque off), the exit
+code, the reason text, and that the log holds every cycle up to the end."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from mrm_hil.clock import SteppedClock
+from mrm_hil.control import JointPdController
+from mrm_hil.emulator.faults import parse_fault
+from mrm_hil.errors import BusError
+from mrm_hil.log import topics
+from mrm_hil.log.reader import open_log
+from mrm_hil.runtime import Session, SessionOptions
+
+AT_S = 0.4  # faults start here (session time), inside the running phase
+AT_K = int(AT_S * 1000)
+
+
+def moving_pd(profile):
+    """A PD that swings joint 1 (0.1 rad at 1 Hz, ~0.6 rad/s): encoders that freeze show at once."""
+    q0 = tuple(profile.arm.start_pose_rad)
+
+    def trajectory(t):
+        w = 2 * math.pi
+        return (q0[0] + 0.1 * math.sin(w * t), *q0[1:]), (0.1 * w * math.cos(w * t), *([0.0] * (len(q0) - 1)))
+
+    return JointPdController(profile, 400.0, 10.0, trajectory=trajectory)
+
+
+class FailingTransport:
+    """A transport double whose sends fail from a given cycle on (bus-off / send failure)."""
+
+    def __init__(self, real, fail_after_sends):
+        self.real, self.left = real, fail_after_sends
+
+    def send(self, arbitration_id, data):
+        self.left -= 1
+        if self.left < 0:
+            raise BusError("CAN send failed on virtual:test: bus-off (transport double)")
+        return self.real.send(arbitration_id, data)
+
+    def receive(self, timeout_s):
+        return self.real.receive(timeout_s)
+
+    def drain(self):
+        return self.real.drain()
+
+    def close(self):
+        self.real.close()
+
+
+@dataclass
+class Case:
+    name: str
+    faults: tuple = ()
+    exit_code: int = 0
+    reason: str = "duration"
+    detect_max_cycles: int | None = None  # cycles from AT_K to the stop
+    profile: dict = field(default_factory=dict)
+    hook: object = None
+    moving: bool = False
+    clock: object = None
+    check: object = None
+
+
+def _nan_after(k0):
+    def hook(k, out):
+        if k == k0:
+            return out.__class__(tuple(float("nan") for _ in out.torque_nm), out.q_ref)
+        return out
+
+    return hook
+
+
+def _scale_torque(k0, k1, factor):
+    def hook(k, out):
+        if k0 <= k < k1:
+            return out.__class__(tuple(factor * t for t in out.torque_nm), out.q_ref)
+        return out
+
+    return hook
+
+
+def _push_joint(k0, k1, joint, torque_nm):
+    """Replace the command of one joint with a constant torque: the arm accelerates."""
+    def hook(k, out):
+        if k0 <= k < k1:
+            t = list(out.torque_nm)
+            t[joint] = torque_nm
+            return out.__class__(tuple(t), out.q_ref)
+        return out
+
+    return hook
+
+
+def _force(k0, force_n):
+    def hook(k, out):
+        if k >= k0:
+            out.interaction_force_n = force_n
+        return out
+
+    return hook
+
+
+def _late(k0, k1, late_ns):
+    return SteppedClock(lateness_ns=lambda deadline: late_ns if k0 * 1_000_000 <= deadline < k1 * 1_000_000 else 0)
+
+
+LIMIT = 3  # the shipped profile's feedback_loss_limit
+CASES = [
+    Case("one-feedback-lost", (parse_fault(f"drop-feedback:at={AT_S},joint=1,count=1"),),
+         check=lambda r, log: r.stats["feedback_lost"][0] == 1),
+    Case("feedback-lost-beyond-limit", (parse_fault(f"drop-feedback:at={AT_S},joint=1,count=10"),), 4,
+         "joint 1 (shoulder, node 1): no feedback for 4 cycles", LIMIT + 1),
+    Case("torque-command-lost", (parse_fault(f"drop-command:at={AT_S},joint=2,count=40"),), 4,
+         "joint 2 (elbow, node 2): module reports fault 1 (COMMAND_TIMEOUT)", 20 + 3,
+         profile={"safety": {"feedback_loss_limit": 100}}),
+    Case("delayed-frames", (parse_fault(f"delay:at={AT_S},joint=1,count=3"),),
+         check=lambda r, log: r.stats["frames_rejected"][0] == 3),
+    Case("duplicated-frames", (parse_fault(f"duplicate:at={AT_S},joint=2,count=5"),),
+         check=lambda r, log: r.stats["frames_rejected"][1] == 5),
+    Case("reordered-frames", (parse_fault(f"reorder:at={AT_S},joint=1,count=2"),),
+         check=lambda r, log: r.stats["frames_rejected"][0] == 2),
+    Case("corrupted-once", (parse_fault(f"corrupt:at={AT_S},joint=1,count=1"),),
+         check=lambda r, log: r.stats["crc_errors"][0] == 1),
+    Case("corrupted-beyond-limit", (parse_fault(f"corrupt:at={AT_S},joint=1,count=20"),), 4,
+         "joint 1 (shoulder, node 1): 6 corrupted frames (limit 5)", 6),
+    Case("module-never-appears", (parse_fault("never-appear:joint=2"),), 3, "joint 2 (elbow, node 2): no answer"),
+    Case("module-silent", (parse_fault(f"silence:at={AT_S},joint=2"),), 4, "joint 2 (elbow, node 2): no feedback", LIMIT + 1),
+    Case("module-fault", (parse_fault(f"module-fault:at={AT_S},joint=2,code=4"),), 4,
+         "joint 2 (elbow, node 2): module reports fault 4 (OVER_CURRENT)", 2),
+    Case("stuck-encoder", (parse_fault(f"stuck-encoder:at={AT_S},joint=1"),), 4, "stuck or slipped encoder", 50, moving=True),
+    Case("encoder-jump", (parse_fault(f"encoder-jump:at={AT_S},joint=2"),), 4, "joint 2 (elbow, node 2): link encoder jumped", 3),
+    Case("babbling-node", (parse_fault(f"babble:at={AT_S},duration=0.3"),), 4, "no feedback for 4 cycles", LIMIT + 1),
+    Case("nan-in-controller", exit_code=4, reason="non-finite torque command", detect_max_cycles=1, hook=_nan_after(AT_K),
+         check=lambda r, log: np.all(np.isfinite(np.asarray(log.columns(topics.TOPIC_CYCLE)["tau_cmd_nm"])))),
+    Case("torque-limit", hook=_scale_torque(AT_K, AT_K + 5, 100.0),
+         check=lambda r, log: min(r.stats["torque_saturated_cycles"]) >= 5),
+    Case("speed-limit", exit_code=4, reason="joint 2 (elbow, node 2): speed", detect_max_cycles=60,
+         hook=_push_joint(AT_K, AT_K + 400, 1, 0.2), profile={"joints": None}),
+    Case("force-hard-limit-stop", exit_code=4, reason="interaction force 55.0 N above the hard limit", detect_max_cycles=1,
+         hook=_force(AT_K, 55.0)),
+    Case("force-hard-limit-compliant-hold", hook=_force(AT_K, 55.0), profile={"safety": {"force_reaction": "compliant_hold"}},
+         check=lambda r, log: "holding" in set(log.columns(topics.TOPIC_CYCLE)["state"])),
+    Case("overruns-short-burst", clock=_late(AT_K, AT_K + 10, 1_500_000), check=lambda r, log: r.skipped_periods == 5),
+    Case("overruns-persist", exit_code=4, reason="consecutive overruns persist", clock=_late(AT_K, AT_K + 100, 1_500_000),
+         detect_max_cycles=60),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_fault_matrix(mrm2, tmp_path, channel, case):
+    profile = mrm2.with_overrides(bus={"channel": channel}, **{k: v for k, v in case.profile.items() if v is not None})
+    if "joints" in case.profile:  # speed-limit row: a low speed limit on every joint
+        profile = profile.with_overrides(joints=[{**j.model_dump(mode="json"), "speed_limit_rad_s": 0.3} for j in profile.joints])
+    log_path = tmp_path / "fault.mcap"
+    options = SessionOptions(controller="pd", duration_s=0.8, lockstep=True, log_path=log_path, seed=5, faults=case.faults)
+    session = Session(profile, options, core_hook=case.hook, clock=case.clock,
+                      controller=moving_pd(profile) if case.moving else None)
+    result = session.run()
+    assert result.exit_code == case.exit_code, result.reason
+    assert case.reason in result.reason, result.reason
+    log = open_log(log_path)
+    assert log.finished
+    cyc = log.columns(topics.TOPIC_CYCLE)
+    k = np.asarray(cyc["period_index"])
+    states = np.asarray(cyc["state"])
+    # every executed cycle is in the log; gaps only where periods were skipped and counted
+    assert len(k) == result.cycles
+    assert int(np.sum(np.diff(k) - 1)) == result.skipped_periods
+    truth = log.columns(topics.TOPIC_TRUTH)
+    assert np.all(np.asarray(truth["brake_engaged"])[-1]), "the session must end braked"
+    assert np.all(np.asarray(truth["tau_m_nm"])[-1] == 0.0), "the session must end with torque off"
+    assert np.all(np.asarray(cyc["tau_cmd_nm"])[-1] == 0.0)
+    if case.exit_code in (3, 4) and case.detect_max_cycles is not None:
+        stop_k = int(k[np.nonzero(states == "stopping")[0][0]])
+        assert 0 <= stop_k - AT_K <= case.detect_max_cycles, f"detected after {stop_k - AT_K} cycles"
+        # the arm does not fall during the controlled stop: it comes to rest near where it was
+        tt = np.asarray(truth["t_ns"])
+        j_stop = int(np.searchsorted(tt, stop_k * 1_000_000))
+        q_true = np.asarray(truth["q_rad"])
+        assert np.max(np.abs(q_true[j_stop:] - q_true[j_stop])) < 0.05
+        assert np.max(np.abs(np.asarray(truth["qd_rad_s"])[-3:])) < 0.1
+    if case.exit_code == 3:
+        assert "running" not in set(states)
+    if case.exit_code == 0:
+        assert "running" in set(states) and states[-1] == "stopped"
+    if case.check is not None:
+        assert case.check(result, log)
+
+
+def test_bus_failure_stops_without_resume(mrm2, tmp_path, channel):
+    from mrm_hil.transport import Transport
+
+    profile = mrm2.with_overrides(bus={"channel": channel})
+    real = Transport("virtual", channel, 1_000_000, lambda: 0)
+    # a real emulator on the channel, and a host transport that fails after 500 sends
+    session = Session(profile, SessionOptions(controller="pd", duration_s=1.0, lockstep=True, log_path=tmp_path / "b.mcap"),
+                      transport=FailingTransport(real, 500))
+    result = session.run()
+    assert result.exit_code == 3
+    assert "bus-off" in result.reason
+    log = open_log(tmp_path / "b.mcap")
+    assert log.finished and log.topic_counts[topics.TOPIC_CYCLE] == result.cycles

@@ -1,0 +1,48 @@
+"""Lock-step runs are reproducible bit for bit across fresh processes; --seed moves the human only."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mrm_hil.log import topics
+from mrm_hil.log.reader import open_log
+
+WALL_CLOCK_FIELDS = {"wake_lateness_ns", "compute_ns"}
+
+
+def _run(tmp_path, name, seed):
+    log = tmp_path / f"{name}.mcap"
+    cmd = [sys.executable, "-m", "mrm_hil.cli", "run", "mrm2", "--lockstep", "--duration", "1", "--controller", "pd",
+           "--seed", str(seed), "--log", str(log), "--json"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return open_log(log)
+
+
+def _records(log, topic, drop=()):
+    # repr: exact for floats (shortest round trip) and NaN compares equal to NaN
+    return [repr({k: v for k, v in m.items() if k not in drop}) for m in log.messages(topic)]
+
+
+@pytest.mark.slow
+def test_two_fresh_processes_give_identical_logs_and_seed_moves_only_the_human(tmp_path):
+    a, b, c = _run(tmp_path, "a", 3), _run(tmp_path, "b", 3), _run(tmp_path, "c", 4)
+    for topic in (topics.TOPIC_CAN, topics.TOPIC_TRUTH, topics.TOPIC_EVENTS):
+        ra, rb = _records(a, topic), _records(b, topic)
+        assert len(ra) > 0 and ra == rb, topic
+    ca, cb = _records(a, topics.TOPIC_CYCLE, WALL_CLOCK_FIELDS), _records(b, topics.TOPIC_CYCLE, WALL_CLOCK_FIELDS)
+    assert len(ca) > 1000 and ca == cb
+    # the wall clock appears nowhere else: timestamps are the session clock
+    assert all(m["timestamp_ns"] == m["log_time_ns"] for m in list(a.messages(topics.TOPIC_CAN))[:50])
+    # another seed: another human (intention), the same drive
+    za = np.asarray(a.columns(topics.TOPIC_TRUTH)["z_hd_m"])
+    zc = np.asarray(c.columns(topics.TOPIC_TRUTH)["z_hd_m"])
+    assert np.max(np.abs(za - zc)) > 1e-3
+    assert a.metadata["mrm_hil"]["emulator_true_drives"] == c.metadata["mrm_hil"]["emulator_true_drives"]
+    drives = json.loads(a.metadata["mrm_hil"]["emulator_true_drives"])
+    assert drives[0]["k_f0_nm_per_rad"] != 1.9e4
