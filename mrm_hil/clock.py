@@ -35,6 +35,10 @@ class RealTimeClock:
         self.spin_window_ns = spin_window_ns
         self._origin_ns = time.monotonic_ns()
 
+    def restart(self) -> None:
+        """Session time 0 is now (called when the loop starts, after the set-up's slow parts)."""
+        self._origin_ns = time.monotonic_ns()
+
     def now_ns(self) -> int:
         return time.monotonic_ns() - self._origin_ns
 
@@ -61,6 +65,9 @@ class SteppedClock:
 
     def now_ns(self) -> int:
         return self._now_ns
+
+    def restart(self) -> None:
+        """Lock-step time starts at 0 anyway."""
 
     def advance(self, duration_ns: int) -> None:
         """Let time pass inside a cycle (a test double's compute time)."""

@@ -252,7 +252,7 @@ def shipped_profiles() -> list[str]:
 def resolve_profile_path(name_or_path: str | Path) -> tuple[str, bytes]:
     """Return (a label for messages, the file's bytes) for a path or a shipped profile's name."""
     path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists() or "/" in str(name_or_path):
+    if path.suffix in (".toml", ".json") or path.exists() or "/" in str(name_or_path):
         if not path.is_file():
             raise ConfigError(f"profile {name_or_path}: no such file")
         return str(path), path.read_bytes()
@@ -267,9 +267,12 @@ def resolve_profile_path(name_or_path: str | Path) -> tuple[str, bytes]:
 def load_profile(name_or_path: str | Path) -> Profile:
     label, raw = resolve_profile_path(name_or_path)
     try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ConfigError(f"profile {label}: not valid TOML: {e}") from e
+        if label.endswith(".json"):  # what `profile check --json` or a test writes
+            data = json.loads(raw.decode("utf-8"))
+        else:
+            data = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, ValueError) as e:
+        raise ConfigError(f"profile {label}: not valid {'JSON' if label.endswith('.json') else 'TOML'}: {e}") from e
     _reject_non_finite(data, label, "")
     return _validate(data, f"profile {label}")
 

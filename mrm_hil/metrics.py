@@ -135,7 +135,12 @@ def inspect_log(path: Path, truth_path: Path | None = None) -> dict:
         "overruns": 0,
         "gaps": [],
         "faults": [],
-        "final_state": end.get("final_state", "unknown (log not finished)" if not log.finished else "unknown"),
+        "producer_lost": bool(getattr(log, "producer_lost", False)),
+        "damage": getattr(log, "damage", None),
+        "final_state": end.get("final_state") or (
+            "unknown: the runtime died; the log writer finished the file" if getattr(log, "producer_lost", False)
+            else "unknown: the log was not finished (read as a stream up to its last complete record)"
+        ),
         "reason": end.get("reason", ""),
         "exit_code": int(end["exit_code"]) if "exit_code" in end else None,
     }

@@ -13,6 +13,7 @@ import gc
 import json
 import math
 import signal
+import sys
 import threading
 from dataclasses import dataclass, field
 from enum import Enum
@@ -165,6 +166,7 @@ class Session:
         self._pending_controls: list[tuple[int, int, int, int]] = []
         self.feedback_ok = [False] * self.n
         self._fresh_home = [False] * self.n
+        self._last_ok_k = [0] * self.n
         self.f_sensor_fresh = False
         self._last_output = None
         self._awaiting: dict[int, tuple[int, int]] = {}  # joint -> (command, counter)
@@ -196,6 +198,11 @@ class Session:
 
     def run(self) -> SessionResult:
         restore_signals = self._install_signal_handlers()
+        switch_interval = sys.getswitchinterval()
+        if self.clock.is_realtime and self.emulate:
+            # The in-process emulator thread must get the GIL within the receive window, not
+            # after Python's default 5 ms switch interval.
+            sys.setswitchinterval(50e-6)
         try:
             self._setup()
             self._loop()
@@ -208,6 +215,7 @@ class Session:
         finally:
             self._teardown()
             restore_signals()
+            sys.setswitchinterval(switch_interval)
         return SessionResult(
             state=self.state,
             exit_code=self.exit_code,
@@ -261,14 +269,20 @@ class Session:
             )
             sink = self._write_truth if self._log else None
             self._emu = EmulatorNode(arm, emu_transport, sink)
-            if self.clock.is_realtime:
-                self._emu_thread = threading.Thread(
-                    target=self._emu.run, args=(self.clock.now_ns, self._emu_stop), name="emulator", daemon=True
-                )
-                self._emu_thread.start()
         if self.clock.is_realtime:
             for warning in apply_realtime_options(self.options.realtime):
                 self._event("warning", "runtime", warning)
+        # Session time 0 is the loop's start: the set-up above (writer process, imports, numba's
+        # cache) can take hundreds of ms and must not count as overrun periods.
+        self.clock.restart()
+        if self.clock.is_realtime:
+            # the wall time of session time 0, for joining with outside observations (a kill)
+            self._event("clock", "runtime", f"session clock started at wall time {wall_time_ns()} ns")
+        if self._emu is not None and self.clock.is_realtime:
+            self._emu_thread = threading.Thread(
+                target=self._emu.run, args=(self.clock.now_ns, self._emu_stop), name="emulator", daemon=True
+            )
+            self._emu_thread.start()
 
     def _open_log(self) -> None:
         path = self.options.log_path
@@ -293,7 +307,8 @@ class Session:
             "faults": json.dumps([f.text for f in self.options.faults]),
             "duration_s": repr(self.duration_s),
             "period_ns": str(self.period_ns),
-            # Wall-clock start is metadata only; lock-step logs put it here and nowhere else.
+            # Wall-clock time the log was opened (metadata only; 0 in lock-step, which must not
+            # depend on the wall clock). Session time 0 is later: see the /events "clock" record.
             "start_wall_ns": "0" if self.options.lockstep else str(wall_time_ns()),
         }
         if self.emulate:
@@ -517,13 +532,16 @@ class Session:
         if self._fresh_home[i]:
             self._fresh_home[i] = False
         elif self.feedback_seen[i] and tracker.homed:
+            # the bound scales with the time since the last accepted sample (lost frames, skips)
+            elapsed_s = (self.k - self._last_ok_k[i]) * self.dt_s
             step = self.supervisor.encoder_step(
-                i, q - self.q[i], (theta_m - self.theta_m[i]) / self.gammas[i], self.dt_s
+                i, q - self.q[i], (theta_m - self.theta_m[i]) / self.gammas[i], elapsed_s
             )
             if step.verdict is not Verdict.ok:
                 return _worse(decision, step)  # implausible: keep the last value
         theta_m, q = tracker.update(msg.motor_count24, msg.link_count)
         self.theta_m[i], self.q[i] = theta_m, q
+        self._last_ok_k[i] = self.k
         self.feedback_seen[i] = True
         if tracker.homed:
             torsion = theta_m / self.gammas[i] - q
