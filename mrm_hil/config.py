@@ -17,7 +17,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from mrm_hil.errors import ConfigError
 
@@ -145,6 +145,19 @@ class EmulatorConfig(_Model):
     brake_release_s: Annotated[float, Field(ge=0, le=0.2)] = 0.015
     brake_holding_torque_nm: PositiveFloat = 1.0
     force_sensor: ForceSensorConfig = ForceSensorConfig()
+    faults: tuple[str, ...] = Field((), description="fault specs as for --fault, e.g. 'drop-feedback:at=2,joint=1'")
+
+    @field_validator("faults")
+    @classmethod
+    def _faults_parse(cls, faults: tuple[str, ...]) -> tuple[str, ...]:
+        from mrm_hil.emulator.faults import parse_fault
+
+        for text in faults:
+            try:
+                parse_fault(text)
+            except ConfigError as e:
+                raise ValueError(str(e).replace("--fault ", "")) from None
+        return faults
 
 
 class HumanConfig(_Model):

@@ -120,8 +120,11 @@ class Session:
         else:
             self.interface, self.channel = profile.bus.interface, profile.bus.channel
         self.emulate = options.emulate if options.emulate is not None else self.interface == "virtual"
-        check_faults(options.faults, self.n)
-        if options.faults and not self.emulate:
+        from mrm_hil.emulator.faults import parse_fault
+
+        self.faults = tuple(parse_fault(text) for text in profile.emulator.faults) + tuple(options.faults)
+        check_faults(self.faults, self.n)
+        if self.faults and not self.emulate:
             raise MrmHilError("--fault needs the in-process emulator (or give the faults to `mrm-hil emulate`)")
         self.clock = clock or (SteppedClock() if options.lockstep else RealTimeClock(int(profile.control.spin_window_s * 1e9)))
         self._core_hook = core_hook  # test double: may replace controller output (NaN injection)
@@ -262,7 +265,7 @@ class Session:
                 zero_copy=self.options.zero_copy_bus,
             )
         if self.emulate:
-            arm = EmulatedArm(self.profile, self.options.seed, self.options.faults, human=self.options.human)
+            arm = EmulatedArm(self.profile, self.options.seed, self.faults, human=self.options.human)
             emu_transport = Transport(
                 self.interface, self.channel, self.profile.bus.bitrate_bps, self.clock.now_ns,
                 zero_copy=self.options.zero_copy_bus,
@@ -304,7 +307,7 @@ class Session:
             "lockstep": str(bool(self.options.lockstep)).lower(),
             "bus": f"{self.interface}:{self.channel}",
             "emulated": str(bool(self.emulate)).lower(),
-            "faults": json.dumps([f.text for f in self.options.faults]),
+            "faults": json.dumps([f.text for f in self.faults]),
             "duration_s": repr(self.duration_s),
             "period_ns": str(self.period_ns),
             # Wall-clock time the log was opened (metadata only; 0 in lock-step, which must not

@@ -208,3 +208,16 @@ def test_bus_failure_stops_without_resume(mrm2, tmp_path, channel):
     assert "bus-off" in result.reason
     log = open_log(tmp_path / "b.mcap")
     assert log.finished and log.topic_counts[topics.TOPIC_CYCLE] == result.cycles
+
+
+def test_faults_from_the_profile_act_like_cli_faults(mrm2, tmp_path, channel):
+    profile = mrm2.with_overrides(bus={"channel": channel}, emulator={"faults": [f"silence:at={AT_S},joint=2"]})
+    result = Session(profile, SessionOptions(controller="pd", duration_s=0.8, lockstep=True, log_path=tmp_path / "p.mcap")).run()
+    assert result.exit_code == 4 and "joint 2 (elbow, node 2): no feedback" in result.reason
+
+
+def test_a_bad_fault_in_the_profile_names_the_field(mrm2):
+    from mrm_hil.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="emulator.faults"):
+        mrm2.with_overrides(emulator={"faults": ["meteor:at=1"]})
