@@ -901,6 +901,10 @@ _BRAKE_FLAG = int(codec.StatusFlag.BRAKE_ENGAGED)
 _FAULT_NAMES = {int(c) for c in codec.FaultCode}
 
 
+_SEVERITY = {Verdict.ok: 0, Verdict.hold: 1, Verdict.stop: 2, Verdict.bus_stop: 3}
+
+
 def _worse(a: Decision, b: Decision) -> Decision:
-    order = {Verdict.ok: 0, Verdict.hold: 1, Verdict.stop: 2, Verdict.bus_stop: 3}
-    return b if order[b.verdict] > order[a.verdict] else a
+    if b.verdict is Verdict.ok:  # the common case, first
+        return a
+    return b if _SEVERITY[b.verdict] > _SEVERITY[a.verdict] else a

@@ -42,7 +42,8 @@ def test_two_fresh_processes_give_identical_logs_and_seed_moves_only_the_human(t
     # another seed: another human (intention), the same drive
     za = np.asarray(a.columns(topics.TOPIC_TRUTH)["z_hd_m"])
     zc = np.asarray(c.columns(topics.TOPIC_TRUTH)["z_hd_m"])
-    assert np.max(np.abs(za - zc)) > 1e-3
+    n = min(len(za), len(zc))  # the stop may take longer with another human
+    assert np.max(np.abs(za[:n] - zc[:n])) > 1e-3
     assert a.metadata["mrm_hil"]["emulator_true_drives"] == c.metadata["mrm_hil"]["emulator_true_drives"]
     drives = json.loads(a.metadata["mrm_hil"]["emulator_true_drives"])
     assert drives[0]["k_f0_nm_per_rad"] != 1.9e4

@@ -113,6 +113,8 @@ class EmulatedArm:
         self._sensor_rng = np.random.default_rng([seed, 0xF5])
         self._sensor_bias_phase = self._sensor_rng.uniform(0, 2 * math.pi, 2)
         self._sensor_history: list[tuple[float, float]] = []
+        self._noise_block: list = []
+        self._noise_index = 0
         self._fault_state: dict[int, int] = {}  # per fault index: frames affected so far
         self._stuck_counts: dict[int, int] = {}
         self._jumped: set[int] = set()
@@ -240,6 +242,16 @@ class EmulatedArm:
             flags |= _LIMITED
         return flags
 
+    def _next_noise(self) -> tuple[float, float]:
+        # numpy's per-call overhead (~3 us) is larger than the draw: draw in blocks, same stream
+        if self._noise_index >= len(self._noise_block):
+            fs = self.profile.emulator.force_sensor
+            self._noise_block = self._sensor_rng.normal(0.0, fs.noise_n, (1024, 2)).tolist()
+            self._noise_index = 0
+        value = self._noise_block[self._noise_index]
+        self._noise_index += 1
+        return value[0], value[1]
+
     def _ft_feedback(self, counter: int) -> tuple[int, bytes]:
         fs = self.profile.emulator.force_sensor
         f_now = (float(self.plant.f_h_n[0]), float(self.plant.f_h_n[1]))
@@ -249,7 +261,7 @@ class EmulatedArm:
         fx, fy = self._sensor_history[0]
         t = self.t_ns * 1e-9
         w = 2 * math.pi / fs.bias_period_s
-        noise = self._sensor_rng.normal(0.0, fs.noise_n, 2) if fs.noise_n > 0 else (0.0, 0.0)
+        noise = self._next_noise() if fs.noise_n > 0 else (0.0, 0.0)
         fx += fs.bias_drift_n * math.sin(w * t + self._sensor_bias_phase[0]) + noise[0]
         fy += fs.bias_drift_n * math.sin(w * t + self._sensor_bias_phase[1]) + noise[1]
         frame = codec.encode_ft_feedback(fs.node_id, fx, fy, 0.0, counter, 0)
