@@ -137,11 +137,12 @@ def run(
 def inspect(
     log: Path = typer.Argument(..., help="An mrm-hil MCAP log."),
     json_out: bool = typer.Option(False, "--json", help="One JSON object instead of a table."),
+    truth: Optional[Path] = typer.Option(None, "--truth", help="The /truth file of a separate `mrm-hil emulate`."),
 ) -> None:
-    """Summarize a session log: cycles, timing, faults, tracking/force/estimation metrics."""
+    """Summarize a session log: topics, time span, gaps, timing, faults, final state, METHOD.md 7 metrics."""
     from mrm_hil.metrics import inspect_log
 
-    report = inspect_log(log)
+    report = inspect_log(log, truth)
     if json_out:
         typer.echo(json.dumps(report, allow_nan=False, default=str))
         return
@@ -176,25 +177,34 @@ from mrm_hil.cli_realtime import register as _register_rt; _register_rt(app)
 from mrm_hil.cli_logs import register; register(app)
 
 
+from mrm_hil.cli_method import register as _register_method; _register_method(app)
+# typer (>= 0.2x) vendors its own copy of click: catch both copies' exceptions.
+_EXITS = tuple({click.exceptions.Exit, typer.Exit})
+_ABORTS = tuple({click.exceptions.Abort, typer.Abort})
+
+
 def main() -> None:
     """Console entry point: usage errors exit 2 with one line, project errors with their codes."""
     try:
-        app(standalone_mode=False)
-    except click.exceptions.Exit as e:
+        rc = app(standalone_mode=False)  # non-standalone: returns typer.Exit's code, raises the rest
+    except _EXITS as e:
         sys.exit(e.exit_code)
-    except click.exceptions.Abort:
+    except _ABORTS:
         typer.echo("mrm-hil: aborted", err=True)
         sys.exit(130)
-    except click.UsageError as e:
-        hint = f" (see: mrm-hil {e.ctx.command_path.split(' ', 1)[1] if e.ctx and ' ' in e.ctx.command_path else ''} --help)"
-        typer.echo(f"mrm-hil: error: {e.format_message()}{hint}", err=True)
-        sys.exit(2)
-    except click.ClickException as e:
-        typer.echo(f"mrm-hil: error: {e.format_message()}", err=True)
-        sys.exit(e.exit_code)
     except MrmHilError as e:
         typer.echo(f"mrm-hil: error: {e}", err=True)
         sys.exit(e.exit_code)
+    except Exception as e:  # click's or typer's vendored click's ClickException / UsageError
+        if not (hasattr(e, "format_message") and hasattr(e, "exit_code")):
+            raise
+        usage = any(c.__name__ == "UsageError" for c in type(e).__mro__)
+        ctx = getattr(e, "ctx", None)
+        sub = ctx.command_path.split(" ", 1)[1] if usage and ctx and " " in ctx.command_path else ""
+        hint = f" (see: mrm-hil {sub + ' ' if sub else ''}--help)" if usage else ""
+        typer.echo(f"mrm-hil: error: {e.format_message()}{hint}", err=True)
+        sys.exit(2 if usage else e.exit_code)
+    sys.exit(rc if isinstance(rc, int) else 0)
 
 
 if __name__ == "__main__":

@@ -115,6 +115,22 @@ def _period_s(t: np.ndarray) -> float:
     return float(np.median(np.diff(t))) * 1e-9
 
 
+def _histogram(values_us: np.ndarray) -> dict:
+    edges = [0, 5, 10, 20, 50, 100, 200, 500, 1000, 5000, 10000, 50000, float("inf")]
+    counts, _ = np.histogram(values_us, bins=edges)
+    return {f"<{edges[i + 1]:g}" if math.isfinite(edges[i + 1]) else f">={edges[i]:g}": int(c) for i, c in enumerate(counts)}
+
+
+def measured_busload(log, duration_s: float, bitrate_bps: float) -> dict:
+    """Bus load the log's /can frames imply (worst-case stuffing), babblers included."""
+    from mrm_hil.drivers.mrmcan.schedule import worst_case_bits
+
+    n = sum(1 for _ in log.raw_messages(topics.TOPIC_CAN))
+    # every frame of the protocol (and of the emulated babbler) carries 8 bytes
+    bits = n * worst_case_bits(8)
+    return {"frames": n, "load_worst_case": bits / duration_s / bitrate_bps if duration_s > 0 else None}
+
+
 def inspect_log(path: Path, truth_path: Path | None = None) -> dict:
     log = open_log(Path(path))
     meta = log.metadata.get("mrm_hil", {})
@@ -129,7 +145,16 @@ def inspect_log(path: Path, truth_path: Path | None = None) -> dict:
         "controller": meta.get("controller"),
         "seed": int(meta["seed"]) if "seed" in meta else None,
         "lockstep": meta.get("lockstep") == "true",
+        "software_version": meta.get("software_version"),
+        "plant_hash": meta.get("plant_hash"),
+        "bus": meta.get("bus"),
+        "injected_faults": json.loads(meta.get("faults", "[]")),
+        "period_ns": int(meta["period_ns"]) if "period_ns" in meta else None,
+        "calibration_attached": "calibration.npz" in log.attachments,
+        "dropped_records": int(end.get("log.dropped_records", 0) or 0),
+        "bad_records": int(end.get("log.bad_records", 0) or 0),
         "topics": counts,
+        "topic_time_span_s": {},
         "cycles": counts.get(topics.TOPIC_CYCLE, 0),
         "duration_s": 0.0,
         "overruns": 0,
@@ -144,8 +169,12 @@ def inspect_log(path: Path, truth_path: Path | None = None) -> dict:
         "reason": end.get("reason", ""),
         "exit_code": int(end["exit_code"]) if "exit_code" in end else None,
     }
+    for topic in counts:
+        ts = [t for _cid, t, _body in log.raw_messages(topic)]  # times without decoding
+        if ts:
+            report["topic_time_span_s"][topic] = [min(ts) * 1e-9, max(ts) * 1e-9]
     for ev in log.messages(topics.TOPIC_EVENTS):
-        if ev["kind"] in ("fault", "warning", "log_drop"):
+        if ev["kind"] in ("fault", "warning", "log_drop", "log_bad_record", "log_producer_lost"):
             report["faults"].append({"t_s": ev["timestamp_ns"] * 1e-9, "kind": ev["kind"], "source": ev["source"], "message": ev["message"]})
     if report["cycles"]:
         cyc = log.columns(topics.TOPIC_CYCLE)
@@ -159,7 +188,11 @@ def inspect_log(path: Path, truth_path: Path | None = None) -> dict:
         report["gap_count"] = len(gaps)
         lat = np.asarray(cyc["wake_lateness_ns"], dtype=np.float64)
         comp = np.asarray(cyc["compute_ns"], dtype=np.float64)
-        report["wake_lateness_us"] = {"median": float(np.median(lat) / 1e3), "p90": float(np.percentile(lat, 90) / 1e3), "p99": float(np.percentile(lat, 99) / 1e3), "max": float(lat.max() / 1e3)}
+        if report["lockstep"]:
+            report["wake_lateness_us"] = "not applicable (lock-step)"
+        else:
+            report["wake_lateness_us"] = {"median": float(np.median(lat) / 1e3), "p90": float(np.percentile(lat, 90) / 1e3), "p99": float(np.percentile(lat, 99) / 1e3), "max": float(lat.max() / 1e3)}
+            report["lateness_histogram_us"] = _histogram(lat / 1e3)
         report["compute_us"] = {"median": float(np.median(comp) / 1e3), "p99": float(np.percentile(comp, 99) / 1e3)}
         truth = None
         if truth_path is not None:
@@ -167,4 +200,6 @@ def inspect_log(path: Path, truth_path: Path | None = None) -> dict:
         elif counts.get(topics.TOPIC_TRUTH):
             truth = log.columns(topics.TOPIC_TRUTH)
         report["metrics"] = session_metrics(cyc, truth, profile)
+        bitrate = profile.get("bus", {}).get("bitrate_bps", 1_000_000)
+        report["measured_busload"] = measured_busload(log, report["duration_s"], bitrate)
     return _finite_or_none(report)

@@ -393,10 +393,16 @@ class Session:
             self._emu.service(deadline)
         received = self._receive(deadline)
         # 3. Measurements, supervision, phase logic, controller.
-        decision = self._process(received)
-        if decision.verdict is not Verdict.ok:
-            self._react(decision)
-        self._phase_logic()
+        try:
+            decision = self._process(received)
+            if decision.verdict is not Verdict.ok:
+                self._react(decision)
+            self._phase_logic()
+        except MrmHilError:
+            # the cycle that ends the session (module missing, bus failure) is logged too
+            self.cycles += 1
+            self._write_cycle(k, deadline, lateness, perf_ns() - t_start, received)
+            raise
         # 4. Log this cycle; lock-step advances the plant one period with the command sent.
         self.cycles += 1
         compute_ns = perf_ns() - t_start

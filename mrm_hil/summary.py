@@ -49,17 +49,21 @@ def print_summary(summary: dict) -> None:
 def print_inspect(report: dict) -> None:
     console = Console()
     table = Table(title=f"log {report['log']}", show_header=False)
-    for key in ("finished", "profile", "controller", "seed", "lockstep", "cycles", "duration_s", "overruns",
-                "gap_count", "final_state", "reason", "exit_code"):
+    for key in ("finished", "producer_lost", "damage", "profile", "controller", "seed", "lockstep", "software_version",
+                "bus", "injected_faults", "calibration_attached", "cycles", "duration_s", "overruns", "gap_count",
+                "dropped_records", "bad_records", "final_state", "reason", "exit_code"):
         if key in report:
             table.add_row(key, _fmt(report[key]))
+    spans = report.get("topic_time_span_s", {})
     for topic, count in report.get("topics", {}).items():
-        table.add_row(f"topic {topic}", str(count))
-    if "time_span_s" in report:
-        table.add_row("time span s", _fmt(report["time_span_s"]))
-    for key in ("wake_lateness_us", "compute_us"):
-        if key in report:
-            table.add_row(key, ", ".join(f"{k} {v:.1f}" for k, v in report[key].items()))
+        span = spans.get(topic)
+        table.add_row(f"topic {topic}", f"{count} records" + (f", {span[0]:.3f}-{span[1]:.3f} s" if span else ""))
+    for key in ("wake_lateness_us", "compute_us", "lateness_histogram_us", "measured_busload"):
+        value = report.get(key)
+        if isinstance(value, dict):
+            table.add_row(key, ", ".join(f"{k} {_fmt(v)}" for k, v in value.items()))
+        elif value is not None:
+            table.add_row(key, str(value))
     for key, value in report.get("metrics", {}).items():
         table.add_row(key, _fmt(value))
     console.print(table)

@@ -75,3 +75,22 @@ def test_inspect_rejects_non_mcap_and_empty_files(tmp_path):
         result = runner.invoke(app, ["inspect", str(path)])
         assert result.exit_code == 5, result.output
         assert "Traceback" not in result.output
+
+
+@pytest.mark.parametrize(
+    "args, code",
+    [(["inspect", "/nonexistent.mcap"], 5), (["run", "mrm2", "--bogus-option"], 2), (["run", "no-such-profile"], 2),
+     (["profile", "check", "mrm2"], 0)],
+)
+def test_console_script_exit_codes(args, code, tmp_path):
+    """Through the installed console script, not typer's runner: the shell sees the codes."""
+    import shutil
+    import subprocess
+
+    exe = shutil.which("mrm-hil")
+    assert exe, "the console script mrm-hil is not installed"
+    done = subprocess.run([exe, *args], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert done.returncode == code, done.stderr
+    assert "Traceback" not in done.stderr
+    if code:
+        assert done.stderr.startswith("mrm-hil: error: ") and len(done.stderr.strip().splitlines()) == 1

@@ -375,7 +375,8 @@ class EmulatedArm:
             [float(v) for v in p.theta_m_rad],
             [float(v) for v in p.tau_f_nm],
             list(self._last_applied),
-            [float(v) for v in p.f_h_n],
+            # task space is (x, y, phi) for 3 joints: the human applies no moment
+            [float(v) for v in p.f_h_n] + ([0.0] if self.n == 3 else []),
             [float(v) for v in p.z],
             [float(v) for v in p.z_hd],
             [bool(v) for v in p.brake_engaged],
