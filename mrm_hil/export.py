@@ -51,6 +51,7 @@ class ExportResult:
     topic: str
     rows: int  # CSV rows or CAN frames written
     elapsed_s: float
+    complete: bool = True  # False: standard output was closed early (a pipe into head)
 
     @property
     def rate_per_s(self) -> float:
@@ -108,6 +109,7 @@ def export_log(
         if target.is_dir():
             raise ConfigError(f"--out {target}: is a directory; give a file path")
     t0 = time.perf_counter()
+    complete = True
     try:
         if fmt == "csv":
             with _text_out(target) as f:
@@ -117,9 +119,18 @@ def export_log(
                 rows = _write_candump(log, f, direction, channel, offset_ns)
         else:
             rows = _write_python_can(log, fmt, target, direction, channel, offset_ns)
+    except BrokenPipeError as e:
+        if target is not None:
+            raise LogError(f"cannot write {target}: {e.strerror or e}") from e
+        # `... --out - | head`: the reader left. Stop quietly; point stdout at /dev/null so that
+        # the interpreter's final flush cannot fail either.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        rows, complete = 0, False
     except OSError as e:
         raise LogError(f"cannot write {target or 'standard output'}: {e.strerror or e}") from e
-    return ExportResult(str(target) if target is not None else STDOUT, fmt, topic, rows, time.perf_counter() - t0)
+    return ExportResult(
+        str(target) if target is not None else STDOUT, fmt, topic, rows, time.perf_counter() - t0, complete
+    )
 
 
 def _time_offset(log: LogFile, time_base: str) -> int:

@@ -94,6 +94,13 @@ class _Session:
         self.units = log.units.get(TOPIC_CYCLE, {})
         self.t = np.asarray(self.cyc["t_ns"], dtype=np.int64) * 1e-9
         self.truth: dict[str, Any] | None = None
+        self.notes: list[str] = []
+        if truth_log is None and TOPIC_TRUTH in log.topics and not counts.get(TOPIC_TRUTH):
+            bad = log.end.get("log.bad_records", "0")
+            self.notes.append(
+                f"{log.path.name} declares /truth but holds no /truth record"
+                + (f" (the log writer rejected {bad} bad records: see /events kind log_bad_record)" if bad != "0" else "")
+            )
         src = truth_log if truth_log is not None else (log if counts.get(TOPIC_TRUTH) else None)
         if src is not None and src.topic_counts.get(TOPIC_TRUTH):
             self.truth = src.columns(TOPIC_TRUTH)
@@ -182,11 +189,8 @@ def _decorate(s: _Session, ax, ylabel: str, note: str | None = None, shade: bool
     ax.set_ylabel(ylabel)
     ax.grid(True, alpha=0.3)
     ax.margins(x=0)
-    if note:
-        ax.text(
-            0.01, 0.04, note, transform=ax.transAxes, fontsize=8, color="#7a4b00", va="bottom", ha="left",
-            bbox={"boxstyle": "round,pad=0.25", "fc": "#fff6e0", "ec": "#e0c080", "lw": 0.6},
-        )
+    if note:  # above the panel, right-aligned (the legend is left-aligned): never over the data
+        ax.set_title(note, loc="right", fontsize=8, color="#8a5a00", pad=3)
     _legend_above(ax)
 
 
@@ -263,14 +267,19 @@ def _fig_torque(s: _Session, out: Path, r: PlotResult) -> None:
     fig, axes = _figure(s.n)
     for i, ax in enumerate(axes):
         notes = []
-        if has_tru:
-            _line(ax, s.tt, tru[:, i], color=_C["truth"], lw=1.1, label="tau_f true (/truth)")
-        else:
-            notes.append("no /truth: true torque not available")
         if has_est and not _all_nan(est[:, i]):
-            _line(ax, s.t, est[:, i], color=_C["estimate"], lw=1.0, ls="--", label="tau_f_hat estimate")
+            label = "tau_f_hat estimate"
+            if has_tru:
+                err = est[:, i] - tru[_join(s.t, s.tt), i]
+                window = s.running if s.running.any() else np.ones(len(err), dtype=bool)
+                label += f" (RMS error {_rms(err[window]):.3g} N·m while running)"
+            _line(ax, s.t, est[:, i], color=_C["estimate"], lw=0.9, alpha=0.85, label=label)
         else:
             notes.append(f"tau_f_hat_nm all NaN: {s.meta.get('controller', '?')} logs no torque estimate")
+        if has_tru:  # drawn over the estimate: the reference stays visible
+            _line(ax, s.tt, tru[:, i], color=_C["truth"], lw=1.3, label="tau_f true (/truth)", zorder=3)
+        else:
+            notes.append("no /truth: true torque not available")
         _decorate(s, ax, f"{s.joint_names[i]}\ntorque (N·m, link side)", "; ".join(notes) or None)
     axes[-1].set_xlabel("session time (s)")
     _save(fig, s, "Joint torque tau_f: estimate vs truth", out, r)
@@ -311,6 +320,11 @@ def _fig_force(s: _Session, out: Path, r: PlotResult) -> None:
     _save(fig, s, "Interaction force at the hand (base frame); the safe band bounds its magnitude", out, r)
 
 
+def _join(t: np.ndarray, tt: np.ndarray) -> np.ndarray:
+    """Index of the latest truth sample at or before each cycle time (equal stamps in lock-step)."""
+    return np.clip(np.searchsorted(tt, t, side="right") - 1, 0, len(tt) - 1)
+
+
 def _truth_running(s: _Session) -> np.ndarray:
     if s.run_span is None:
         return np.zeros(len(s.tt), dtype=bool)
@@ -330,8 +344,7 @@ def _fig_control(s: _Session, out: Path, r: PlotResult) -> None:
                 for sign in (1, -1):
                     ax.axhline(sign * lim, color=_C["limit"], lw=0.9, ls=":", label="torque limit" if sign > 0 else None)
             else:
-                ax.text(0.99, 0.04, f"limit ±{lim:g} N·m (off scale)", transform=ax.transAxes, fontsize=8,
-                        ha="right", va="bottom", color=_C["limit"])
+                ax.plot([], [], color=_C["limit"], lw=0.9, ls=":", label=f"torque limit ±{lim:g} N·m (off scale)")
         ax.axhline(0.0, color="k", lw=0.5)
         _decorate(s, ax, f"{s.joint_names[i]}\nmotor torque (N·m)")
     axes[-1].set_xlabel("session time (s)")
@@ -506,7 +519,7 @@ def plot_session(
     truth_log = open_log(truth_path) if truth_path is not None else None
     s = _Session(log, truth_log)
     out = Path(out_dir) if out_dir is not None else default_out_dir(log.path)
-    result = PlotResult(out)
+    result = PlotResult(out, notes=list(s.notes))
     if s.n == 0:
         raise LogError(f"{log.path}: /cycle has no q_rad; not an mrm-hil session log")
     for name in figures:

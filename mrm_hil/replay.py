@@ -290,10 +290,13 @@ class _Frames:
 class _ReplayTransport:
     """Transport double: sends go nowhere; drain() returns the logged rx frames of the cycle."""
 
-    def __init__(self, cycles: _Cycles, frames: _Frames, clock) -> None:
+    def __init__(self, cycles: _Cycles, frames: _Frames, clock, last_window_ns: int | None) -> None:
         self._cycles = cycles
         self._frames = frames
         self._clock = clock
+        # the last logged cycle of a cut log takes only its own period's frames (the frames of a
+        # cycle whose /cycle record was cut off may be in the file); of a finished log, all
+        self._last_window_ns = last_window_ns
         self.logged_tx: list[dict[str, Any]] = []
         self.closed = False
 
@@ -312,7 +315,11 @@ class _ReplayTransport:
                 f"replay clock at {self._clock.now_ns()} ns but the logged cycle {cur['period_index']} is at {cur['t_ns']} ns"
             )
         nxt = self._cycles.next
-        recs = self._frames.take_before(nxt["t_ns"] if nxt is not None else None)
+        if nxt is not None:
+            end = nxt["t_ns"]
+        else:
+            end = None if self._last_window_ns is None else cur["t_ns"] + self._last_window_ns
+        recs = self._frames.take_before(end)
         rx: list[RawFrame] = []
         tx: list[dict[str, Any]] = []
         for r in recs:
@@ -567,7 +574,7 @@ def replay_log(path: str | Path, overrides: Sequence[str] = ()) -> ReplayReport:
     clock = SteppedClock()
     cycles = _Cycles(log.messages(topics.TOPIC_CYCLE))
     frames = _Frames(log.messages(topics.TOPIC_CAN))
-    transport = _ReplayTransport(cycles, frames, clock)
+    transport = _ReplayTransport(cycles, frames, clock, None if log.finished else profile.period_ns)
     comparator = _Comparator(report, cycles, transport, log.record_type(topics.TOPIC_CYCLE))
     first = cycles.current
     if first is None:

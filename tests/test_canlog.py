@@ -1,0 +1,154 @@
+"""The python-can plugin: MCAP through can.Logger / can.LogReader via the installed entry points."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from importlib.metadata import entry_points
+
+import can
+import pytest
+
+from mrm_hil.canlog import McapReader, McapWriter, ns_to_seconds, seconds_to_ns
+from mrm_hil.config import load_profile
+from mrm_hil.errors import LogError
+from mrm_hil.log import open_log
+from mrm_hil.runtime import Session, SessionOptions
+
+
+@pytest.fixture(scope="module")
+def session_log(tmp_path_factory):
+    profile = load_profile("mrm2").with_overrides(bus={"channel": "test-canlog-1"})
+    path = tmp_path_factory.mktemp("canlog") / "s.mcap"
+    result = Session(profile, SessionOptions(controller="pd", duration_s=0.2, lockstep=True, log_path=path)).run()
+    assert result.exit_code == 0, result.reason
+    return path
+
+
+def test_entry_points_are_registered_in_python_cans_groups():
+    writers = {ep.name: ep.value for ep in entry_points(group="can.io.message_writer")}
+    readers = {ep.name: ep.value for ep in entry_points(group="can.io.message_reader")}
+    assert writers.get(".mcap") == "mrm_hil.canlog:McapWriter"
+    assert readers.get(".mcap") == "mrm_hil.canlog:McapReader"
+
+
+# Run in a fresh interpreter that never imports mrm_hil itself: python-can must find the plugin
+# through the installed package's entry points.
+_ROUNDTRIP = textwrap.dedent(
+    """
+    import json, sys
+    import can
+    path = sys.argv[1]
+    sent = [
+        can.Message(timestamp=1_700_000_000.123457, arbitration_id=0x101, data=bytes(range(8)), is_extended_id=False, is_rx=True, channel="can0"),
+        can.Message(timestamp=1_700_000_000.123458, arbitration_id=0x080, data=b"\\x01\\x02", is_extended_id=False, is_rx=False, channel="can0"),
+        can.Message(timestamp=1_700_000_000.5, arbitration_id=0x1ABCDEF0 & 0x1FFFFFFF, data=b"\\xff" * 8, is_extended_id=True, channel="vcan1"),
+        can.Message(timestamp=1_700_000_001.000001, arbitration_id=0x7FF, data=b"", is_extended_id=False, channel=None),
+        can.Message(timestamp=1_700_000_002.25, arbitration_id=0x123, is_remote_frame=True, dlc=4, is_extended_id=False, channel="can0"),
+        can.Message(timestamp=1_700_000_003.0, arbitration_id=0x555, data=bytes(range(64)), is_fd=True, is_extended_id=False, channel="can0"),
+        can.Message(timestamp=0.000001, arbitration_id=0x10, data=b"\\x00", is_extended_id=False, channel="can0"),
+    ]
+    writer = can.Logger(path)
+    writer_class = type(writer).__module__ + "." + type(writer).__name__
+    imported_before = "mrm_hil" in sys.modules
+    for m in sent:
+        writer(m)
+    writer.stop()
+    back = list(can.LogReader(path))
+    reader_class = type(can.LogReader(path)).__module__
+    same = [a.equals(b, timestamp_delta=None) and a.timestamp == b.timestamp for a, b in zip(sent, back)]
+    print(json.dumps({"writer": writer_class, "reader": reader_class, "n_sent": len(sent), "n_back": len(back),
+                      "same": same, "channels": [b.channel for b in back], "rx": [b.is_rx for b in back]}))
+    """
+)
+
+
+def test_can_logger_and_logreader_round_trip_identical_frames(tmp_path):
+    path = tmp_path / "trace.mcap"
+    out = subprocess.run([sys.executable, "-c", _ROUNDTRIP, str(path)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert r["writer"] == "mrm_hil.canlog.McapWriter" and r["reader"] == "mrm_hil.canlog"
+    assert r["n_sent"] == r["n_back"] == 7
+    assert all(r["same"]), r["same"]
+    assert r["channels"][:4] == ["can0", "can0", "vcan1", None]
+    assert r["rx"][:2] == [True, False]
+    # the file is an mrm-hil log with a /can topic: the project's own reader opens it
+    log = open_log(path)
+    assert log.finished and log.topic_counts["/can"] == 7
+    assert [rec["arbitration_id"] for rec in log.messages("/can")][:2] == [0x101, 0x080]
+
+
+def test_logreader_yields_every_frame_of_a_session_log(session_log):
+    records = list(open_log(session_log).messages("/can"))
+    msgs = list(can.LogReader(session_log))
+    assert len(msgs) == len(records) > 0
+    for rec, msg in zip(records, msgs):
+        assert (msg.arbitration_id, bytes(msg.data), msg.is_rx) == (rec["arbitration_id"], rec["data"], rec["direction"] == "rx")
+        assert seconds_to_ns(msg.timestamp) == rec["timestamp_ns"]
+        assert msg.channel == "virtual:test-canlog-1"
+    rx = list(McapReader(session_log, direction="rx"))
+    assert len(rx) == sum(r["direction"] == "rx" for r in records) and all(m.is_rx for m in rx)
+
+
+def test_python_m_can_player_plays_an_mcap_file(session_log):
+    out = subprocess.run(
+        [sys.executable, "-m", "can.player", "-i", "virtual", "-c", "test-canlog-player", "--ignore-timestamps", "-g", "0", str(session_log)],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_python_m_can_logger_writes_a_finished_mcap_file(tmp_path):
+    path = tmp_path / "logger.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "can.logger", "-i", "virtual", "-c", "test-canlog-logger", "-f", str(path)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        deadline = time.monotonic() + 30
+        while not path.exists() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        assert path.exists(), "can.logger did not create the file"
+        time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)  # can.logger stops on KeyboardInterrupt and calls stop()
+        output, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, output
+    log = open_log(path)
+    assert log.finished and log.topic_counts.get("/can") == 0
+
+
+def test_timestamps_convert_exactly():
+    for t in (0.0, 1e-9, 0.123456789, 1_700_000_000.123456, 1_797_087_043.6379676, 12345.000001):
+        assert ns_to_seconds(seconds_to_ns(t)) == t
+    assert seconds_to_ns(1.5) == 1_500_000_000 and seconds_to_ns(-1.0) == 0
+
+
+def test_bad_options_fail_at_construction(tmp_path, session_log):
+    with pytest.raises(ValueError, match="cannot be appended"):
+        McapWriter(tmp_path / "a.mcap", append=True)
+    with pytest.raises(TypeError, match="unknown option"):
+        McapWriter(tmp_path / "b.mcap", chanel="can0")
+    with pytest.raises(TypeError, match="file path"):
+        McapWriter(open(os.devnull, "wb"))
+    with pytest.raises(ValueError, match="direction"):
+        McapReader(session_log, direction="sideways")
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not mcap" * 10)
+    with pytest.raises(LogError, match="not an MCAP file"):
+        can.LogReader(junk)
+    w = McapWriter(tmp_path / "c.mcap")
+    w.stop()
+    w.stop()  # idempotent
+    with pytest.raises(ValueError, match="after stop"):
+        w(can.Message(arbitration_id=1, data=b""))

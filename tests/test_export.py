@@ -1,0 +1,182 @@
+"""`mrm-hil export`: /cycle as CSV, /can as candump (read back by python-can and can-utils), ASC, BLF."""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+import shutil
+import subprocess
+
+import can
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from mrm_hil.cli import app
+from mrm_hil.config import load_profile
+from mrm_hil.export import export_log
+from mrm_hil.log import open_log
+from mrm_hil.runtime import Session, SessionOptions
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def session_log(tmp_path_factory):
+    profile = load_profile("mrm2").with_overrides(bus={"channel": "test-export-1"})
+    path = tmp_path_factory.mktemp("export") / "s.mcap"
+    result = Session(
+        profile, SessionOptions(controller="pd", duration_s=0.5, lockstep=True, log_path=path, seed=3)
+    ).run()
+    assert result.exit_code == 0, result.reason
+    return path
+
+
+def _expected_columns(log, topic):
+    names, units = [], []
+    for f in log.record_type(topic).fields:
+        if f.repeated:
+            assert f.size > 0
+            names += [f"{f.name}[{i}]" for i in range(f.size)]
+            units += [f.unit] * f.size
+        else:
+            names.append(f.name)
+            units.append(f.unit)
+    return names, units
+
+
+def test_csv_has_one_row_per_cycle_and_the_schema_columns(session_log, tmp_path):
+    out = tmp_path / "cycle.csv"
+    result = export_log(session_log, "csv", out)
+    log = open_log(session_log)
+    n_cycles = log.topic_counts["/cycle"]
+    assert result.rows == n_cycles
+    with open(out, newline="") as f:
+        rows = list(csv.reader(f))
+    names, units = _expected_columns(log, "/cycle")
+    assert rows[0] == names
+    assert rows[1] == units
+    assert "q_rad[0]" in names and "q_rad[1]" in names and "tau_cmd_nm[1]" in names
+    data = rows[2:]
+    assert len(data) == n_cycles
+    assert all(len(r) == len(names) for r in data)
+    # values are exact: the CSV text parses back to the logged doubles, NaN included
+    cols = log.columns("/cycle")
+    k = names.index("period_index")
+    assert [int(r[k]) for r in data] == cols["period_index"].tolist()
+    for name, field, i in (("tau_cmd_nm[1]", "tau_cmd_nm", 1), ("q_rad[0]", "q_rad", 0), ("tau_f_hat_nm[0]", "tau_f_hat_nm", 0)):
+        j = names.index(name)
+        got = np.array([float(r[j]) for r in data])
+        want = cols[field][:, i]
+        assert np.array_equal(got, want, equal_nan=True), name
+    assert math.isnan(float(data[0][names.index("tau_f_hat_nm[0]")]))  # pd: no estimate, written as nan
+    j = names.index("feedback_ok[0]")
+    assert {r[j] for r in data} <= {"0", "1"}
+    assert data[-1][names.index("state")] == cols["state"][-1]
+
+
+def test_csv_of_another_topic_and_without_units_row(session_log, tmp_path):
+    out = tmp_path / "truth.csv"
+    export_log(session_log, "csv", out, topic="/truth", units_row=False)
+    log = open_log(session_log)
+    with open(out, newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == _expected_columns(log, "/truth")[0]
+    assert len(rows) - 1 == log.topic_counts["/truth"]
+
+
+def _can_records(path, direction=None):
+    return [r for r in open_log(path).messages("/can") if direction is None or r["direction"] == direction]
+
+
+def test_candump_export_reads_back_in_python_can_as_the_same_frames(session_log, tmp_path):
+    out = tmp_path / "s.log"  # .log: python-can's candump (CanutilsLogReader) suffix
+    result = export_log(session_log, "candump", out)
+    records = _can_records(session_log)
+    assert result.rows == len(records) > 0
+    line = re.compile(r"^\(\d+\.\d{6}\) [A-Za-z0-9_.-]+ [0-9A-F]{3}#[0-9A-F]{0,16}$")
+    text = out.read_text().splitlines()
+    assert len(text) == len(records)
+    bad = [t for t in text if not line.match(t)]
+    assert not bad, bad[:3]
+    assert text[0].split()[1] == "test-export-1"  # the logged bus channel names the interface
+    back = list(can.LogReader(out))
+    assert len(back) == len(records)
+    for rec, msg in zip(records, back):
+        assert msg.arbitration_id == rec["arbitration_id"]
+        assert bytes(msg.data) == rec["data"]
+        assert msg.dlc == rec["dlc"]
+        assert msg.is_extended_id == rec["is_extended"]
+        assert round(msg.timestamp * 1e6) == round(rec["timestamp_ns"] / 1e3)
+
+
+def test_candump_direction_filter(session_log, tmp_path):
+    out = tmp_path / "rx.log"
+    result = export_log(session_log, "candump", out, direction="rx")
+    rx = _can_records(session_log, "rx")
+    assert result.rows == len(rx) and 0 < len(rx) < len(_can_records(session_log))
+    assert [m.arbitration_id for m in can.LogReader(out)] == [r["arbitration_id"] for r in rx]
+
+
+@pytest.mark.skipif(shutil.which("log2asc") is None, reason="can-utils not installed")
+def test_candump_export_parses_in_can_utils(session_log, tmp_path):
+    out = tmp_path / "s.log"
+    export_log(session_log, "candump", out, channel="can0")
+    asc = tmp_path / "cu.asc"
+    subprocess.run(["log2asc", "-I", str(out), "-O", str(asc), "can0"], check=True, timeout=30)
+    frames = [ln for ln in asc.read_text().splitlines() if re.match(r"^\s*\d+\.\d+ 1 ", ln)]
+    assert len(frames) == len(_can_records(session_log))
+
+
+@pytest.mark.parametrize("fmt", ["asc", "blf"])
+def test_asc_and_blf_through_python_can_writers(session_log, tmp_path, fmt):
+    out = tmp_path / f"s.{fmt}"
+    result = export_log(session_log, fmt, out)
+    records = _can_records(session_log)
+    back = list(can.LogReader(out))
+    assert result.rows == len(back) == len(records)
+    assert [(m.arbitration_id, bytes(m.data), m.is_rx) for m in back] == [
+        (r["arbitration_id"], r["data"], r["direction"] == "rx") for r in records
+    ]
+
+
+def test_cli_export_default_path_and_stdout(session_log, tmp_path):
+    log = tmp_path / "copy.mcap"
+    shutil.copy(session_log, log)
+    result = runner.invoke(app, ["export", str(log), "--format", "csv"])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "copy.csv").is_file() and "rows of /cycle" in result.stdout
+    result = runner.invoke(app, ["export", str(log), "--format", "candump", "--out", "-", "--direction", "tx"])
+    assert result.exit_code == 0, result.output
+    lines = result.stdout.splitlines()
+    assert len(lines) == len(_can_records(session_log, "tx")) and lines[0].startswith("(0.000000) ")
+
+
+@pytest.mark.parametrize(
+    "args, code, text",
+    [
+        (["--format", "xml"], 2, "--format 'xml': choose one of csv, candump, asc, blf"),
+        (["--format", "csv", "--topic", "/nope"], 2, "--topic /nope: not in"),
+        (["--format", "candump", "--direction", "up"], 2, "--direction 'up'"),
+        (["--format", "candump", "--time", "wall"], 2, "no wall-clock start"),
+        (["--format", "blf", "--out", "-"], 2, "give a file path"),
+    ],
+)
+def test_bad_arguments_are_one_line_errors(session_log, args, code, text):
+    result = runner.invoke(app, ["export", str(session_log), *args])
+    assert result.exit_code == code, result.output
+    assert text in result.output
+    assert "Traceback" not in result.output and len(result.output.strip().splitlines()) == 1
+
+
+def test_missing_corrupt_and_non_mcap_logs_exit_5(session_log, tmp_path):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file" * 20)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(session_log.read_bytes()[:20])  # magic + part of the header record
+    for path in (tmp_path / "missing.mcap", junk, cut):
+        result = runner.invoke(app, ["export", str(path), "--format", "csv"])
+        assert result.exit_code == 5, (path, result.output)
+        assert result.output.startswith("mrm-hil: error: ") and "Traceback" not in result.output
+        assert len(result.output.strip().splitlines()) == 1
