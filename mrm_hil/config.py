@@ -183,6 +183,7 @@ class SafetyConfig(_Model):
     encoder_jump_limit: Annotated[int, Field(ge=0, le=1000)] = 2
     overrun_limit: Annotated[int, Field(ge=1, le=10000)] = 10
     discovery_timeout_s: PositiveFloat = 0.5
+    ack_timeout_s: Annotated[float, Field(gt=0, le=5)] = 0.1
     force_safe_n: PositiveFloat = 7.5
     force_hard_limit_n: PositiveFloat = 40.0
     force_reaction: ForceReaction = ForceReaction.stop
@@ -239,7 +240,12 @@ class Profile(_Model):
 
         Human, safety and gains are left out so that tuning a controller keeps the table valid.
         """
-        part = {k: self.model_dump(mode="json")[k] for k in ("arm", "joints", "emulator")}
+        data = self.model_dump(mode="json")
+        part = {k: data[k] for k in ("arm", "emulator")}
+        # supervision settings of a joint (timeouts, limits) do not change what a calibration measured
+        supervision = ("command_timeout_s", "position_min_rad", "position_max_rad", "speed_limit_rad_s")
+        part["joints"] = [{k: v for k, v in j.items() if k not in supervision} for j in data["joints"]]
+        part["emulator"] = {k: v for k, v in data["emulator"].items() if k != "faults"}
         return hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()[:16]
 
     def with_overrides(self, **changes) -> "Profile":

@@ -80,7 +80,6 @@ class SessionResult:
 
 # Periods the phases wait, at most, for what they asked (the profile's rate converts them)
 BRAKE_SETTLE_S = 0.05
-ACK_TIMEOUT_S = 0.1
 STOP_TORQUE_RAMP_S = 0.02
 STOP_TAIL_CYCLES = 3
 PHASE_BUDGET_S = 5.0
@@ -132,6 +131,7 @@ class Session:
         self._period_plan = iter(period_plan) if period_plan is not None else None
         self._status_sink = status_sink
         self._status_every = max(1, int(status_every))
+        self._ack_timeout_s = profile.safety.ack_timeout_s
         self._injected_controller = controller  # calibration sweeps and tests bring their own
         self.state = SessionState.init
         self.reason = ""
@@ -170,6 +170,14 @@ class Session:
         self.feedback_ok = [False] * self.n
         self._fresh_home = [False] * self.n
         self._last_ok_k = [0] * self.n
+        self._t_cmd_ns = 0
+        self._sample_t: list[int | None] = [None] * self.n  # arrival of each joint's last accepted sample
+        self._vel_t: list[int | None] = [None] * self.n  # ... and of the one the velocity filters last saw
+        self._vel_last: list[tuple[float, float] | None] = [None] * self.n
+        self.u_acting = [0.0] * self.n
+        self._last_control_k: int | None = None
+        self._lateness_max_ns = 0
+        self._compute_max_ns = 0
         self.f_sensor_fresh = False
         self._last_output = None
         self._awaiting: dict[int, tuple[int, int]] = {}  # joint -> (command, counter)
@@ -384,6 +392,8 @@ class Session:
             enables = self.enable_next[group_start : group_start + 4]
             frame, _ = codec.encode_torque_command(torques, enables, self._cmd_counter, group)
             self._send(frame)
+        self._t_cmd_ns = self._frames_tx[0].timestamp_ns  # no answer to it can have arrived earlier
+        self.u_acting = self.u_sent  # what drove the plant during the last period
         self.u_sent = list(self.u_next)
         self._send_pending_controls()
         if k % 100 == 0:
@@ -426,8 +436,11 @@ class Session:
         if timing.verdict is not Verdict.ok:
             self._react(timing)
         self.k = next_k
+        self._lateness_max_ns = max(self._lateness_max_ns, lateness)
+        self._compute_max_ns = max(self._compute_max_ns, compute_ns)
         if self._status_sink is not None and self.cycles % self._status_every == 0:
             self._status_sink(self._live_status(lateness, compute_ns))
+            self._lateness_max_ns = self._compute_max_ns = 0
 
     def _live_status(self, lateness_ns: int, compute_ns: int) -> dict:
         return {
@@ -437,6 +450,8 @@ class Session:
             "rate_hz": self.profile.control.rate_hz,
             "wake_lateness_us": lateness_ns / 1e3,
             "compute_us": compute_ns / 1e3,
+            "wake_lateness_max_us": self._lateness_max_ns / 1e3,
+            "compute_max_us": self._compute_max_ns / 1e3,
             "overruns": self.skipped,
             "force_n": getattr(self._last_output, "interaction_force_n", None) if self._last_output is not None else None,
             "feedback_lost": [j.lost_total for j in self.supervisor.counters.joints],
@@ -459,7 +474,9 @@ class Session:
             if frame is None:
                 break
             frames.append(frame)
-            if (frame.arbitration_id & 0x780) in (0x100, 0x180):
+            # only this cycle's answers count: a late answer of the last cycle (or an older one whose
+            # 4-bit counter aliases after a stall) must not end the wait for this cycle's own
+            if _answer_counter(frame) == self._cmd_counter and frame.timestamp_ns >= self._t_cmd_ns:
                 answers += 1
                 if answers >= expected:
                     frames.extend(self._transport.drain())
@@ -491,13 +508,15 @@ class Session:
                 i = self.node_index.get(msg.node)
                 if i is None:
                     continue
-                if msg.counter != self._cmd_counter or got[i]:
+                if msg.counter != self._cmd_counter or got[i] or raw.timestamp_ns < self._t_cmd_ns:
                     self.supervisor.frame_rejected(i)  # stale, reordered or duplicated
                     continue
                 got[i] = True
                 worst = _worse(worst, self._accept_feedback(i, msg))
+                if self._last_ok_k[i] == self.k:
+                    self._sample_t[i] = raw.timestamp_ns  # its arrival: the time of the sample
             elif isinstance(msg, codec.FtFeedback):
-                if msg.node == self.sensor_node and msg.counter == self._cmd_counter:
+                if msg.node == self.sensor_node and msg.counter == self._cmd_counter and raw.timestamp_ns >= self._t_cmd_ns:
                     self.f_sensor = (msg.fx_n, msg.fy_n)
                     self.f_sensor_fresh = True
             elif isinstance(msg, codec.ControlAck):
@@ -523,11 +542,36 @@ class Session:
             elif self.feedback_seen[i]:
                 worst = _worse(worst, self.supervisor.feedback_missing(i))
         self.feedback_ok = got
-        self.qd = self.q_vel.update(self.q)
-        self.md = self.m_vel.update([self.theta_m[i] / self.gammas[i] for i in range(self.n)])
+        self._update_velocities()
         if self.state in (SessionState.running, SessionState.holding):
             worst = _worse(worst, self.supervisor.limits(self.q, self.qd))
         return worst
+
+    def _update_velocities(self) -> None:
+        """Velocity filters over the time that really passed between samples, per joint: a joint
+        without a new sample holds its velocity; its next sample is spread over the time since its
+        last one (skipped periods, lost frames, a stall inside a cycle) by linear interpolation,
+        instead of being differentiated over one period (a 79 ms stall at 0.28 rad/s read 4 rad/s)."""
+        period = self.period_ns
+        for i in range(self.n):
+            t = self._sample_t[i]
+            if t is None or t == self._vel_t[i]:
+                continue
+            xq, xm = self.q[i], self.theta_m[i] / self.gammas[i]
+            last = self._vel_last[i]
+            if last is not None and self._vel_t[i] is not None:
+                gap = max(1, round((t - self._vel_t[i]) / period))
+                pq, pm = last
+                for j in range(1, min(gap, 1000)):
+                    a = j / gap
+                    self.q_vel.update_channel(i, pq + (xq - pq) * a)
+                    self.m_vel.update_channel(i, pm + (xm - pm) * a)
+            self.q_vel.update_channel(i, xq)
+            self.m_vel.update_channel(i, xm)
+            self._vel_t[i] = t
+            self._vel_last[i] = (xq, xm)
+        self.qd = self.q_vel.value
+        self.md = self.m_vel.value
 
     def _module_must_be_healthy(self) -> bool:
         return self.state not in (SessionState.discovering, SessionState.stopping)
@@ -556,7 +600,7 @@ class Session:
             torsion = theta_m / self.gammas[i] - q
             decision = _worse(decision, self.supervisor.torsion(i, torsion))
             if self.state in (SessionState.running, SessionState.holding) and not flags & _BRAKE_FLAG:
-                decision = _worse(decision, self.supervisor.torque_consistency(i, torsion, self.u_sent[i]))
+                decision = _worse(decision, self.supervisor.torque_consistency(i, torsion, self.u_acting[i]))
         return decision
 
     # ================================================================ reaction
@@ -689,7 +733,7 @@ class Session:
                     self._home_values[i] = value
                     self._control(i, codec.ControlCommand.SET_HOME, value)
                 self._phase_step = 2
-            elif self._elapsed_s() > BRAKE_SETTLE_S + ACK_TIMEOUT_S:
+            elif self._elapsed_s() > BRAKE_SETTLE_S + self._ack_timeout_s:
                 raise SafetyStop("homing: brakes did not report engaged")
             return
         if self._phase_step == 2 and self._all_acked():
@@ -705,9 +749,10 @@ class Session:
                 self.theta_m_at_home = list(self.theta_m)
                 self._event("info", "runtime", "homed: torsion " + ", ".join(f"{self.theta_m[i] / self.gammas[i] - self.q[i]:+.3e}" for i in range(self.n)) + " rad")
                 self.m_vel.reset([self.theta_m[i] / self.gammas[i] for i in range(self.n)])
+                self._vel_last = [(self.q[i], self.theta_m[i] / self.gammas[i]) for i in range(self.n)]
                 self._enter(SessionState.enabling, "motor-to-link offsets set")
             return
-        if self._elapsed_s() > 2 * BRAKE_SETTLE_S + 2 * ACK_TIMEOUT_S:
+        if self._elapsed_s() > 2 * BRAKE_SETTLE_S + 2 * self._ack_timeout_s:
             raise SafetyStop("homing: modules did not confirm SET_HOME")
 
     def _phase_enable(self) -> None:
@@ -723,7 +768,7 @@ class Session:
                 self._hold = HoldController(self.profile, self._motor_positions())
                 self._phase_step = 2
                 self._step_k = self.k
-            elif self._elapsed_s() > ACK_TIMEOUT_S:
+            elif self._elapsed_s() > self._ack_timeout_s:
                 raise SafetyStop("enable: modules did not acknowledge ENABLE")
             return
         # hold the arm with torque while the brake is still on, then let the brake go
@@ -738,7 +783,7 @@ class Session:
                 self.controller.reset(self._control_input())
                 self._run_k0 = self.k
                 self._enter(SessionState.running, "brakes released")
-            elif (self.k - self._step_k) * self.dt_s > ACK_TIMEOUT_S + 0.05:
+            elif (self.k - self._step_k) * self.dt_s > self._ack_timeout_s + 0.05:
                 raise SafetyStop("enable: brakes did not report released")
 
     def _phase_run(self) -> None:
@@ -777,7 +822,7 @@ class Session:
             since = (self.k - self._step_k) * self.dt_s
             engaged = all(f & _BRAKE_FLAG for f, ok in zip(self.status_flags, self.feedback_seen) if ok)
             self._command_from(self._hold, enable=True)
-            if (engaged and since >= profile.emulator.brake_engage_s) or since >= profile.emulator.brake_engage_s + ACK_TIMEOUT_S:
+            if (engaged and since >= profile.emulator.brake_engage_s) or since >= profile.emulator.brake_engage_s + self._ack_timeout_s:
                 self._phase_step, self._step_k = 1, self.k
             return
         if self._phase_step == 1:
@@ -790,7 +835,7 @@ class Session:
             self._phase_step, self._step_k = 2, self.k
             return
         self.u_next, self.enable_next = [0.0] * self.n, [False] * self.n
-        if self._phase_step == 2 and (self._all_acked() or (self.k - self._step_k) * self.dt_s > ACK_TIMEOUT_S):
+        if self._phase_step == 2 and (self._all_acked() or (self.k - self._step_k) * self.dt_s > self._ack_timeout_s):
             self._phase_step, self._step_k = 3, self.k
         elif self._phase_step == 3 and self.k - self._step_k >= STOP_TAIL_CYCLES:
             # the log's last cycles show the modules disabled, braked and torque-free
@@ -799,9 +844,11 @@ class Session:
 
     # =============================================================== controller
     def _control_input(self) -> ControlInput:
+        # the time since the controller last ran: one period, or more after skipped periods
+        gap = 1 if self._last_control_k is None else max(1, self.k - self._last_control_k)
         return ControlInput(
             period_index=self.k,
-            dt_s=self.dt_s,
+            dt_s=gap * self.dt_s,
             q_rad=tuple(self.q),
             qd_rad_s=tuple(self.qd),
             theta_m_rad=tuple(self.theta_m),
@@ -813,6 +860,7 @@ class Session:
 
     def _command_from(self, controller, enable: bool, scale: float = 1.0) -> None:
         inp = self._control_input()
+        self._last_control_k = self.k
         out = controller.update(inp)
         if self._core_hook is not None and controller is self.controller:
             out = self._core_hook(self.k, out)
@@ -908,6 +956,18 @@ _FAULT_NAMES = {int(c) for c in codec.FaultCode}
 
 
 _SEVERITY = {Verdict.ok: 0, Verdict.hold: 1, Verdict.stop: 2, Verdict.bus_stop: 3}
+
+
+def _answer_counter(raw: RawFrame) -> int | None:
+    """The TORQUE_CMD counter a FEEDBACK / FT_FEEDBACK frame echoes (None for other frames)."""
+    if len(raw.data) < 8:
+        return None
+    base = raw.arbitration_id & 0x780
+    if base == 0x100:
+        return (raw.data[5] >> 4) & 0x0F  # FEEDBACK.counter: bits 44..47
+    if base == 0x180:
+        return raw.data[6] & 0x0F  # FT_FEEDBACK.counter: bits 48..51
+    return None
 
 
 def _worse(a: Decision, b: Decision) -> Decision:

@@ -273,6 +273,10 @@ class DifferentiatorVector:
     def update(self, x: Sequence[float]) -> tuple[float, ...]:
         return tuple(f.update(x[i]) for i, f in enumerate(self._f))
 
+    def update_channel(self, i: int, x: float) -> float:
+        """One channel only (a joint whose sample arrived while another's did not)."""
+        return self._f[i].update(x)
+
     @property
     def value(self) -> tuple[float, ...]:
         return tuple(f.v for f in self._f)

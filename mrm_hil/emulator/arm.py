@@ -123,6 +123,19 @@ class EmulatedArm:
         self.frames_out = 0
 
     # ----------------------------------------------------------------- faults
+    def set_faults(self, faults: tuple[FaultSpec, ...]) -> None:
+        """Replace the injected faults (a separate emulator re-times them per host session)."""
+        self.faults = tuple(faults)
+        self.reset_faults()
+
+    def reset_faults(self) -> None:
+        """Forget what the faults did so far (counts used, frozen encoders, held frames)."""
+        self._fault_state.clear()
+        self._stuck_counts.clear()
+        self._jumped.clear()
+        for m in self.modules:
+            m.held_frames = []
+
     def _faults_of(self, kind: FaultKind, joint_index: int | None, t_s: float):
         if not self.faults:
             return
