@@ -186,7 +186,9 @@ def _responder_main() -> None:  # python -c entry of the responder process (udp_
     interface, channel, ids, seconds = sys.argv[1], sys.argv[2], [int(x) for x in sys.argv[3].split(",")], float(sys.argv[4])
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
-    threading.Timer(seconds, stop.set).start()
+    timer = threading.Timer(seconds, stop.set)
+    timer.daemon = True
+    timer.start()
     print("ready", flush=True)
     _responder(interface, channel, ids, stop)
 
@@ -258,6 +260,7 @@ def _timed_session_class():
 
     class TimedSession(Session):
         log_cost_ns: list
+        receive_ns: list
 
         def _write_cycle(self, *args, **kwargs):  # noqa: D401 - same signature as the runtime's
             t0 = time.perf_counter_ns()
@@ -266,7 +269,14 @@ def _timed_session_class():
             finally:
                 self.log_cost_ns.append(time.perf_counter_ns() - t0)
 
-    has_hook = hasattr(Session, "_write_cycle")
+        def _receive(self, *args, **kwargs):  # the time spent waiting for (and reading) the answers
+            t0 = time.perf_counter_ns()
+            try:
+                return super()._receive(*args, **kwargs)
+            finally:
+                self.receive_ns.append((self.k, time.perf_counter_ns() - t0))
+
+    has_hook = hasattr(Session, "_write_cycle") and hasattr(Session, "_receive")
     return TimedSession, has_hook
 
 
@@ -298,9 +308,31 @@ def check_log_records(log_path: Path, result) -> dict:
     out["records_lost"] = (out["executed_cycles"] - out["cycle_records"]) + out["dropped_records"]
     out["ok"] = (out["records_lost"] == 0 and out["index_gaps"] == out["counted_skips"] and out["monotonic"]
                  and out["finished"])
+    # what a VM profile's limits must absorb (profiles/mrm2-vm.toml)
+    fb = np.asarray(cyc["feedback_ok"], dtype=bool)
+    out["sizing"] = {
+        "max_consecutive_overrun_cycles": _longest_run(np.diff(k) > 1) if len(k) > 1 else 0,
+        "max_period_gap": int(np.max(np.diff(k))) if len(k) > 1 else 0,
+        "max_consecutive_lost_feedback_cycles": max((_longest_run(~fb[:, i]) for i in range(fb.shape[1])), default=0),
+    }
     out["_lateness"] = lat
     out["_compute_running"] = comp[running] if running.any() else comp
+
+    def host_work(receive_by_k: dict) -> list:
+        """compute_ns minus the time blocked in _receive: the cycle's own CPU work."""
+        sel = running if running.any() else np.ones(len(k), bool)
+        return [int(c - receive_by_k.get(int(kk), 0)) for kk, c in zip(k[sel], comp[sel])]
+
+    out["_host_work_running"] = host_work
     return out
+
+
+def _longest_run(flags) -> int:
+    best = cur = 0
+    for x in flags:
+        cur = cur + 1 if x else 0
+        best = max(best, cur)
+    return int(best)
 
 
 def _start_emulator(profile: str, bus: str, seconds: float, truth: Path | None = None, extra: tuple = ()):
@@ -367,6 +399,7 @@ def session_benchmark(interface: str, controller: str = "proposed", duration_s: 
                              realtime=RealtimeOptions(timer_slack_1ns=True))
     session = TimedSession(profile, options)
     session.log_cost_ns = []
+    session.receive_ns = []
     t0 = time.perf_counter()
     try:
         result = session.run()
@@ -376,6 +409,7 @@ def session_benchmark(interface: str, controller: str = "proposed", duration_s: 
     records = check_log_records(log_path, result)
     lat = records.pop("_lateness")
     comp = records.pop("_compute_running")
+    host_work = records.pop("_host_work_running")(dict(session.receive_ns)) if has_hook else []
     log_cost = session.log_cost_ns if has_hook else []
     out = {
         "interface": interface,
@@ -387,6 +421,7 @@ def session_benchmark(interface: str, controller: str = "proposed", duration_s: 
         "stats": result.stats,
         "wake_lateness": {**_stats_us(lat.tolist()), "stalls": stall_histogram(lat.tolist())},
         "compute": _stats_us(comp.tolist()),
+        "host_work": _stats_us(host_work) if host_work else {"error": "Session has no _receive to time"},
         "floor": floor,
         "records": records,
     }
@@ -479,13 +514,15 @@ def machine_info() -> dict:
         load = os.getloadavg()
     except OSError:
         load = None
+    from mrm_hil.realtime import describe_realtime
+
     return {"cpus": os.cpu_count(), "loadavg": load, "python": sys.version.split()[0],
-            "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "realtime": describe_realtime()}
 
 
 def run_benchmark(duration_s: float = 4.0, buses=("virtual", "udp_multicast"), controller: str = "proposed",
                   lockstep_s: float = 3.0, wake_cycles: int = 3000, soak_s: float = 0.0, soak_profile: str = "mrm2-vm",
-                  port: int = 47610, progress: Callable[[str], None] = lambda line: None) -> dict:
+                  port: int = 47610, soak_controller: str | None = None, progress: Callable[[str], None] = lambda line: None) -> dict:
     from mrm_hil import __version__
 
     report: dict = {"benchmark": "mrm-hil bench", "version": __version__, "machine_before": machine_info()}
@@ -517,7 +554,7 @@ def run_benchmark(duration_s: float = 4.0, buses=("virtual", "udp_multicast"), c
         if soak_s > 0:
             report["soak"] = part(
                 f"soak {soak_s:g} s udp_multicast",
-                lambda: session_benchmark("udp_multicast", controller, soak_s, soak_profile, port=port + 50, tmp=Path(tmp),
+                lambda: session_benchmark("udp_multicast", soak_controller or controller, soak_s, soak_profile, port=port + 50, tmp=Path(tmp),
                                           truth=True),
             )
             report["soak"].pop("log_path", None)
@@ -542,16 +579,17 @@ def render_report(report: dict) -> str:
             lines.append(row(name, w[name]) + f"   >1ms {w[name]['stalls']['>1ms']}, >10ms {w[name]['stalls']['>10ms']}")
     if "error" in w:
         lines.append(f"  error: {w['error']}")
-    for bus, s in report.get("sessions", {}).items():
-        lines.append(f"session on {bus}:")
+    def session_lines(title: str, s: dict) -> None:
+        lines.append(title)
         if "error" in s:
             lines.append(f"  error: {s['error']}")
-            continue
+            return
         r = s["result"]
         lines.append(f"  {s['profile']} / {s['controller']}: {r['state']} (exit {r['exit_code']}), {r['cycles']} cycles, "
                      f"{r['skipped_periods']} skipped; {r['reason']}")
         lines.append(row("wake lateness", s["wake_lateness"]))
         lines.append(row("compute per cycle (running)", s["compute"]))
+        lines.append(row("  of which host work (no waiting)", s.get("host_work")))
         lines.append(row("bus I/O floor (same frames)", s["floor"]) + f"   missed {s['floor'].get('missed_window')}")
         if "compute_over_floor_median" in s:
             lines.append(f"  {'compute / floor (median)':<34} {s['compute_over_floor_median']:.2f}")
@@ -565,28 +603,29 @@ def render_report(report: dict) -> str:
                      f"gaps {rec['index_gaps']} = skips {rec['counted_skips']}, dropped {rec['dropped_records']}: "
                      f"{'0 lost' if rec['ok'] else 'LOST OR INCONSISTENT'}")
         lines.append(f"  {'host stalls (wake late by)':<34} " + ", ".join(f"{k} {v}" for k, v in s["wake_lateness"]["stalls"].items()))
+        sz = rec.get("sizing", {})
+        if sz:
+            lines.append(f"  {'limits must absorb':<34} {sz['max_consecutive_overrun_cycles']} consecutive overrun cycles, "
+                         f"a {sz['max_period_gap']}-period gap, {sz['max_consecutive_lost_feedback_cycles']} lost feedbacks in a row")
         loop = (s.get("emulator") or {}).get("loop")
         if loop:
             lines.append(f"  {'emulator stalls (loop gaps)':<34} {loop['stalls']} > {loop['stall_threshold_ms']:g} ms "
                          f"({loop['stalls_per_min']:.0f}/min), longest {loop['max_gap_ms']:.1f} ms; "
                          + ", ".join(f"{k} {v}" for k, v in loop["gap_histogram"].items()))
+        f = s.get("following")
+        if f:
+            lines.append(f"  {'following the human (truth)':<34} hand-to-intention rms {f['hand_to_intention_rms_mm']:.1f} mm, "
+                         f"intention span {f['intention_span_mm']:.0f} mm, hand span {f['hand_span_mm']:.0f} mm, "
+                         f"force rms {f['force_rms_n']:.1f} N")
+
+    for bus, s in report.get("sessions", {}).items():
+        session_lines(f"session on {bus}:", s)
     for name, ls in report.get("lockstep", {}).items():
         if "error" in ls:
             lines.append(f"lock-step {name}: error: {ls['error']}")
         else:
             lines.append(f"lock-step {name}: {ls['speedup_median']:.1f}x real time (runs "
                          + ", ".join(f"{x:.1f}" for x in ls["speedup_runs"]) + f"), {ls['wall_per_cycle_us_median']:.0f} us a cycle")
-    soak = report.get("soak")
-    if soak:
-        if "error" in soak:
-            lines.append(f"soak: error: {soak['error']}")
-        else:
-            r, rec = soak["result"], soak["records"]
-            lines.append(f"soak {soak['profile']} over udp_multicast: {r['state']} (exit {r['exit_code']}), {r['cycles']} cycles, "
-                         f"{r['skipped_periods']} skipped; records {'0 lost' if rec['ok'] else 'LOST'}; "
-                         f"host stalls " + ", ".join(f"{k} {v}" for k, v in soak["wake_lateness"]["stalls"].items()))
-            f = soak.get("following")
-            if f:
-                lines.append(f"  following: hand-to-intention rms {f['hand_to_intention_rms_mm']:.1f} mm (intention span "
-                             f"{f['intention_span_mm']:.0f} mm, hand span {f['hand_span_mm']:.0f} mm), force rms {f['force_rms_n']}")
+    if report.get("soak"):
+        session_lines("soak over udp_multicast (against an emulator process):", report["soak"])
     return "\n".join(lines)

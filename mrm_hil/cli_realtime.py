@@ -71,6 +71,7 @@ def register(app: typer.Typer) -> None:
         wake_cycles: int = typer.Option(3000, "--wake-cycles", help="Periods of each wake-lateness method."),
         soak: float = typer.Option(0.0, "--soak", help="Also run a SOAK-second udp_multicast session against an emulator process (e.g. 60)."),
         soak_profile: str = typer.Option("mrm2-vm", "--soak-profile", help="Profile of the soak session."),
+        soak_controller: Optional[str] = typer.Option(None, "--soak-controller", help="Controller of the soak (default: --controller)."),
         port: int = typer.Option(47610, "--port", help="First UDP port the benchmark uses (loopback multicast)."),
         out: Optional[Path] = typer.Option(None, "--out", help="Also append the JSON line to this file."),
     ) -> None:
@@ -85,11 +86,12 @@ def register(app: typer.Typer) -> None:
         bad = [b for b in names if b not in ("virtual", "udp_multicast")]
         if bad:
             raise ConfigError(f"--buses: unknown {', '.join(bad)} (virtual, udp_multicast)")
-        if controller not in ("proposed", "drc", "dismc", "pd"):
-            raise ConfigError(f"--controller {controller!r}: choose proposed, drc, dismc or pd")
+        for c in (controller, soak_controller or controller):
+            if c not in ("proposed", "drc", "dismc", "pd"):
+                raise ConfigError(f"--controller {c!r}: choose proposed, drc, dismc or pd")
         report = run_benchmark(
             duration_s=duration, buses=names, controller=controller, lockstep_s=lockstep_s,
-            wake_cycles=wake_cycles, soak_s=soak, soak_profile=soak_profile, port=port,
+            wake_cycles=wake_cycles, soak_s=soak, soak_profile=soak_profile, port=port, soak_controller=soak_controller,
             progress=lambda line: print(f"bench: {line}", file=sys.stderr, flush=True),
         )
         line = json.dumps(report, allow_nan=False, default=str)

@@ -259,6 +259,7 @@ class Emulator:
         self._dropped = 0
         self._delay: deque = deque()  # (emulator time, topic, payload): truth and events, written late
         self._next_truth_ns = 0
+        self._last_truth_t = -1
         self._warnings: list[str] = []
         self.ready = threading.Event()
 
@@ -439,9 +440,13 @@ class Emulator:
                 self._end_session(s, "host silent" if self.tracker.session is None else "a new host started")
 
     def _start_session(self, s: HostSession, now: int) -> None:
-        self.arm.faults = shift_faults(self.options.faults, s.first_frame_emu_ns * 1e-9)
-        if s.index > 1:
-            _reset_fault_state(self.arm)
+        shifted = shift_faults(self.options.faults, s.first_frame_emu_ns * 1e-9)
+        if hasattr(self.arm, "set_faults"):
+            self.arm.set_faults(shifted)  # and forget what the last session's faults did
+        else:
+            self.arm.faults = shifted
+            if s.index > 1:
+                _reset_fault_state(self.arm)
         self._delay.clear()
         self._next_truth_ns = now
         if self._writer is None and self.options.truth_path is not None:
@@ -500,27 +505,33 @@ class Emulator:
             while frame is not None:
                 if not frame.is_error_frame:
                     aid = frame.arbitration_id
+                    # the host's clock is read off the frame's arrival (kernel timestamp where the bus
+                    # has one), not off when this loop got to it: a stall here must not move it
+                    arrived = min(frame.timestamp_ns, now)
                     if aid == heartbeat_id:
                         try:
                             hb = codec.decode(aid, frame.data)
-                            events = tracker.heartbeat(hb.counter, now)
+                            events = tracker.heartbeat(hb.counter, arrived)
                         except ProtocolError:
-                            events = tracker.frame(now)
+                            events = tracker.frame(arrived)
                     else:
-                        events = tracker.frame(now)
+                        events = tracker.frame(arrived)
                     if events:
                         self._on_host(events, now)
                     for out_id, data in arm.handle(aid, frame.data, now):
                         send(out_id, data)
                 frame = transport.receive(0.0)
+                if frame is not None:
+                    now = clock.now_ns()  # each frame is answered with the plant as it is when handled
+                    arm.advance_to(now)
             for out_id, data in arm.periodic(now):
                 send(out_id, data)
             s = tracker.session
             if truth_on and s is not None and now >= self._next_truth_ns and self._writer is not None:
-                self._write_truth(s, now)
-                self._next_truth_ns += period
-                if self._next_truth_ns < now - period:
-                    self._next_truth_ns = now  # after a stall: one sample, then on the grid again
+                if arm.t_ns > self._last_truth_t:  # the plant moved on since the last sample
+                    self._last_truth_t = arm.t_ns
+                    self._write_truth(s, now)
+                self._next_truth_ns = (now // period + 1) * period  # once a period; after a stall, no catch-up
             if now >= next_poll:
                 next_poll = now + 50_000_000
                 events = tracker.poll(now)

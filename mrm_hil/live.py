@@ -133,7 +133,9 @@ def format_status(status: dict, rate_hz: float | None, late_max_us: float | None
         "cycles": str(status.get("cycles", "")),
         "Hz": "-" if rate_hz is None else f"{rate_hz:.0f}",
         "late us": _us(status.get("wake_lateness_us")),
-        "max 1s": "-" if late_max_us is None else _us(late_max_us),
+        # the runtime's worst lateness since its last status when it sends one, else the worst of the snapshots
+        "max late": _us(status["wake_lateness_max_us"]) if status.get("wake_lateness_max_us") is not None
+        else ("-" if late_max_us is None else _us(late_max_us)),
         "compute us": _us(status.get("compute_us")),
         "overruns": str(status.get("overruns", "")),
         "force N": "-" if force is None else f"{force:.2f}",
@@ -238,7 +240,8 @@ def print_run_summary(summary: dict, file: IO[str] | None = None) -> None:
     table.add_row("skipped periods", str(summary.get("skipped_periods")))
     for key, label in (("wake_lateness_us", "wake lateness us"), ("compute_us", "compute us")):
         if key in summary:
-            table.add_row(label, ", ".join(f"{k} {v:.1f}" for k, v in summary[key].items()))
+            value = summary[key]
+            table.add_row(label, ", ".join(f"{k} {v:.1f}" for k, v in value.items()) if isinstance(value, dict) else str(value))
     section("bus and safety")
     for key in ("feedback_lost", "frames_rejected", "crc_errors", "implausible_samples", "torque_saturated_cycles",
                 "nonfinite_outputs", "max_estimated_force_n"):

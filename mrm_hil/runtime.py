@@ -175,6 +175,9 @@ class Session:
         self._vel_t: list[int | None] = [None] * self.n  # ... and of the one the velocity filters last saw
         self._vel_last: list[tuple[float, float] | None] = [None] * self.n
         self.u_acting = [0.0] * self.n
+        self.error_frames = 0
+        self._prev_k = -1  # the period index of the cycle executed before this one
+        self._bus_fault_reason: str | None = None
         self._last_control_k: int | None = None
         self._lateness_max_ns = 0
         self._compute_max_ns = 0
@@ -419,6 +422,7 @@ class Session:
         self._write_cycle(k, deadline, lateness, compute_ns, received)
         # 5. Next period; a missed deadline is skipped and counted (ros2_control's policy).
         next_k = k + 1
+        self._prev_k = k
         if self.state in (SessionState.stopped, SessionState.faulted):
             self.k = next_k
             return
@@ -493,7 +497,7 @@ class Session:
         self.f_sensor_fresh = False
         for raw in frames:
             if raw.is_error_frame:
-                worst = _worse(worst, Decision(Verdict.bus_stop, f"bus: error frame received (id 0x{raw.arbitration_id:X})"))
+                worst = _worse(worst, self._error_frame(raw))
                 continue
             try:
                 msg = codec.decode(raw.arbitration_id, raw.data)
@@ -547,6 +551,22 @@ class Session:
             worst = _worse(worst, self.supervisor.limits(self.q, self.qd))
         return worst
 
+    def _error_frame(self, raw: RawFrame) -> Decision:
+        """Bus-off: the bus is gone, exit 3 at once. Error-passive: a controlled stop while the bus
+        still carries frames (exit 3). Warnings, protocol errors, lost arbitration: an event and a
+        count; a single bit error on a real bus must not stop the arm without a ramp."""
+        info = getattr(raw, "error", None)
+        text = info.describe() if info is not None else f"CAN error frame (id 0x{raw.arbitration_id:X})"
+        self.error_frames += 1
+        if info is None or info.fatal:
+            return Decision(Verdict.bus_stop, f"bus: {text}")
+        state = getattr(info, "state", None)
+        if state is not None and state.value == "error-passive" and self.state not in (SessionState.stopping,):
+            self._bus_fault_reason = f"bus: {text}"
+            return Decision(Verdict.stop, self._bus_fault_reason)
+        self._event("warning", "bus", text)
+        return Decision(Verdict.ok)
+
     def _update_velocities(self) -> None:
         """Velocity filters over the time that really passed between samples, per joint: a joint
         without a new sample holds its velocity; its next sample is spread over the time since its
@@ -594,12 +614,14 @@ class Session:
                 return _worse(decision, step)  # implausible: keep the last value
         theta_m, q = tracker.update(msg.motor_count24, msg.link_count)
         self.theta_m[i], self.q[i] = theta_m, q
+        previous_ok_k = self._last_ok_k[i]
         self._last_ok_k[i] = self.k
         self.feedback_seen[i] = True
         if tracker.homed:
             torsion = theta_m / self.gammas[i] - q
             decision = _worse(decision, self.supervisor.torsion(i, torsion))
-            if self.state in (SessionState.running, SessionState.holding) and not flags & _BRAKE_FLAG:
+            back_to_back = previous_ok_k == self.k - 1 and self._prev_k == self.k - 1
+            if self.state in (SessionState.running, SessionState.holding) and not flags & _BRAKE_FLAG and back_to_back:
                 decision = _worse(decision, self.supervisor.torque_consistency(i, torsion, self.u_acting[i]))
         return decision
 
@@ -621,7 +643,8 @@ class Session:
             # nothing is moving yet: refuse, brake and leave
             self._begin_stop(SessionState.faulted, 4, decision.reason)
             return
-        self._begin_stop(SessionState.faulted, 4, decision.reason)
+        code = 3 if decision.reason == self._bus_fault_reason else 4
+        self._begin_stop(SessionState.faulted, code, decision.reason)
 
     def _fail(self, state: SessionState, code: int, reason: str) -> None:
         self.exit_code, self.reason = code, reason

@@ -21,7 +21,11 @@ def session_summary(result) -> dict:
     }
     if result.log_path is not None and result.log_path.exists():
         try:
-            summary["metrics"] = inspect_log(result.log_path).get("metrics", {})
+            report = inspect_log(result.log_path)
+            summary["metrics"] = report.get("metrics", {})
+            for key in ("wake_lateness_us", "compute_us", "gap_count", "duration_s"):
+                if key in report:
+                    summary[key] = report[key]
         except Exception as e:  # a summary must not hide the session's own outcome
             summary["metrics_error"] = str(e)
     return summary
@@ -36,6 +40,13 @@ def _fmt(value) -> str:
 
 
 def print_summary(summary: dict) -> None:
+    """The end-of-run table, grouped: outcome, loop timing, bus and safety, log, metrics."""
+    from mrm_hil.live import print_run_summary
+
+    print_run_summary(summary)
+
+
+def _print_flat_summary(summary: dict) -> None:
     table = Table(title="mrm-hil session", show_header=False)
     for key in ("state", "reason", "cycles", "skipped_periods", "dropped_records", "log"):
         table.add_row(key, _fmt(summary.get(key)))

@@ -68,6 +68,17 @@ class ZeroCopyVirtualBus(VirtualBus):
                 raise can.CanOperationError("virtual bus: a receiver's queue is full") from None
 
 
+class _StampedMessage(can.Message):
+    """A Message that carries when it was sent (in-process virtual bus only, where sending and
+    arrival are the same instant): the sender's session time and clock (a receiver on the same
+    clock, e.g. the runtime and its in-process emulator, takes the time as it is: exact, also in
+    lock-step) and CLOCK_MONOTONIC (a receiver on another clock subtracts how long the frame
+    waited). A copying bus (python-can's own VirtualBus deep-copies) drops the stamp; the
+    receiver then uses its read time."""
+
+    __slots__ = ("session_ns", "clock_key", "mono_ns")
+
+
 # ------------------------------------------------------------------------------ error frames
 # linux/can/error.h: the error class is in the can_id (python-can: arbitration_id of an error
 # frame), details in the data bytes.
@@ -272,6 +283,8 @@ def module_receive_ids(profile) -> list[int]:
 
 
 _ECHO_TTL_NS = 1_000_000_000  # an own frame not looped back within 1 s is forgotten
+_MAX_BUS_TIMESTAMP_AGE_NS = 10_000_000_000  # older (or from the future): a clock step, use the read time
+_KERNEL_TIMESTAMPS = ("socketcan", "udp_multicast")  # interfaces whose Message.timestamp is the kernel's
 
 
 class Transport:
@@ -280,6 +293,11 @@ class Transport:
     receive_ids: the 11-bit ids this side wants (None: everything). Kernel filters on SocketCAN,
     python-can's software filters on udp_multicast (there they also drop our own looped-back
     frames) and other interfaces; ignored on the in-process virtual bus, where nobody else talks.
+    Received frames are stamped with their arrival time: the kernel's receive timestamp on
+    socketcan and udp_multicast (moved onto the session clock), the sender's session time on the
+    in-process virtual bus (both sides share the clock), else the time receive() returned them
+    (bus_timestamps=False/True overrides the kernel part). So a frame that waited in a queue while
+    this process stalled keeps the time it arrived: "older than my command" is decidable.
     """
 
     def __init__(
@@ -293,12 +311,19 @@ class Transport:
         zero_copy: bool = True,
         *,
         send_retry_s: float = DEFAULT_SEND_RETRY_S,
+        bus_timestamps: bool | None = None,
     ):
         self.interface = interface
         self.channel = default_channel(interface, channel)
         self._now_ns = now_ns
         self.receive_ids = None if receive_ids is None else sorted(set(receive_ids))
         self.send_retry_s = send_retry_s
+        # RawFrame.timestamp_ns of a received frame: its arrival (kernel timestamp) where the interface
+        # has one (None: socketcan, udp_multicast), else the time receive() returned it (virtual:
+        # lock-step logs must not depend on the wall clock)
+        self._bus_timestamps = interface in _KERNEL_TIMESTAMPS if bus_timestamps is None else bool(bus_timestamps)
+        self._stamp_sends = interface == "virtual"  # in-process: frames carry their send time across
+        self._clock_key = getattr(now_ns, "__self__", now_ns)  # the clock object behind a bound now_ns
         self.bus_state = BusState.error_active
         self.last_error: CanErrorInfo | None = None
         self.sent_frames = 0
@@ -337,7 +362,15 @@ class Transport:
 
     # ------------------------------------------------------------------------------- send
     def send(self, arbitration_id: int, data: bytes) -> RawFrame:
-        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, check=False)
+        # stamped before it leaves: nothing can answer it earlier than this (the runtime relies on it)
+        sent_ns = self._now_ns()
+        if self._stamp_sends:
+            msg = _StampedMessage(arbitration_id=arbitration_id, data=data, is_extended_id=False, check=False)
+            msg.session_ns = sent_ns
+            msg.clock_key = self._clock_key
+            msg.mono_ns = time.monotonic_ns()
+        else:
+            msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, check=False)
         retry_until: int | None = None
         while True:
             try:
@@ -365,7 +398,7 @@ class Transport:
         if self._echo is not None and arbitration_id in self._echo_ids:
             now = time.monotonic_ns()
             self._echo.append((arbitration_id, bytes(data), now + _ECHO_TTL_NS))
-        return RawFrame(self._now_ns(), arbitration_id, bytes(data), False)
+        return RawFrame(sent_ns, arbitration_id, bytes(data), False)
 
     # ---------------------------------------------------------------------------- receive
     def receive(self, timeout_s: float) -> RawFrame | None:
@@ -385,9 +418,21 @@ class Transport:
         error = None
         if msg.is_error_frame:
             error = self._on_error_frame(msg)
+        stamped = getattr(msg, "session_ns", None)
+        if stamped is not None and msg.clock_key is self._clock_key:
+            t = stamped  # an in-process sender on our clock: its send time is the arrival here
+        elif stamped is not None:  # an in-process sender on another clock: now, less the wait
+            t = self._now_ns() - max(0, time.monotonic_ns() - msg.mono_ns)
+        else:
+            t = self._now_ns()
+        if stamped is None and self._bus_timestamps and msg.timestamp:
+            # the kernel's receive time (SO_TIMESTAMPNS, wall clock) moved onto the session clock: a
+            # frame that waited in the socket while this process was stalled keeps its arrival time
+            waited = time.time_ns() - int(msg.timestamp * 1e9)
+            if 0 < waited < _MAX_BUS_TIMESTAMP_AGE_NS:
+                t -= waited
         return RawFrame(
-            self._now_ns(), msg.arbitration_id, bytes(msg.data), True, bool(msg.is_error_frame),
-            bool(msg.is_extended_id), error,
+            t, msg.arbitration_id, bytes(msg.data), True, bool(msg.is_error_frame), bool(msg.is_extended_id), error,
         )
 
     def _receive_dropping_echo(self, timeout_s: float) -> RawFrame | None:

@@ -1,0 +1,220 @@
+"""`mrm-hil emulate`: the emulated modules as their own process, and the host-time alignment of
+its truth. udp_multicast on loopback only, group 239.74.163.41, ports 47730-47739 (no other test
+uses them). Function is asserted, not timing: the VM stalls (see profiles/mrm2-vm.toml)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mrm_hil.emulate import (
+    HEARTBEAT_EVERY_PERIODS,
+    EmulateOptions,
+    Emulator,
+    HostTracker,
+    LoopStats,
+    shift_faults,
+    truth_path_for,
+)
+from mrm_hil.emulator.faults import parse_fault
+from mrm_hil.log import topics
+from mrm_hil.log.reader import open_log
+
+GROUP = "239.74.163.41"
+MS = 1_000_000
+RUNTIME_HINT = "(if the host never gets past discovery/homing: docs/REQUESTS-realtime.md R1/R2)"
+
+
+# ------------------------------------------------------------------------ host time (pure)
+def test_host_origin_from_heartbeats_smallest_delay_wins():
+    tr = HostTracker(MS)
+    origin = 5_000 * MS  # host time 0 at emulator time 5 s
+    ev = tr.frame(origin + 30_000)  # the first TORQUE_CMD, 30 us in flight
+    assert [k for k, _ in ev] == ["start"] and tr.session.offset_ns is None
+    ev = tr.heartbeat(0, origin + 90_000)  # k = 0, sent after the command: 90 us
+    assert [k for k, _ in ev] == ["aligned"] and tr.session.offset_ns == origin + 90_000
+    tr.heartbeat(1, origin + 100 * MS + 40_000)  # k = 100, faster: the estimate improves
+    assert tr.session.offset_ns == origin + 40_000
+    tr.heartbeat(2, origin + 200 * MS + 3 * MS)  # a late heartbeat (host stall) changes nothing
+    assert tr.session.offset_ns == origin + 40_000
+    assert tr.session.last_k == 200 and tr.session.host_time(origin + 40_000 + 7 * MS) == 7 * MS
+
+
+def test_heartbeat_counter_wraps_and_a_restarted_host_is_a_new_session():
+    tr = HostTracker(MS)
+    wrap = 256 * HEARTBEAT_EVERY_PERIODS  # 25.6 s at 1 kHz
+    tr.heartbeat(0, 0)
+    for c in range(1, 300):  # 30 s: the 8-bit counter wraps once
+        t = c * HEARTBEAT_EVERY_PERIODS * MS
+        ev = tr.heartbeat(c % 256, t)
+        assert not [k for k, _ in ev if k in ("start", "end")]
+    assert tr.session.last_k == 299 * HEARTBEAT_EVERY_PERIODS and tr.session.last_k > wrap
+    # another host starts right away: counter 0 where 44 (k = 30000) was due
+    ev = tr.heartbeat(0, 300 * HEARTBEAT_EVERY_PERIODS * MS + 50 * MS)
+    assert [k for k, _ in ev] == ["end", "start", "aligned"] and tr.sessions == 2
+    # silence ends a session
+    ev = tr.poll(400 * HEARTBEAT_EVERY_PERIODS * MS)
+    assert [k for k, _ in ev] == ["end"] and tr.session is None
+
+
+def test_truth_file_names_and_fault_origin(tmp_path):
+    p = tmp_path / "truth.mcap"
+    assert truth_path_for(p, 1) == p and truth_path_for(p, 3).name == "truth.3.mcap"
+    faults = (parse_fault("drop-feedback:at=1.5,count=4"), parse_fault("silence:joint=2"))
+    shifted = shift_faults(faults, 10.0)
+    assert [f.at_s for f in shifted] == [11.5, 10.5] and shifted[0].count == 4 and shifted[0].text == faults[0].text
+
+
+def test_loop_stats_count_stalls():
+    s = LoopStats(3 * MS)
+    for gap in (200_000, 2 * MS, 5 * MS, 40 * MS, 250 * MS):
+        s.gap(0, gap)
+    out = s.summary(60.0)
+    assert out["stalls"] == 3 and out["max_gap_ms"] == 250.0
+    assert out["gap_histogram"] == {"1-3ms": 1, "3-10ms": 1, "10-30ms": 0, "30-100ms": 1, ">=100ms": 1}
+
+
+# ---------------------------------------------------------- in-process (virtual bus, a thread)
+def _emulator_thread(profile, bus: str, **options):
+    emulator = Emulator(profile, EmulateOptions(bus=bus, **options), log=lambda line: None)
+    result = {}
+    thread = threading.Thread(target=lambda: result.setdefault("r", emulator.run()), daemon=True)
+    thread.start()
+    assert emulator.ready.wait(30)
+    return emulator, thread, result
+
+
+def test_a_module_that_never_appears_makes_the_host_refuse(tmp_path, channel):
+    """Faults given to the emulator count from the host session's start."""
+    from mrm_hil.config import load_profile
+    from mrm_hil.runtime import Session, SessionOptions
+
+    profile = load_profile("mrm2-vm").with_overrides(safety={"discovery_timeout_s": 0.5})
+    bus = f"virtual:{channel}"
+    emulator, thread, result = _emulator_thread(profile, bus, faults=(parse_fault("never-appear:joint=2"),))
+    try:
+        r = Session(profile, SessionOptions(controller="pd", duration_s=1.0, bus=bus, emulate=False, log_path=tmp_path / "s.mcap")).run()
+    finally:
+        emulator.request_stop("test over")
+        thread.join(30)
+    assert r.exit_code == 3 and "elbow" in r.reason and "refusing to enable" in r.reason
+    assert "shoulder" not in r.reason  # joint 1 answered
+    assert result["r"].exit_code == 0 and result["r"].host_sessions == 1
+
+
+def test_each_host_session_gets_its_own_truth_file(tmp_path, channel):
+    from mrm_hil.config import load_profile
+    from mrm_hil.runtime import Session, SessionOptions
+
+    profile = load_profile("mrm2-vm")
+    bus = f"virtual:{channel}"
+    emulator = Emulator(profile, EmulateOptions(bus=bus, truth_path=tmp_path / "truth.mcap"), log=lambda line: None)
+    emulator.tracker = HostTracker(profile.period_ns, lost_after_ns=300 * MS)
+    out = {}
+    thread = threading.Thread(target=lambda: out.setdefault("r", emulator.run()), daemon=True)
+    thread.start()
+    assert emulator.ready.wait(30)
+    try:
+        for i in range(2):
+            Session(profile, SessionOptions(controller="pd", duration_s=0.3, bus=bus, emulate=False, log_path=tmp_path / f"s{i}.mcap")).run()
+            time.sleep(0.8)  # > the 0.3 s the emulator waits before it calls a host gone
+    finally:
+        emulator.request_stop("test over")
+        thread.join(30)
+    r = out["r"]
+    assert r.host_sessions == 2 and r.exit_code == 0
+    assert [Path(p).name for p in r.truth_files] == ["truth.mcap", "truth.2.mcap"]
+    for p in r.truth_files:
+        t = open_log(p)
+        assert t.finished and t.topic_counts.get(topics.TOPIC_TRUTH, 0) > 0
+    assert not (tmp_path / "truth.3.mcap").exists()  # the pre-opened third file was never used
+
+
+# --------------------------------------------------------------- separate processes (udp)
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "mrm_hil.cli", *args]
+
+
+def _wait_ready(proc: subprocess.Popen, timeout_s: float = 60.0) -> list[str]:
+    lines: list[str] = []
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        lines.append(line)
+        if "ready:" in line:
+            return lines
+    proc.kill()
+    raise AssertionError("the emulator did not get ready:\n" + "".join(lines) + proc.stderr.read())
+
+
+def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path):
+    bus = f"udp_multicast:{GROUP}:47731"
+    truth, log = tmp_path / "truth.mcap", tmp_path / "session.mcap"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    emu = subprocess.Popen(_cli("emulate", "mrm2-vm", "--bus", bus, "--truth", str(truth), "--duration", "60", "--json"),
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        _wait_ready(emu)
+        run = subprocess.run(
+            _cli("run", "mrm2-vm", "--bus", bus, "--controller", "pd", "--duration", "2", "--log", str(log), "--json",
+                 "--no-live"),
+            capture_output=True, text=True, timeout=60, env=env,
+        )
+        time.sleep(1.5)  # let the emulator see the host go (1 s without frames) before it stops
+    finally:
+        emu.send_signal(signal.SIGTERM)
+        emu_out, emu_err = emu.communicate(timeout=60)
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    assert summary["exit_code"] == 0 and summary["state"] == "stopped", f"{summary['reason']} {RUNTIME_HINT}\n{run.stderr}"
+    # the emulator: a clean stop on SIGTERM, one host session, its truth file finished
+    assert emu.returncode == 0, emu_err
+    emu_summary = json.loads(emu_out.strip().splitlines()[-1])
+    assert emu_summary["exit_code"] == 0 and emu_summary["host_sessions"] == 1
+    assert emu_summary["reason"] == "SIGTERM" and emu_summary["truth_files"] == [str(truth)]
+    assert emu_summary["frames_in"] > 1000 and emu_summary["frames_out"] > 3000
+    # the session log: every executed cycle, the phases, the controlled stop
+    s = open_log(log)
+    assert s.finished and s.topic_counts[topics.TOPIC_CYCLE] == summary["cycles"]
+    cyc = s.columns(topics.TOPIC_CYCLE)
+    states = list(cyc["state"])
+    assert {"discovering", "homing", "enabling", "running", "stopping"} <= set(states) and states[-1] == "stopped"
+    assert np.all(np.asarray(cyc["tau_cmd_nm"])[-3:] == 0.0)
+    # the truth: host session time, overlapping the session's cycles; joined by inspect
+    t = open_log(truth)
+    assert t.finished and t.metadata["mrm_hil"]["kind"] == "emulator-truth"
+    tt = np.asarray(t.columns(topics.TOPIC_TRUTH)["t_ns"])
+    ct = np.asarray(cyc["t_ns"])
+    assert np.all(np.diff(tt) > 0) and tt[0] <= ct[states.index("running")] and tt[-1] >= ct[-1] - 50 * MS
+    from mrm_hil.metrics import inspect_log
+
+    report = inspect_log(log, truth)
+    assert report["metrics"]["force_rms_n"] is not None  # computed from /truth, joined by time
+    # the joined truth is the plant the runtime measured: link angles agree within a few mrad
+    running = np.asarray([st == "running" for st in states])
+    j = np.clip(np.searchsorted(tt, ct[running], side="right") - 1, 0, len(tt) - 1)
+    q_true = np.asarray(t.columns(topics.TOPIC_TRUTH)["q_rad"])[j]
+    assert np.median(np.abs(np.asarray(cyc["q_rad"])[running] - q_true)) < 0.005
+
+
+def test_emulate_cli_rejects_bad_input():
+    from typer.testing import CliRunner
+
+    from mrm_hil.cli import app
+
+    r = CliRunner().invoke(app, ["emulate", "mrm2", "--fault", "no-such-fault"])
+    assert r.exit_code == 2 and "unknown kind" in r.output
+    r = CliRunner().invoke(app, ["emulate", "mrm2", "--bus", "udp_multicast:239.74.163.41:notaport"])
+    assert r.exit_code == 3 and "port" in r.output
+    r = CliRunner().invoke(app, ["emulate", "mrm2", "--duration", "-1"])
+    assert r.exit_code == 2

@@ -1,0 +1,296 @@
+"""The real-time loop: absolute deadlines, the overrun policy (skip, count, hold, stop) with a stepped
+clock that injects late wake-ups, what every /cycle record carries, the opt-in real-time features
+degrading to warnings, the live status, and a controlled stop on SIGINT/SIGTERM (subprocess).
+
+Timing is never asserted (the VM stalls); function is. Deterministic parts use SteppedClock."""
+
+from __future__ import annotations
+
+import gc
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import deque
+
+import numpy as np
+import pytest
+
+from mrm_hil.clock import RealTimeClock, SteppedClock
+from mrm_hil.drivers.mrmcan import codec
+from mrm_hil.log import topics
+from mrm_hil.log.reader import open_log
+from mrm_hil.runtime import Session, SessionOptions
+from mrm_hil.transport import RawFrame
+
+MS = 1_000_000
+
+
+# ------------------------------------------------------------------------------- the clock
+def test_real_time_clock_never_wakes_early_and_keeps_absolute_deadlines():
+    clock = RealTimeClock(200_000)
+    start = clock.now_ns() // MS + 2
+    late = []
+    for k in range(start, start + 50):
+        woke = clock.wait_until(k * MS)
+        assert woke >= k * MS
+        late.append(woke - k * MS)
+    # absolute deadlines: the 50th wake is at its own deadline, not 50 x (period + lateness) later
+    assert clock.now_ns() < (start + 50) * MS + 200 * MS
+    plain = RealTimeClock(0)  # no spin window: plain sleep, still never early
+    t = plain.now_ns() + 2 * MS
+    assert plain.wait_until(t) >= t
+    with pytest.raises(ValueError):
+        RealTimeClock(-1)
+
+
+# ------------------------------------------------------------------------ overrun policy
+def _late(start_s: float, count: int, late_periods: int = 3):
+    """Lateness callable: the wake-ups of `count` cycles from start_s come late_periods late."""
+    state = {"left": count}
+
+    def lateness(deadline_ns: int) -> int:
+        if deadline_ns >= start_s * 1e9 and state["left"] > 0:
+            state["left"] -= 1
+            return late_periods * MS + 100_000
+        return 0
+
+    return lateness
+
+
+def _lockstep(profile, tmp_path, channel, lateness, name: str, duration_s: float = 1.0):
+    profile = profile.with_overrides(bus={"channel": channel})
+    session = Session(
+        profile,
+        SessionOptions(controller="pd", duration_s=duration_s, lockstep=True, log_path=tmp_path / f"{name}.mcap", seed=3),
+        clock=SteppedClock(lateness_ns=lateness),
+    )
+    result = session.run()
+    return result, open_log(tmp_path / f"{name}.mcap")
+
+
+def test_a_few_overruns_are_skipped_counted_and_logged(mrm2, tmp_path, channel):
+    limit = mrm2.safety.overrun_limit
+    result, log = _lockstep(mrm2, tmp_path, channel, _late(0.6, limit - 1), "few")
+    assert result.exit_code == 0 and result.state.value == "stopped", result.reason
+    cyc = log.columns(topics.TOPIC_CYCLE)
+    k = np.asarray(cyc["period_index"])
+    gaps = np.diff(k) - 1
+    assert result.skipped_periods == gaps.sum() == (limit - 1) * 3  # each late wake skips 3 periods
+    assert (gaps > 0).sum() == limit - 1
+    assert "holding" not in set(cyc["state"])
+    over = np.asarray(cyc["overruns"])
+    assert np.all(np.diff(over) >= 0) and over[-1] == result.skipped_periods
+    # the record after each skip carries the late wake-up's lateness
+    lat = np.asarray(cyc["wake_lateness_ns"])
+    assert (lat == 3 * MS + 100_000).sum() == limit - 1
+    assert log.topic_counts[topics.TOPIC_CYCLE] == result.cycles
+
+
+def test_n_consecutive_overruns_hold_the_arm_and_persisting_ones_stop_it(mrm2, tmp_path, channel):
+    limit = mrm2.safety.overrun_limit
+    # limit consecutive late cycles: safe hold (exit 0 at the end of the duration)
+    result, log = _lockstep(mrm2, tmp_path, channel, _late(0.6, limit), "hold")
+    states = list(log.columns(topics.TOPIC_CYCLE)["state"])
+    assert "holding" in states and result.exit_code == 0, result.reason
+    warnings = [e["message"] for e in log.messages(topics.TOPIC_EVENTS) if e["kind"] == "warning"]
+    assert any("consecutive overruns" in w for w in warnings)
+    # twice the limit: it persists after the hold -> safe stop, exit 4, controlled (stopping phase)
+    result, log = _lockstep(mrm2, tmp_path, f"{channel}-b", _late(0.6, 2 * limit), "stop")
+    assert result.exit_code == 4 and "consecutive overruns persist" in result.reason
+    states = list(log.columns(topics.TOPIC_CYCLE)["state"])
+    assert "stopping" in states and states[-1] == "faulted"
+
+
+# ------------------------------------------------ a real-time session, deterministic answers
+class LoopbackArm:
+    """A transport double holding the emulated modules: every frame sent is answered at once
+    (in the sending thread), so a real-time session runs without a second thread or process."""
+
+    def __init__(self, profile, now_ns, seed: int = 0):
+        from mrm_hil.emulator.arm import EmulatedArm
+
+        self.arm = EmulatedArm(profile, seed)
+        self.now_ns = now_ns
+        self.queue: deque[RawFrame] = deque()
+
+    def send(self, arbitration_id: int, data: bytes) -> RawFrame:
+        now = self.now_ns()
+        self.arm.advance_to(now)
+        for aid, payload in self.arm.handle(arbitration_id, bytes(data), now) + self.arm.periodic(now):
+            self.queue.append(RawFrame(now, aid, bytes(payload), True))
+        return RawFrame(now, arbitration_id, bytes(data), False)
+
+    def receive(self, timeout_s: float):
+        return self.queue.popleft() if self.queue else None
+
+    def drain(self) -> list:
+        out = list(self.queue)
+        self.queue.clear()
+        return out
+
+    def close(self) -> None:
+        pass
+
+
+def test_real_time_cycle_records_and_gc_off_in_the_loop(tmp_path):
+    from mrm_hil.config import load_profile
+
+    profile = load_profile("mrm2-vm")
+    clock = RealTimeClock(int(profile.control.spin_window_s * 1e9))
+    gc_seen = []
+
+    def hook(k, out):
+        gc_seen.append(gc.isenabled())
+        return out
+
+    statuses = []
+    was_enabled = gc.isenabled()
+    session = Session(profile, SessionOptions(controller="pd", duration_s=0.5, log_path=tmp_path / "rt.mcap"),
+                      clock=clock, transport=LoopbackArm(profile, clock.now_ns), core_hook=hook,
+                      status_sink=statuses.append, status_every=50)
+    result = session.run()
+    assert result.exit_code == 0, result.reason
+    assert gc_seen and not any(gc_seen) and gc.isenabled() == was_enabled  # frozen in the loop, restored
+    log = open_log(tmp_path / "rt.mcap")
+    cyc = log.columns(topics.TOPIC_CYCLE)
+    k = np.asarray(cyc["period_index"])
+    assert log.topic_counts[topics.TOPIC_CYCLE] == result.cycles  # every executed cycle
+    assert np.all(np.diff(k) >= 1) and int(np.sum(np.diff(k) - 1)) == result.skipped_periods
+    assert np.all(np.asarray(cyc["wake_lateness_ns"]) >= 0)
+    assert np.all(np.asarray(cyc["compute_ns"]) > 0)
+    over = np.asarray(cyc["overruns"])
+    assert np.all(np.diff(over) >= 0) and over[-1] == result.skipped_periods
+    assert {"running", "stopped"} <= set(cyc["state"])
+    # the live status feed: the fields the display shows
+    assert statuses
+    for key in ("period_index", "cycles", "state", "rate_hz", "wake_lateness_us", "compute_us", "overruns", "force_n",
+                "feedback_lost"):
+        assert key in statuses[-1]
+
+
+# ------------------------------------------------------------------ real-time options
+def test_refused_real_time_features_degrade_to_warnings(monkeypatch):
+    from mrm_hil import realtime
+    from mrm_hil.realtime import RealtimeOptions, apply_realtime_options
+
+    class RefusingLibc:
+        def prctl(self, *a):
+            return -1
+
+        def mlockall(self, *a):
+            return -1
+
+    monkeypatch.setattr(realtime, "_libc", lambda: RefusingLibc())
+
+    def refuse(*a, **k):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(realtime.os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(realtime.os, "sched_setaffinity", refuse)
+    warnings = apply_realtime_options(RealtimeOptions(fifo_priority=80, lock_memory=True, cpu=0, timer_slack_1ns=True))
+    assert len(warnings) == 4
+    text = " ".join(warnings)
+    for what in ("timer slack", "mlockall", "CPU affinity", "SCHED_FIFO"):
+        assert what in text
+    assert apply_realtime_options(RealtimeOptions()) == []  # nothing asked, nothing done
+
+
+def test_timer_slack_can_be_read_and_restored():
+    from mrm_hil.realtime import describe_realtime, get_timer_slack_ns, set_timer_slack_ns
+
+    before = get_timer_slack_ns()
+    if before is None:
+        pytest.skip("no prctl here")
+    try:
+        if set_timer_slack_ns(1):
+            assert get_timer_slack_ns() in (0, 1)  # 0 under a real-time policy
+    finally:
+        set_timer_slack_ns(before)
+    assert get_timer_slack_ns() == before
+    info = describe_realtime()
+    assert "policy" in info and "timer_slack_ns" in info
+
+
+# -------------------------------------------------------------------------- live status
+def test_live_status_cells_and_a_sink_that_never_blocks():
+    from mrm_hil.live import LiveStatus, format_status, print_run_summary
+
+    status = {"period_index": 1200, "cycles": 1190, "state": "running", "rate_hz": 1000.0, "wake_lateness_us": 3.25,
+              "compute_us": 141.0, "overruns": 10, "force_n": 2.5, "feedback_lost": [0, 1]}
+    cells = format_status(status, 998.7, 250.0)
+    assert cells["state"] == "running" and cells["Hz"] == "999" and cells["late us"] == "3.2"
+    assert cells["max late"] == "250" and cells["force N"] == "2.50" and cells["fb lost"] == "0,1"
+    assert format_status({**status, "wake_lateness_max_us": 812.0}, 998.7, 250.0)["max late"] == "812"
+    assert format_status({**status, "force_n": None}, None, None)["force N"] == "-"
+    # a renderer that never reads: the pipe fills, updates are dropped and counted, never block
+    live = LiveStatus("t", python=sys.executable)
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    live._fd = w
+    t0 = time.perf_counter()
+    for _ in range(20000):
+        live.sink(status)
+    assert time.perf_counter() - t0 < 5 and live.dropped_updates > 0 and live.updates > 0
+    os.close(r)
+    live.sink(status)  # reader gone: the display turns off, the session goes on
+    assert live.error and live._fd is None
+    os.close(w)
+    buf = io.StringIO()
+    print_run_summary({"state": "stopped", "exit_code": 0, "reason": "duration 1 s reached", "cycles": 10,
+                       "skipped_periods": 0, "dropped_records": 0, "log": "x.mcap",
+                       "wake_lateness_us": {"median": 0.1, "p90": 1.0}, "stats": {"feedback_lost": [0, 0]},
+                       "metrics": {"force_rms_n": 1.5}}, file=buf)
+    assert "wake lateness us" in buf.getvalue() and "force_rms_n" in buf.getvalue()
+
+
+# ----------------------------------------------------------- SIGINT / SIGTERM (subprocess)
+def _cycle_torques(frame_data: bytes):
+    cmd = codec.decode(0x080, frame_data)
+    return list(cmd.torques_nm), list(cmd.enables)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_ramps_to_rest_brakes_disables_and_finishes_the_log(tmp_path, sig):
+    log = tmp_path / "sig.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mrm_hil.cli", "run", "mrm2-vm", "--controller", "pd", "--duration", "60",
+         "--log", str(log), "--json", "--no-live"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        time.sleep(5.0)  # setup and the phases (discover, home, enable) take ~1-2 s here
+        assert proc.poll() is None, proc.communicate()[1]
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["exit_code"] == 0 and summary["state"] == "stopped", err
+    assert sig.name in summary["reason"]
+    f = open_log(log)
+    assert f.finished
+    end = f.metadata["mrm_hil.end"]
+    assert end["final_state"] == "stopped" and end["exit_code"] == "0" and sig.name in end["reason"]
+    cyc = f.columns(topics.TOPIC_CYCLE)
+    assert f.topic_counts[topics.TOPIC_CYCLE] == int(end["cycles"]) == summary["cycles"]
+    states = list(cyc["state"])
+    assert "running" in states and "stopping" in states and states[-1] == "stopped"
+    tau = np.asarray(cyc["tau_cmd_nm"])
+    stop0 = states.index("stopping")
+    assert np.any(tau[stop0:] != 0.0) and np.all(tau[-3:] == 0.0)  # held, ramped, then zero
+    # on the bus: the last torque commands are zero with the enable bits off, and DISABLE was sent
+    commands = [m for m in f.messages(topics.TOPIC_CAN) if m["direction"] == "tx" and m["arbitration_id"] == 0x080]
+    torques, enables = _cycle_torques(commands[-1]["data"])
+    assert torques == [0.0, 0.0, 0.0, 0.0][: len(torques)] and not any(enables)
+    disables = [m for m in f.messages(topics.TOPIC_CAN) if m["direction"] == "tx" and m["arbitration_id"] in (0x201, 0x202)
+                and m["data"][0] == codec.ControlCommand.DISABLE]
+    assert len(disables) == 2
+    # the in-process emulator's truth: the brakes hold the arm at the end
+    truth = f.columns(topics.TOPIC_TRUTH)
+    assert all(truth["brake_engaged"][-1])
