@@ -370,6 +370,7 @@ class Session:
             gc.freeze()
             gc.disable()
         self._enter(SessionState.discovering, "session start")
+        loop_t0 = perf_ns()
         try:
             limit_k = int((self.duration_s + PHASE_BUDGET_S) / self.dt_s)
             while self.state not in (SessionState.stopped, SessionState.faulted):
@@ -377,6 +378,7 @@ class Session:
                     self._begin_stop(SessionState.faulted, 4, f"runtime: session still in {self.state.value} after {self.k} periods")
                 self._cycle()
         finally:
+            self.loop_wall_s = (perf_ns() - loop_t0) * 1e-9
             if gc_was_enabled and not gc.isenabled():
                 gc.enable()
 
@@ -969,6 +971,7 @@ class Session:
             "implausible_samples": [j.implausible_total for j in c.joints],
             "torque_saturated_cycles": [j.saturated_total for j in c.joints],
             "nonfinite_outputs": c.nonfinite_total,
+            "loop_wall_s": getattr(self, "loop_wall_s", None),
             "max_estimated_force_n": self.max_force_n,
         }
 

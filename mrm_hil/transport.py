@@ -352,9 +352,11 @@ class Transport:
             kwargs["bitrate"] = bitrate_bps
             if filters is not None:
                 kwargs["can_filters"] = filters
+        self._zero_copy_virtual = False
         try:
             if interface == "virtual" and zero_copy:
                 self.bus = ZeroCopyVirtualBus(channel=self.channel, receive_own_messages=receive_own_messages)
+                self._zero_copy_virtual = True
             else:
                 self.bus = can.Bus(**kwargs)
         except (can.CanError, OSError, ValueError, ImportError, NotImplementedError, TypeError) as e:
@@ -415,6 +417,9 @@ class Transport:
         if msg is None:
             return None
         self.received_frames += 1
+        return self._frame_from(msg)
+
+    def _frame_from(self, msg: can.Message) -> RawFrame:
         error = None
         if msg.is_error_frame:
             error = self._on_error_frame(msg)
@@ -468,9 +473,30 @@ class Transport:
 
     def drain(self) -> list[RawFrame]:
         """Everything already waiting, without blocking."""
+        if self._zero_copy_virtual and not self._echo:
+            return self._drain_zero_copy()
         frames = []
         while (frame := self.receive(0.0)) is not None:
             frames.append(frame)
+        return frames
+
+    def _drain_zero_copy(self) -> list[RawFrame]:
+        # One lock for everything waiting instead of a BusABC.recv + queue.get per frame (~4 us
+        # each, six a lock-step cycle). The in-process queue is unbounded, so nobody waits on
+        # not_full; frames keep their sender's session stamp as in _receive_one.
+        q = self.bus.queue
+        with q.mutex:
+            if not q.queue:
+                return []
+            msgs = list(q.queue)
+            q.queue.clear()
+        frames = []
+        for msg in msgs:
+            if msg.is_error_frame or getattr(msg, "clock_key", None) is not self._clock_key:
+                frames.append(self._frame_from(msg))
+                continue
+            frames.append(RawFrame(msg.session_ns, msg.arbitration_id, bytes(msg.data), True))
+        self.received_frames += len(frames)
         return frames
 
     # ------------------------------------------------------------------------------ misc

@@ -111,7 +111,9 @@ class EmulatedArm:
         self.sensor_present = fs.present
         self.sensor_node = fs.node_id
         self._sensor_rng = np.random.default_rng([seed, 0xF5])
-        self._sensor_bias_phase = self._sensor_rng.uniform(0, 2 * math.pi, 2)
+        self._sensor_bias_phase = tuple(float(v) for v in self._sensor_rng.uniform(0, 2 * math.pi, 2))  # floats: numpy scalars are slow
+        self._fs = fs
+        self._bias_w = 2 * math.pi / fs.bias_period_s
         self._sensor_history: list[tuple[float, float]] = []
         self._noise_block: list = []
         self._noise_index = 0
@@ -266,17 +268,16 @@ class EmulatedArm:
         return value[0], value[1]
 
     def _ft_feedback(self, counter: int) -> tuple[int, bytes]:
-        fs = self.profile.emulator.force_sensor
-        f_now = (float(self.plant.f_h_n[0]), float(self.plant.f_h_n[1]))
-        self._sensor_history.append(f_now)
+        fs = self._fs
+        self._sensor_history.append(self.plant.f_h_n)
         if len(self._sensor_history) > fs.delay_cycles + 1:
             self._sensor_history.pop(0)
         fx, fy = self._sensor_history[0]
-        t = self.t_ns * 1e-9
-        w = 2 * math.pi / fs.bias_period_s
+        wt = self._bias_w * (self.t_ns * 1e-9)
         noise = self._next_noise() if fs.noise_n > 0 else (0.0, 0.0)
-        fx += fs.bias_drift_n * math.sin(w * t + self._sensor_bias_phase[0]) + noise[0]
-        fy += fs.bias_drift_n * math.sin(w * t + self._sensor_bias_phase[1]) + noise[1]
+        px, py = self._sensor_bias_phase
+        fx += fs.bias_drift_n * math.sin(wt + px) + noise[0]
+        fy += fs.bias_drift_n * math.sin(wt + py) + noise[1]
         frame = codec.encode_ft_feedback(fs.node_id, fx, fy, 0.0, counter, 0)
         return frame.arbitration_id, frame.data
 
