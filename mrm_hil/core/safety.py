@@ -30,6 +30,7 @@ class Decision:
 
 
 OK = Decision(Verdict.ok)
+MISMATCH_FILTER_GAIN = 0.05  # first-order low-pass per back-to-back sample: ~20 ms at 1 kHz
 
 
 @dataclass
@@ -42,6 +43,7 @@ class JointCounters:
     implausible_total: int = 0
     saturated_total: int = 0
     consecutive_mismatch: int = 0
+    filtered_mismatch: float = 0.0
 
 
 @dataclass
@@ -147,8 +149,11 @@ class Supervisor:
         moves breaks this at once; a gravity hold (torsion matching the holding torque) does not."""
         j = self.profile.joints[i]
         tau_drive = self.low_stiffness[i] * torsion_rad
-        mismatch = abs(tau_drive - j.gear_ratio * motor_torque_nm)
+        # low-passed (20 ms): the command also accelerates the rotor (I_m gamma^2 q_dd, tens of N*m
+        # in a fast reversal), which never shows as torsion; a frozen encoder's mismatch grows and stays
         c = self.counters.joints[i]
+        c.filtered_mismatch += MISMATCH_FILTER_GAIN * ((tau_drive - j.gear_ratio * motor_torque_nm) - c.filtered_mismatch)
+        mismatch = abs(c.filtered_mismatch)
         if mismatch > self.s.torque_mismatch_limit_nm:
             c.consecutive_mismatch += 1
             if c.consecutive_mismatch >= self.s.torque_mismatch_cycles:
