@@ -94,7 +94,9 @@ def _estimate_fields(n: int) -> list[Field]:
     ]
 
 
-def make_controller(name: str, profile: Profile, calibration=None):
+def make_controller(name: str, profile: Profile, calibration=None, *, emulated: bool | None = None):
+    """emulated: whether the session drives the emulated arm (only then may a missing
+    calibration table be made automatically, on the emulator)."""
     if name not in CONTROLLERS:
         raise ConfigError(f"controller {name!r}: choose one of {', '.join(CONTROLLERS)}")
     if name == "pd":
@@ -105,4 +107,4 @@ def make_controller(name: str, profile: Profile, calibration=None):
         return JointPdController(profile, g["stiffness_nm_per_rad"], g["damping_nm_s_per_rad"])
     from mrm_hil.paper import make_paper_controller
 
-    return make_paper_controller(name, profile, calibration)
+    return make_paper_controller(name, profile, calibration, emulated=emulated)

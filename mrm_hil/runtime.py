@@ -257,11 +257,14 @@ class Session:
         return restore
 
     def _setup(self) -> None:
+        from mrm_hil.busload import check_busload
         from mrm_hil.emulator.arm import EmulatedArm
         from mrm_hil.emulator.node import EmulatorNode
 
+        busload_warning = check_busload(self.profile)  # ConfigError above 100 %: nothing starts
+
         self.controller = self._injected_controller or make_controller(
-            self.controller_name, self.profile, self.options.calibration
+            self.controller_name, self.profile, self.options.calibration, emulated=self.emulate
         )
         receive_ids = [0x100 + j.node_id for j in self.profile.joints] + [0x280 + j.node_id for j in self.profile.joints]
         receive_ids += [0x300 + j.node_id for j in self.profile.joints]
@@ -283,6 +286,8 @@ class Session:
             )
             sink = self._write_truth if self._log else None
             self._emu = EmulatorNode(arm, emu_transport, sink)
+        if busload_warning:
+            self._event("warning", "bus", f"{busload_warning} (TARGETS.md keeps worst-case load <= 70 %)")
         if self.clock.is_realtime:
             for warning in apply_realtime_options(self.options.realtime):
                 self._event("warning", "runtime", warning)

@@ -63,3 +63,17 @@ def test_missing_module_refuses_to_enable(mrm2, tmp_path, channel):
     assert "joint 2 (elbow, node 2)" in result.reason and "refusing to enable" in result.reason
     log = open_log(result.log_path)
     assert "running" not in set(log.columns(topics.TOPIC_CYCLE)["state"])
+
+
+def test_runtime_refuses_a_profile_above_full_bus_load_and_warns_above_70_percent(mrm3, tmp_path, channel):
+    from mrm_hil.errors import ConfigError
+    from mrm_hil.log.reader import open_log
+
+    too_fast = mrm3.with_overrides(control={"rate_hz": 2000.0}, bus={"channel": channel})
+    with pytest.raises(ConfigError, match="bus load 136% exceeds 100 %"):
+        Session(too_fast, SessionOptions(controller="pd", lockstep=True, duration_s=0.1)).run()
+    busy = mrm3.with_overrides(control={"rate_hz": 1100.0}, bus={"channel": channel})
+    result = Session(busy, SessionOptions(controller="pd", lockstep=True, duration_s=0.1, log_path=tmp_path / "b.mcap")).run()
+    assert result.exit_code == 0
+    warnings = [e["message"] for e in open_log(tmp_path / "b.mcap").messages("/events") if e["kind"] == "warning"]
+    assert any("above 70 %" in w for w in warnings)
