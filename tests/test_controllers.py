@@ -399,3 +399,14 @@ def test_velocity_source_link_changes_only_the_velocity_feedback():
     assert lm.link_velocity_gain == 0.0 and ll.link_velocity_gain < 0.0
     assert ll.motor_velocity_gain + ll.link_velocity_gain == pytest.approx(lm.motor_velocity_gain)
     assert lm.position_gain == ll.position_gain and lm.torsion_gain == ll.torsion_gain
+
+
+def test_friction_direction_uses_the_reference_only_near_rest():
+    from mrm_hil.core.controllers import _friction_direction
+
+    inv = 1.0 / 0.03
+    assert _friction_direction(0.0, 0.5, inv, 0.0) == 0.0  # w = 0: a stuck rotor gets none
+    assert _friction_direction(0.0, 0.5, inv, 1.0) == 1.0  # w = 1: the reference leads the reversal
+    assert _friction_direction(0.0, -0.01, inv, 1.0) == pytest.approx(-1.0 / 3.0)
+    assert _friction_direction(0.05, -0.5, inv, 1.0) == 1.0  # moving: the measured velocity rules
+    assert _friction_direction(-0.2, 0.5, inv, 1.0) == -1.0

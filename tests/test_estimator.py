@@ -357,3 +357,64 @@ def test_stiffness_fit_needs_two_torques():
     ident.add_hold(START, (1e-4, 1e-4))
     with pytest.raises(ValueError):
         ident.fit()
+
+
+# ------------------------------------------------------------------ calibration additions (issue 3)
+
+
+def test_torsion_offsets_are_subtracted_before_eq13():
+    from mrm_hil.core.estimator import TorqueEstimator
+
+    tau = 5.0
+    tors = compliance.torsion_from_torque(DRIVE, tau)
+    plain = TorqueEstimator([DRIVE], 2)
+    shifted = TorqueEstimator([DRIVE], 2, offsets_rad=(1e-5,))
+    plain.reset((tors,))
+    shifted.reset((tors + 1e-5,))
+    for _ in range(5):
+        a = plain.update((tors,))
+        b = shifted.update((tors + 1e-5,))
+    assert b[0] == pytest.approx(a[0], abs=1e-9) and a[0] == pytest.approx(tau, rel=1e-6)
+    with pytest.raises(ValueError):
+        shifted.set_offsets((math.nan,))
+
+
+def test_database_carries_calibrated_drives_offsets_and_report():
+    fitted = DriveParams(100.0, 2.0e4, 0.027, 21.0, 4.0)
+    db = TorqueDatabase.from_function((-2.0, 0.5), (-1.0, 2.5), (5, 5), lambda q: kinematics.gravity_torque(GEOM, q),
+                                      profile_hash="abc")
+    cal = db.with_calibration((fitted, fitted), (1e-5, -2e-5), '{"joints": []}')
+    back = TorqueDatabase.from_bytes(cal.to_bytes(), expected_profile_hash="abc")
+    assert back.drives == (fitted, fitted) and back.torsion_offset_rad == (1e-5, -2e-5)
+    assert back.info == {"joints": []}
+    assert back.content_hash() == cal.content_hash() != db.content_hash()
+    assert back.with_profile_hash("xyz").drives == back.drives
+    # a plain table stays what it was (no calibration keys)
+    plain = TorqueDatabase.from_bytes(db.to_bytes())
+    assert plain.drives is None and plain.torsion_offset_rad is None and plain.info == {}
+
+
+def test_dls_transpose_closed_form_matches_the_general_solver():
+    import random
+
+    from mrm_hil.core.estimator import dls_transpose
+
+    rng = random.Random(4)
+    for _ in range(500):
+        q = (rng.uniform(-3, 0), rng.uniform(0.0, 3.0))  # includes near-singular (straight) poses
+        j = kinematics.jacobian(GEOM, q)
+        t = (rng.uniform(-5, 5), rng.uniform(-5, 5))
+        a = kinematics.dls_solve_transpose(j, t, 0.02, 0.01)
+        b = dls_transpose(j, t, 0.02, 0.01)
+        assert b == pytest.approx(a, rel=1e-9, abs=1e-9)
+
+
+def test_stiffness_of_a_lightly_loaded_joint_is_reported_not_identified():
+    ident = StiffnessIdentifier(GEOM, [DRIVE, DRIVE])
+    for tau in (-0.2, -0.1, 0.0, 0.1, 0.2):  # < 25 torsion-noise steps of span
+        t = compliance.torsion_from_torque(DRIVE, tau)
+        ident.add_hold(START, (t, t), tau_reference_nm=(tau * 40, tau))
+    fit = ident.fit()
+    assert fit.joints[0].stiffness_identified
+    assert not fit.joints[1].stiffness_identified and "not identified" in fit.joints[1].stiffness_message
+    assert fit.joints[1].low_torque_stiffness_nm_per_rad == compliance.low_torque_stiffness(DRIVE)

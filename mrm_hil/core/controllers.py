@@ -43,7 +43,7 @@ from typing import NamedTuple
 
 from mrm_hil.core import kinematics
 from mrm_hil.core.compliance import DriveParams
-from mrm_hil.core.estimator import InverseDynamics, TorqueDatabase, TorqueEstimator
+from mrm_hil.core.estimator import InverseDynamics, TorqueDatabase, TorqueEstimator, dls_transpose
 from mrm_hil.core.intention import IntentionParams, IntentionReference
 from mrm_hil.core.kinematics import ArmGeometry
 from mrm_hil.core.stability import LinearJointLaw
@@ -129,8 +129,28 @@ class ControlOutput(NamedTuple):
 
 _mul = operator.mul
 
+#: eq. 13 fixed-point passes of the torque estimate that DRC and DISMC report (they do not use it
+#: for control); the same as ProposedGains.estimator_iterations so that METHOD.md 7's torque
+#: estimation error compares one estimator across the three controllers.
+ESTIMATOR_ITERATIONS = 2
+
 
 def _sat(x: float) -> float:
+    return 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+
+
+def _friction_direction(v: float, v_ref: float, inv_ev: float, weight: float) -> float:
+    """sat(v_f/eps_v), v_f = v + w (1 - min(1, |v|/eps_v)) v_ref: the direction of the Coulomb and
+    Stribeck compensation. With w = 0 the measured velocity alone (a stuck rotor gets none);
+    with w > 0 the reference velocity takes over near rest, so the compensation of the breakaway
+    friction leads a reversal instead of waiting for the error to build (reference-velocity
+    friction feed-forward, blended out as the rotor moves)."""
+    if weight != 0.0:
+        a = v * inv_ev
+        a = a if a >= 0.0 else -a
+        if a < 1.0:
+            v = v + weight * (1.0 - a) * v_ref
+    x = v * inv_ev
     return 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
 
 
@@ -231,6 +251,7 @@ class ProposedGains:
     k_lin_nm_s_per_rad: float = 0.25  # documented option: linear -K*s term (0 = the paper's law)
     eps_s_rad_per_s: float = 0.04  # boundary layer of the robust terms on s
     eps_v_rad_per_s: float = 0.03  # boundary layer of sgn(v) in the friction model/regressor
+    friction_reference_weight: float = 0.0  # w of _friction_direction: reference velocity near rest
     rho_viscous_nm_s_per_rad: float = 0.003  # friction uncertainty bounds (~30 % of nominal)
     rho_coulomb_nm: float = 0.006
     rho_stribeck_nm: float = 0.0024
@@ -456,7 +477,7 @@ class ProposedController(_InteractionBase):
         else:
             text = tuple([tdb[i] - tau[i] for i in range(n)])
         jac = kinematics.jacobian(geom, q)
-        f_raw = kinematics.dls_solve_transpose(jac, text, gn.dls_damping_m, gn.dls_manipulability_threshold_m2)
+        f_raw = dls_transpose(jac, text, gn.dls_damping_m, gn.dls_manipulability_threshold_m2)
         z = kinematics.forward_kinematics(geom, q)
         zd = tuple([sum(map(_mul, row, qd)) for row in jac])
 
@@ -489,6 +510,7 @@ class ProposedController(_InteractionBase):
         inv_es = 1.0 / gn.eps_s_rad_per_s
         inv_ev = 1.0 / gn.eps_v_rad_per_s
         motor_vel = gn.velocity_source is VelocitySource.MOTOR
+        fr_w = gn.friction_reference_weight
         inertial_ff = gn.inertial_feedforward
         rho_b = gn.rho_viscous_nm_s_per_rad
         rho_c = gn.rho_coulomb_nm
@@ -522,11 +544,7 @@ class ProposedController(_InteractionBase):
             e = q[i] - qh[i]
             ed = (v if motor_vel else qd[i]) - qhd[i]
             s = ed + kp * e + ktau * int_e[i]
-            sv = v * inv_ev
-            if sv > 1.0:
-                sv = 1.0
-            elif sv < -1.0:
-                sv = -1.0
+            sv = _friction_direction(v, qhd[i], inv_ev, fr_w)
             ex = math.exp(-f_tau * v * v)
             tmod = tdb[i] + model[i] if inertial_ff else tdb[i]
             u1 = b_v * v + (f_c + f_s * ex) * sv + (kap * tau[i] + kap1 * tmod) * inv_g
@@ -624,6 +642,7 @@ class DRCGains:
     kp_per_s: float = 15.0
     k_lin_nm_s_per_rad: float = 0.3  # linear -K*s term (the robust terms alone cannot hold gravity)
     eps_v_rad_per_s: float = 0.03  # boundary layer of the friction model's sgn(v) (u1)
+    friction_reference_weight: float = 0.0  # as ProposedGains
     rho_viscous_nm_s_per_rad: float = 0.003
     rho_coulomb_nm: float = 0.006
     rho_stribeck_nm: float = 0.0024
@@ -662,7 +681,7 @@ class DRC(_InteractionBase):
         database: TorqueDatabase | None = None,
         dt_s: float = 1e-3,
     ):
-        super().__init__(geometry, drives, motors, intention, database, dt_s, 1)
+        super().__init__(geometry, drives, motors, intention, database, dt_s, ESTIMATOR_ITERATIONS)
         self.gains = gains
         m = self.task_dim
         self.term_names = _common_terms()
@@ -699,7 +718,7 @@ class DRC(_InteractionBase):
             e = q[i] - qh[i]
             ed = vs - qhd[i]
             s = ed + kp * e
-            sv = _sat(v * inv_ev)
+            sv = _friction_direction(v, qhd[i], inv_ev, gn.friction_reference_weight)
             ex = math.exp(-mo.stribeck_s2_per_rad2 * v * v)
             u1 = mo.viscous_nm_s_per_rad * v + (mo.coulomb_nm + mo.stribeck_nm * ex) * sv + tdb[i] / g
             rho = gn.rho_viscous_nm_s_per_rad * abs(v) + gn.rho_coulomb_nm + gn.rho_stribeck_nm * ex + gn.rho_coupling_nm
@@ -756,6 +775,7 @@ class DISMCGains:
     v_max_nm: float = 0.05  # bound of the super-twisting integral state
     int_e_q_max_rad_s: float = 0.2
     eps_v_rad_per_s: float = 0.03
+    friction_reference_weight: float = 0.0  # as ProposedGains
     static_feedforward: bool = True
     velocity_source: VelocitySource = VelocitySource.MOTOR
 
@@ -788,7 +808,7 @@ class DISMC(_InteractionBase):
         database: TorqueDatabase | None = None,
         dt_s: float = 1e-3,
     ):
-        super().__init__(geometry, drives, motors, intention, database, dt_s, 1)
+        super().__init__(geometry, drives, motors, intention, database, dt_s, ESTIMATOR_ITERATIONS)
         self.gains = gains
         m = self.task_dim
         self.term_names = _common_terms() + ("int_e_q", "w_st")
@@ -830,7 +850,7 @@ class DISMC(_InteractionBase):
             e = q[i] - qh[i]
             ed = vs - qhd[i]
             s = ed + kp * e + ki * self._int_e[i]
-            sv = _sat(v * inv_ev)
+            sv = _friction_direction(v, qhd[i], inv_ev, gn.friction_reference_weight)
             ex = math.exp(-mo.stribeck_s2_per_rad2 * v * v)
             u1 = mo.viscous_nm_s_per_rad * v + (mo.coulomb_nm + mo.stribeck_nm * ex) * sv + tdb[i] / g
             sg = _sgn(s)

@@ -151,11 +151,15 @@ class TorqueEstimator:
 
     tau_w (motor side) = previous tau_f_hat / gamma; see the module docstring.
     ``clamped`` holds, after each update, which joints had eq. 13's tan argument clamped.
+    ``offsets_rad`` (link side, one per joint, default 0) is subtracted from the measured torsion
+    first: the motor-to-link offset error of the homing that the calibration identified
+    (StiffnessIdentifier's intercept, mrm_hil/calibration.py).
     """
 
-    __slots__ = ("drives", "n", "iterations", "max_tan_argument_rad", "_gammas", "tau", "clamped")
+    __slots__ = ("drives", "n", "iterations", "max_tan_argument_rad", "_gammas", "tau", "clamped", "offsets_rad")
 
-    def __init__(self, drives: Sequence[DriveParams], iterations: int = 1, max_tan_argument_rad: float = 1.5):
+    def __init__(self, drives: Sequence[DriveParams], iterations: int = 1, max_tan_argument_rad: float = 1.5,
+                 offsets_rad: Sequence[float] | None = None):
         if iterations < 1:
             raise ValueError("iterations must be >= 1")
         if not 0.0 < max_tan_argument_rad < 0.5 * math.pi:
@@ -167,6 +171,16 @@ class TorqueEstimator:
         self._gammas = tuple(p.gear_ratio for p in self.drives)
         self.tau = [0.0] * self.n
         self.clamped = (False,) * self.n
+        self.offsets_rad = (0.0,) * self.n
+        if offsets_rad is not None:
+            self.set_offsets(offsets_rad)
+
+    def set_offsets(self, offsets_rad: Sequence[float]) -> None:
+        """Torsion offsets (rad, link side) subtracted from every measured torsion."""
+        off = tuple(float(v) for v in offsets_rad)
+        if len(off) != self.n or not all(math.isfinite(v) for v in off):
+            raise ValueError(f"offsets_rad needs {self.n} finite values")
+        self.offsets_rad = off
 
     def reset(self, torsion_rad: Sequence[float] | None = None, tau_f_nm: Sequence[float] | None = None) -> None:
         """Start from given torques, or from the exact static inverse of the given torsion."""
@@ -174,7 +188,8 @@ class TorqueEstimator:
             self.tau = [float(t) for t in tau_f_nm]
         elif torsion_rad is not None:
             out = []
-            for p, d in zip(self.drives, torsion_rad):
+            for p, d0, o in zip(self.drives, torsion_rad, self.offsets_rad):
+                d = d0 - o
                 try:
                     out.append(compliance.torque_from_torsion(p, d))
                 except ValueError:
@@ -188,13 +203,15 @@ class TorqueEstimator:
         est = compliance.estimate_torque_eq13
         lim = self.max_tan_argument_rad
         tau = self.tau
+        off = self.offsets_rad
         clamped = []
         for i in range(self.n):
             p = self.drives[i]
             g = self._gammas[i]
-            t, c = est(p, torsion_rad[i], tau[i] / g, lim)
+            d = torsion_rad[i] - off[i]
+            t, c = est(p, d, tau[i] / g, lim)
             for _ in range(self.iterations - 1):
-                t, c = est(p, torsion_rad[i], t / g, lim)
+                t, c = est(p, d, t / g, lim)
             tau[i] = t
             clamped.append(c)
         self.clamped = tuple(clamped)
@@ -229,6 +246,9 @@ class TorqueDatabase:
         profile_hash: str = "",
         blend_velocity_rad_s: float = 0.02,
         coverage: tuple[float, float] = (1.0, 1.0),
+        drives: Sequence[DriveParams] | None = None,
+        torsion_offset_rad: Sequence[float] | None = None,
+        info_json: str = "",
     ):
         self.n = len(q_min)
         if not (len(q_max) == self.n == len(n_points)) or not 1 <= self.n <= 3:
@@ -252,6 +272,18 @@ class TorqueDatabase:
         if not self.blend_velocity_rad_s > 0.0:
             raise ValueError("blend_velocity_rad_s must be positive")
         self.coverage = (float(coverage[0]), float(coverage[1]))
+        # calibration results that travel with the table (mrm_hil/calibration.py): the drive law
+        # the table was recorded with (identified stiffness) and the torsion offsets; None for a
+        # plain table (the estimator then uses the nominal drives and no offsets)
+        self.drives = None if drives is None else tuple(drives)
+        if self.drives is not None and len(self.drives) != self.n:
+            raise ValueError("drives needs one DriveParams per joint")
+        self.torsion_offset_rad = None if torsion_offset_rad is None else tuple(float(v) for v in torsion_offset_rad)
+        if self.torsion_offset_rad is not None and (
+            len(self.torsion_offset_rad) != self.n or not all(math.isfinite(v) for v in self.torsion_offset_rad)
+        ):
+            raise ValueError("torsion_offset_rad needs one finite value per joint")
+        self.info_json = str(info_json)
         # hot-path copies as plain lists
         self._pos = [tp[i].ravel().tolist() for i in range(self.n)]
         self._neg = [tn[i].ravel().tolist() for i in range(self.n)]
@@ -480,11 +512,30 @@ class TorqueDatabase:
                     self.table_pos_array, self.table_neg_array):
             h.update(np.ascontiguousarray(arr, dtype="<f8").tobytes())
         h.update(self.profile_hash.encode())
+        if self.drives is not None:
+            h.update(np.ascontiguousarray(self._drive_array(), dtype="<f8").tobytes())
+        if self.torsion_offset_rad is not None:
+            h.update(np.ascontiguousarray(self.torsion_offset_rad, dtype="<f8").tobytes())
+        if self.info_json:
+            h.update(self.info_json.encode())
         return h.hexdigest()[:16]
+
+    def _drive_array(self) -> np.ndarray:
+        return np.array(
+            [[d.gear_ratio, d.k_f0_nm_per_rad, d.c_f_per_nm, d.k_w0_nm_per_rad, d.c_w_per_nm] for d in self.drives],
+            dtype=float,
+        )
 
     def to_bytes(self) -> bytes:
         """npz (no pickles): format, version, grid, both tables, blend velocity, coverage, hashes."""
         buf = io.BytesIO()
+        extra = {}
+        if self.drives is not None:
+            extra["drives"] = self._drive_array()  # columns: gamma, k_f0, c_f, k_w0, c_w
+        if self.torsion_offset_rad is not None:
+            extra["torsion_offset_rad"] = np.asarray(self.torsion_offset_rad, dtype=float)
+        if self.info_json:
+            extra["info_json"] = np.array(self.info_json)
         np.savez_compressed(
             buf,
             format=np.array(DB_FORMAT),
@@ -498,6 +549,7 @@ class TorqueDatabase:
             coverage=np.asarray(self.coverage, dtype=float),
             profile_hash=np.array(self.profile_hash),
             content_hash=np.array(self.content_hash()),
+            **extra,
         )
         return buf.getvalue()
 
@@ -521,6 +573,11 @@ class TorqueDatabase:
                     str(z["profile_hash"]),
                     float(z["blend_velocity_rad_s"]),
                     tuple(z["coverage"].tolist()),
+                    drives=(
+                        tuple(DriveParams(*(float(v) for v in row)) for row in z["drives"]) if "drives" in z.files else None
+                    ),
+                    torsion_offset_rad=z["torsion_offset_rad"].tolist() if "torsion_offset_rad" in z.files else None,
+                    info_json=str(z["info_json"]) if "info_json" in z.files else "",
                 )
                 stored = str(z["content_hash"])
         except ConfigError:
@@ -538,7 +595,23 @@ class TorqueDatabase:
 
     def with_profile_hash(self, profile_hash: str) -> "TorqueDatabase":
         return TorqueDatabase(self.q_min, self.q_max, self.n_points, self.table_pos_array, self.table_neg_array,
-                              profile_hash, self.blend_velocity_rad_s, self.coverage)
+                              profile_hash, self.blend_velocity_rad_s, self.coverage, self.drives,
+                              self.torsion_offset_rad, self.info_json)
+
+    def with_calibration(
+        self, drives: Sequence[DriveParams] | None, torsion_offset_rad: Sequence[float] | None, info_json: str = ""
+    ) -> "TorqueDatabase":
+        """A copy carrying the calibrated drive law, the torsion offsets and a JSON report."""
+        return TorqueDatabase(self.q_min, self.q_max, self.n_points, self.table_pos_array, self.table_neg_array,
+                              self.profile_hash, self.blend_velocity_rad_s, self.coverage, drives,
+                              torsion_offset_rad, info_json)
+
+    @property
+    def info(self) -> dict:
+        """The calibration report stored with the table ({} if none)."""
+        import json
+
+        return json.loads(self.info_json) if self.info_json else {}
 
 
 def _fill(values: np.ndarray, have: np.ndarray, iterations: int) -> np.ndarray:
@@ -610,6 +683,37 @@ def interaction_torque(
     return tuple(tau_db[i] - tau_f_hat[i] + model[i] for i in range(n))
 
 
+def dls_transpose(jac, tau, damping: float, manipulability_threshold: float = 0.0) -> tuple:
+    """kinematics.dls_solve_transpose with a closed-form 2 x 2 path (the per-cycle case of the
+    2-joint arm: ~1 us instead of ~30 us); other shapes go to the general solver. Same law:
+    (J J^T + lam^2 I) f = J tau, lam^2 = damping^2 (1 - (w/w0)^2) below w0, w = sqrt(det J J^T)."""
+    if len(jac) != 2 or len(tau) != 2:
+        return kinematics.dls_solve_transpose(jac, tau, damping, manipulability_threshold)
+    (a, b), (c, d) = jac
+    t0, t1 = tau
+    # J J^T = [[a^2 + b^2, ac + bd], [ac + bd, c^2 + d^2]], det = (ad - bc)^2
+    p = a * a + b * b
+    r = a * c + b * d
+    s = c * c + d * d
+    det = p * s - r * r
+    lam2 = damping * damping
+    if manipulability_threshold > 0.0:
+        w = math.sqrt(det) if det > 0.0 else 0.0
+        if w >= manipulability_threshold:
+            lam2 = 0.0
+        else:
+            ratio = w / manipulability_threshold
+            lam2 *= 1.0 - ratio * ratio
+    p += lam2
+    s += lam2
+    det = p * s - r * r
+    if det == 0.0:
+        return kinematics.dls_solve_transpose(jac, tau, damping, manipulability_threshold)
+    h0 = a * t0 + b * t1
+    h1 = c * t0 + d * t1
+    return ((s * h0 - r * h1) / det, (p * h1 - r * h0) / det)
+
+
 def interaction_force(
     geometry: ArmGeometry,
     q: Sequence[float],
@@ -618,7 +722,7 @@ def interaction_force(
     manipulability_threshold: float = 0.01,
 ) -> tuple[float, ...]:
     """f_ext = J(q)^-T tau_ext (damped least squares near singularities), task-space tuple."""
-    return kinematics.dls_solve_transpose(kinematics.jacobian(geometry, q), tau_ext, damping_m, manipulability_threshold)
+    return dls_transpose(kinematics.jacobian(geometry, q), tau_ext, damping_m, manipulability_threshold)
 
 
 @dataclass(frozen=True)
@@ -685,7 +789,7 @@ class InteractionEstimator:
         else:
             text = tuple([tdb[i] - tau[i] for i in range(len(q))])
         j = kinematics.jacobian(g, q) if jac is None else jac
-        f = kinematics.dls_solve_transpose(j, text, self.dls_damping_m, self.dls_manipulability_threshold)
+        f = dls_transpose(j, text, self.dls_damping_m, self.dls_manipulability_threshold)
         return InteractionEstimate(tau, tdb, text, f, self.torque.clamped)
 
 
@@ -708,6 +812,8 @@ class JointStiffnessFit:
     residual_rms_rad: float
     torque_range_nm: tuple[float, float]
     message: str
+    stiffness_identified: bool = True  # False: the holds' torsion span was too small; nominal kept
+    stiffness_message: str = ""
 
     def fitted_drive(self, nominal: DriveParams) -> DriveParams:
         return replace(
@@ -751,7 +857,8 @@ class StiffnessIdentifier:
         geometry: ArmGeometry,
         drives: Sequence[DriveParams],
         torsion_noise_rad: float = 2 * math.pi / 2**19 / math.sqrt(12.0),
-        cf_resolution_rel: float = 0.25,
+        cf_resolution_rel: float = 0.10,
+        min_span_noise: float = 25.0,
     ):
         if len(drives) != geometry.n:
             raise ValueError("one DriveParams per joint is needed")
@@ -759,6 +866,7 @@ class StiffnessIdentifier:
         self.drives = tuple(drives)
         self.torsion_noise_rad = float(torsion_noise_rad)
         self.cf_resolution_rel = float(cf_resolution_rel)
+        self.min_span_noise = float(min_span_noise)
         self._holds: list[tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]] = []
 
     def add_hold(self, q_rad: Sequence[float], torsion_rad: Sequence[float], tau_reference_nm: Sequence[float] | None = None) -> None:
@@ -793,6 +901,25 @@ class StiffnessIdentifier:
         sol, *_ = np.linalg.lstsq(a, y, rcond=None)
         s_lin, off_lin = float(sol[0]), float(sol[1])
         res = y - a @ sol
+        # observability of the stiffness: the nominal torsion span of the holds against the
+        # torsion noise (the link encoder's quantization); too small a span leaves s to noise
+        span = float(np.ptp(shape(p0.c_f_per_nm)))
+        if span < self.min_span_noise * self.torsion_noise_rad:
+            off0 = float(np.mean(y - shape(p0.c_f_per_nm)))
+            res0 = y - shape(p0.c_f_per_nm) - off0
+            why = (
+                f"stiffness not identified: the holds span {rng[0]:.2f}..{rng[1]:.2f} N*m, a torsion of "
+                f"{span:.2e} rad < {self.min_span_noise:g} x the torsion noise {self.torsion_noise_rad:.1e} rad; kept nominal"
+            )
+            return JointStiffnessFit(
+                joint=i, n_holds=nh, low_torque_stiffness_nm_per_rad=k_low0, low_torque_stiffness_std=math.inf,
+                k_f0_nm_per_rad=p0.k_f0_nm_per_rad, k_w0_nm_per_rad=p0.k_w0_nm_per_rad, c_f_per_nm=p0.c_f_per_nm,
+                c_f_resolved=False, c_f_std=math.inf, offset_rad=off0,
+                offset_std_rad=self.torsion_noise_rad / math.sqrt(nh),
+                residual_rms_rad=float(math.sqrt(float(res0 @ res0) / nh)), torque_range_nm=rng,
+                message=f"c_f not fitted (stiffness not observable); kept nominal {p0.c_f_per_nm:.4g}",
+                stiffness_identified=False, stiffness_message=why,
+            )
         dof = max(nh - 2, 1)
         sigma = max(math.sqrt(float(res @ res) / dof), self.torsion_noise_rad)
         cov = sigma**2 * np.linalg.pinv(a.T @ a)
@@ -831,7 +958,13 @@ class StiffnessIdentifier:
                 cf_std = c_fit * math.sqrt(max(float(cov_nl[2, 2]), 0.0))  # std of c_f from std of ln c_f
             else:
                 c_fit = math.nan
-            if ok and cf_std < self.cf_resolution_rel * c_fit:
+            # resolved: a small relative standard error, a value within a factor 3 of nominal, and
+            # a torque range whose arctan bend (1 - atan(x)/x at the largest |c_f tau|) moves the
+            # torsion by more than 3 noise steps
+            x_max = p0.c_f_per_nm * max(abs(rng[0]), abs(rng[1]))
+            bend = (1.0 - math.atan(x_max) / x_max) * float(np.max(np.abs(shape(p0.c_f_per_nm)))) if x_max > 0 else 0.0
+            plausible = ok and math.isfinite(c_fit) and p0.c_f_per_nm / 3.0 <= c_fit <= 3.0 * p0.c_f_per_nm
+            if plausible and cf_std < self.cf_resolution_rel * c_fit and bend > 3.0 * self.torsion_noise_rad:
                 resolved = True
                 s, off, cf = float(x[0]), float(x[1]), c_fit
                 cov_s, cov_off = float(cov_nl[0, 0]), float(cov_nl[1, 1])
@@ -839,8 +972,8 @@ class StiffnessIdentifier:
                 msg = f"c_f resolved: {cf:.4g} +- {cf_std:.2g} 1/(N*m)"
             else:
                 msg = (
-                    f"c_f not resolved by torques {rng[0]:.2f}..{rng[1]:.2f} N*m "
-                    f"(std {cf_std:.2g} vs value {c_fit:.3g}); kept nominal {p0.c_f_per_nm:.4g}"
+                    f"c_f not resolved by torques {rng[0]:.2f}..{rng[1]:.2f} N*m (fit {c_fit:.3g} +- {cf_std:.2g}; "
+                    f"arctan bend {bend:.1e} rad vs torsion noise {self.torsion_noise_rad:.1e}); kept nominal {p0.c_f_per_nm:.4g}"
                 )
         else:
             msg = f"c_f not fitted: {nh} holds (4 or more needed); kept nominal {p0.c_f_per_nm:.4g}"
@@ -863,4 +996,9 @@ class StiffnessIdentifier:
             residual_rms_rad=float(math.sqrt(float(res @ res) / nh)),
             torque_range_nm=rng,
             message=msg,
+            stiffness_identified=True,
+            stiffness_message=(
+                f"stiffness identified from {nh} holds over {rng[0]:.2f}..{rng[1]:.2f} N*m "
+                f"(std {k_std:.0f} N*m/rad)"
+            ),
         )

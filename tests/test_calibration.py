@@ -1,0 +1,242 @@
+"""Calibration: the automatic calibration of `mrm-hil run` on a fresh machine, the identified
+stiffness against the emulator's truth, the table file (hash, drives, offsets, refusal when
+stale), the default paths, the `calibrate` command's report, the profile's gains table, and the
+adapter's log layout."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+import _method_support as ms
+from mrm_hil import calibration as cal
+from mrm_hil.cli import app
+from mrm_hil.config import load_profile
+from mrm_hil.control import _estimate_fields, make_controller
+from mrm_hil.core import compliance
+from mrm_hil.core.controllers import ControlInput
+from mrm_hil.core.estimator import TorqueDatabase
+from mrm_hil.emulator.build import true_drives
+from mrm_hil.errors import ConfigError
+from mrm_hil.paper import make_paper_controller, resolve_gains
+
+runner = CliRunner()
+
+
+@pytest.fixture(autouse=True)
+def _calibration_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("MRM_HIL_CALIBRATION_DIR", str(tmp_path / "calibration"))
+    monkeypatch.setenv("MRM_HIL_AUTO_CALIBRATE", "0")
+
+
+def test_run_on_a_fresh_machine_calibrates_once_then_reuses_the_table(tmp_path, monkeypatch):
+    """`mrm-hil run mrm2` (default controller: proposed) with no table: an emulated profile is
+    calibrated automatically, says so, writes the table under the user path and runs; the next
+    run finds the table and does not calibrate again. The table is attached to the log."""
+    monkeypatch.setenv("MRM_HIL_AUTO_CALIBRATE", "1")
+    chan = ms.channel("fresh")
+    log = tmp_path / "run.mcap"
+    result = runner.invoke(app, ["run", "mrm2", "--lockstep", "--duration", "0.3", "--bus", f"virtual:{chan}",
+                                 "--log", str(log), "--json"])
+    assert result.exit_code == 0, result.output
+    assert "calibrating the emulated arm first" in result.stderr
+    p = load_profile("mrm2")
+    table = Path(tmp_path / "calibration" / f"mrm2-{p.plant_hash}.npz")
+    assert table.is_file()
+    db = cal.load_calibration(p, table)
+    ms._calibrations.setdefault("default", _Loaded(db))  # later tests reuse this calibration
+    from mrm_hil.log.reader import open_log
+
+    attached = open_log(log).attachments["calibration.npz"]
+    assert TorqueDatabase.from_bytes(attached).content_hash() == db.content_hash()
+    again = runner.invoke(app, ["run", "mrm2", "--lockstep", "--duration", "0.1", "--bus", f"virtual:{ms.channel('again')}",
+                                "--log", str(tmp_path / "again.mcap"), "--json"])
+    assert again.exit_code == 0, again.output
+    assert "calibrating" not in again.stderr
+
+
+class _Loaded:
+    """A calibration read back from its table (what the tests need of a CalibrationResult)."""
+
+    def __init__(self, db: TorqueDatabase):
+        self.database = db
+        self.info = db.info
+
+
+def test_identified_stiffness_within_3_percent_of_the_truth():
+    """Static holds against the gravity torque: each drive's low-torque stiffness within 3 % of the
+    emulator's true drive (the nominal is 5-7 % off); c_f is not resolved by mrm2's gravity
+    torques (|tau| < 10 N*m bends the arctan by less than the encoder resolution), which the
+    report says."""
+    res = ms.calibrated("default")
+    p = load_profile("mrm2")
+    truth = true_drives(p)
+    for i, j in enumerate(res.info["joints"]):
+        k_true = compliance.low_torque_stiffness(truth[i])
+        assert j["identified_stiffness_nm_per_rad"] == pytest.approx(k_true, rel=0.03), j
+        assert abs(j["nominal_stiffness_nm_per_rad"] / k_true - 1) > 0.03  # the calibration mattered
+        assert j["stiffness_identified"]
+        assert not j["c_f_resolved"] and "not resolved" in j["c_f_message"]
+        assert j["c_f_per_nm"] == p.joints[i].drive.c_f_per_nm  # kept nominal
+    # the identified law is what the estimator gets
+    db = res.database
+    assert db.drives is not None and len(db.torsion_offset_rad) == 2
+    ctrl = make_paper_controller("proposed", p, db)
+    assert ctrl.core.torque_estimator.drives == db.drives
+    g = res.info["grid"]
+    assert min(g["coverage"]) > 0.85
+
+
+def test_three_joint_wrist_stiffness_is_reported_unobservable():
+    """mrm3's wrist carries < 0.3 N*m of gravity: its stiffness is not identifiable from holds;
+    the fit keeps the nominal law and says why (synthetic holds, no session)."""
+    from mrm_hil.core.estimator import StiffnessIdentifier
+    from mrm_hil.model import nominal_geometry
+    from mrm_hil.paper import nominal_drives
+    from mrm_hil.core import kinematics
+
+    p = load_profile("mrm3")
+    geom = nominal_geometry(p)
+    drives = nominal_drives(p)
+    ident = StiffnessIdentifier(geom, drives)
+    for pose in cal.default_plan(p).hold_poses:
+        tau = kinematics.gravity_torque(geom, pose)
+        ident.add_hold(pose, [compliance.torsion_from_torque(d, t) for d, t in zip(drives, tau)])
+    fit = ident.fit()
+    assert fit.joints[0].stiffness_identified
+    assert not fit.joints[2].stiffness_identified
+    assert "not identified" in fit.joints[2].stiffness_message
+
+
+def test_calibrate_command_prints_nominal_identified_and_true(tmp_path, monkeypatch):
+    """The command's plumbing (the run itself is the cached one): table written where asked,
+    the report shows nominal, identified and true stiffness and the c_f verdict."""
+    res = ms.calibrated("default")
+    fake = cal.CalibrationResult(res.database, None, (), (), None, cal.default_plan(load_profile("mrm2")),
+                                 res.info["simulated_s"], res.info["wall_s"], res.info["holds"])
+    monkeypatch.setattr(cal, "run_calibration", lambda *a, **k: fake)
+    out = tmp_path / "t.npz"
+    r = runner.invoke(app, ["calibrate", "mrm2", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    for word in ("nominal", "identified", "true", "c_f not resolved", "table written to"):
+        assert word in r.stdout
+    assert cal.load_calibration(load_profile("mrm2"), out).content_hash() == res.database.content_hash()
+    r = runner.invoke(app, ["calibrate", "mrm2", "--out", str(out), "--json"])
+    assert r.exit_code == 0
+    info = json.loads(r.stdout)
+    assert info["table"] == str(out) and len(info["joints"]) == 2
+
+
+def _gravity_table_for(profile, hash_text):
+    return ms.gravity_table(profile).with_profile_hash(hash_text)
+
+
+def _profile_file(tmp_path, **extra) -> Path:
+    text = (Path(__file__).parents[1] / "profiles" / "mrm2.toml").read_text()
+    lines = [f'{k} = "{v}"' for k, v in extra.items()]
+    # top-level keys go before the first table
+    head, sep, rest = text.partition("\n[")
+    path = tmp_path / "mine.toml"
+    path.write_text(head + "\n" + "\n".join(lines) + "\n" + sep + rest)
+    return path
+
+
+def test_stale_table_is_refused_with_exit_2_and_one_line(tmp_path):
+    """A table recorded for another plant hash: `run` refuses it (ConfigError, exit 2, one line)."""
+    stale = tmp_path / "stale.npz"
+    prof_path = _profile_file(tmp_path, calibration_path=str(stale))
+    p = load_profile(prof_path)
+    cal.save_calibration(_gravity_table_for(p, "0123456789abcdef"), stale)
+    r = runner.invoke(app, ["run", str(prof_path), "--lockstep", "--duration", "0.1",
+                            "--bus", f"virtual:{ms.channel('stale')}", "--log", str(tmp_path / "s.mcap")])
+    assert r.exit_code == 2
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and "stale" in err[0] and "0123456789abcdef" in err[0] and p.plant_hash in err[0]
+    # the same profile with a matching table runs
+    cal.save_calibration(_gravity_table_for(p, p.plant_hash), stale)
+    r = runner.invoke(app, ["run", str(prof_path), "--lockstep", "--duration", "0.1",
+                            "--bus", f"virtual:{ms.channel('fresh-ok')}", "--log", str(tmp_path / "ok.mcap")])
+    assert r.exit_code == 0, r.output
+
+
+def test_missing_table_without_auto_calibration_names_the_command():
+    p = ms.profile(tag="missing")
+    with pytest.raises(ConfigError) as e:
+        make_controller("proposed", p)
+    assert str(e.value).startswith("no calibration table for profile mrm2: run `mrm-hil calibrate mrm2`")
+    # pd needs no table
+    assert make_controller("pd", p) is not None
+
+
+def test_default_path_rules(tmp_path, monkeypatch):
+    p = load_profile("mrm2")
+    assert cal.calibration_path(p) == tmp_path / "calibration" / f"mrm2-{p.plant_hash}.npz"
+    monkeypatch.delenv("MRM_HIL_CALIBRATION_DIR")
+    assert cal.calibration_path(p) == Path("calibration") / f"mrm2-{p.plant_hash}.npz"
+    named = p.with_overrides(calibration_path=str(tmp_path / "{name}-{plant_hash}.table.npz"))
+    assert cal.calibration_path(named) == tmp_path / f"mrm2-{p.plant_hash}.table.npz"
+    # gains and the human do not invalidate a table; the drive's truth does
+    assert p.with_overrides(controllers={"proposed": {"kp_per_s": 10.0}}).plant_hash == p.plant_hash
+    assert p.with_overrides(emulator={"hysteresis_nm": 0.1}).plant_hash != p.plant_hash
+
+
+def test_table_round_trip_keeps_drives_offsets_and_report():
+    db = ms.calibrated("default").database
+    back = TorqueDatabase.from_bytes(db.to_bytes(), expected_profile_hash=db.profile_hash)
+    assert back.content_hash() == db.content_hash()
+    assert back.drives == db.drives and back.torsion_offset_rad == db.torsion_offset_rad
+    assert back.info == db.info
+    q = (-1.6, 1.5)
+    assert back.lookup(q, (0.1, -0.1)) == db.lookup(q, (0.1, -0.1))
+    with pytest.raises(ConfigError):
+        TorqueDatabase.from_bytes(db.to_bytes(), expected_profile_hash="feedfacefeedface")
+    with pytest.raises(ConfigError):
+        TorqueDatabase.from_bytes(b"not an npz")
+
+
+def test_gains_come_from_the_profile_and_unknown_keys_are_refused():
+    p = load_profile("mrm2")
+    g, i = resolve_gains(p.with_overrides(controllers={"proposed": {"kp_per_s": 12.0, "alpha_m_per_n_s": 0.02}}), "proposed")
+    assert g.kp_per_s == 12.0 and i.alpha_m_per_n_s == 0.02
+    assert g.f_safe_n == p.safety.force_safe_n
+    g, _ = resolve_gains(p, "drc")
+    assert g.kp_per_s == 25.0  # the runtime's tuned default (paper.DEFAULT_GAINS)
+    for bad, where in (({"kp": 1.0}, "controllers.proposed.kp"), ({"inertial_feedforward": 0.5}, "inertial_feedforward"),
+                       ({"kp_per_s": -1.0}, "controllers.proposed")):
+        with pytest.raises(ConfigError) as e:
+            resolve_gains(p.with_overrides(controllers={"proposed": bad}), "proposed")
+        assert where in str(e.value)
+    with pytest.raises(ConfigError) as e:
+        make_controller("dismc", p.with_overrides(controllers={"dismc": {"k_tau_rad_per_nm_s2": 1.0}}))
+    assert "controllers.dismc.k_tau_rad_per_nm_s2" in str(e.value)
+
+
+@pytest.mark.parametrize("name, n", [("proposed", 2), ("drc", 2), ("dismc", 2), ("pd", 2), ("proposed", 3), ("dismc", 3)])
+def test_log_fields_start_with_the_estimates_and_values_match(name, n):
+    p = load_profile("mrm2" if n == 2 else "mrm3")
+    ctrl = make_paper_controller(name, p, ms.gravity_table(p))
+    fields = ctrl.log_fields()
+    assert fields[:4] == _estimate_fields(n)
+    names = [f.name for f in fields]
+    assert len(set(names)) == len(names)
+    q = tuple(p.arm.start_pose_rad)
+    inp = ControlInput(0, 1e-3, q, (0.0,) * n, tuple(100.0 * v for v in q), (0.0,) * n, (1e-4,) * n,
+                       (0.5, -0.5), (0.0,) * n)
+    ctrl.reset(inp)
+    out = ctrl.update(inp._replace(period_index=1))
+    vals = ctrl.log_values(out)
+    nan = ctrl.log_values(None)
+    assert len(vals) == len(fields) == len(nan)
+    for f, v, w in zip(fields, vals, nan):
+        if f.repeated:
+            assert len(v) == f.size == len(w), f.name
+            assert all(math.isnan(x) for x in w)
+        else:
+            assert isinstance(v, float) and math.isnan(w)
+    assert out.torque_nm and (name == "pd" or out.interaction_force_n is not None)
+    expected_bytes = ctrl.calibration_bytes
+    assert expected_bytes is not None and TorqueDatabase.from_bytes(expected_bytes).profile_hash == p.plant_hash
