@@ -147,7 +147,7 @@ def test_constant_force_recovered_within_10_percent(monkeypatch, tmp_path, pose,
 @pytest.mark.parametrize("direction", [(1.0, 0.0), (0.0, 1.0)], ids=["x", "y"])
 def test_constant_force_with_hysteresis_on(monkeypatch, tmp_path, direction, default_table):
     """The default profile (0.3 N*m hysteresis): the estimate lags a monotonic load by about the
-    hysteresis torque (~0.3 N*m per joint, ~1 N at the hand); measured 11-26 %. Bound: 10 % of
+    hysteresis torque (~0.3 N*m per joint, up to ~1.6 N at the hand); measured 4-20 % at 5 N. Bound: 10 % of
     |f| + 1.5 N."""
     p = ms.profile(tag="force-h")
     lg = _force_run(monkeypatch, tmp_path, p, default_table, tuple(p.arm.start_pose_rad), direction)
