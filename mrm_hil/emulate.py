@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import signal
 import sys
 import threading
 from collections import deque
@@ -305,18 +304,9 @@ class Emulator:
 
     # ------------------------------------------------------------------- setup
     def _install_signal_handlers(self):
-        if threading.current_thread() is not threading.main_thread():
-            return lambda: None
-        previous = {}
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.getsignal(sig)
-            signal.signal(sig, lambda signum, frame: self.request_stop(signal.Signals(signum).name))
+        from mrm_hil.signals import install_stop_signals
 
-        def restore():
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-
-        return restore
+        return install_stop_signals(self.request_stop)
 
     def _setup(self) -> None:
         from mrm_hil.emulator.arm import EmulatedArm

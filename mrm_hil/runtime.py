@@ -12,7 +12,6 @@ from __future__ import annotations
 import gc
 import json
 import math
-import signal
 import sys
 import threading
 from dataclasses import dataclass, field
@@ -243,18 +242,9 @@ class Session:
 
     # =================================================================== setup
     def _install_signal_handlers(self):
-        if threading.current_thread() is not threading.main_thread():
-            return lambda: None
-        previous = {}
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.getsignal(sig)
-            signal.signal(sig, lambda signum, frame: self.request_stop(signal.Signals(signum).name))
+        from mrm_hil.signals import install_stop_signals
 
-        def restore():
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-
-        return restore
+        return install_stop_signals(self.request_stop)
 
     def _setup(self) -> None:
         from mrm_hil.busload import check_busload
