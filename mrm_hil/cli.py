@@ -13,7 +13,6 @@ import time
 from pathlib import Path
 from typing import List, Optional
 
-import click
 import typer
 
 from mrm_hil.errors import ConfigError, MrmHilError
@@ -178,9 +177,16 @@ from mrm_hil.cli_logs import register; register(app)
 
 
 from mrm_hil.cli_method import register as _register_method; _register_method(app)
-# typer (>= 0.2x) vendors its own copy of click: catch both copies' exceptions.
-_EXITS = tuple({click.exceptions.Exit, typer.Exit})
-_ABORTS = tuple({click.exceptions.Abort, typer.Abort})
+# typer >= 0.2x vendors its own copy of click (and no longer installs click): catch typer's
+# exceptions, and a standalone click's too where one is installed and used.
+try:
+    import click as _click
+
+    _EXITS = tuple({_click.exceptions.Exit, typer.Exit})
+    _ABORTS = tuple({_click.exceptions.Abort, typer.Abort})
+except ImportError:
+    _EXITS = (typer.Exit,)
+    _ABORTS = (typer.Abort,)
 
 
 def main() -> None:
