@@ -595,6 +595,8 @@ def replay_log(path: str | Path, overrides: Sequence[str] = ()) -> ReplayReport:
         lockstep=True,
         bus=meta.get("bus") or None,
         emulate=False,
+        # the controller is built as in the logged session (e.g. the tare of a real arm's offsets)
+        arm_emulated=meta.get("emulated") == "true",
         faults=(),
         log_path=None,
         seed=seed,

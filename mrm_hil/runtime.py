@@ -63,6 +63,7 @@ class SessionOptions:
     realtime: RealtimeOptions = RealtimeOptions()
     calibration: object | None = None  # a TorqueDatabase; None: loaded by make_controller if needed
     zero_copy_bus: bool = True  # in-process virtual bus without python-can's per-frame deepcopy
+    arm_emulated: bool | None = None  # None: the arm is emulated when this session emulates it (replay sets the logged value)
 
 
 @dataclass
@@ -254,7 +255,8 @@ class Session:
         busload_warning = check_busload(self.profile)  # ConfigError above 100 %: nothing starts
 
         self.controller = self._injected_controller or make_controller(
-            self.controller_name, self.profile, self.options.calibration, emulated=self.emulate
+            self.controller_name, self.profile, self.options.calibration,
+            emulated=self.emulate if self.options.arm_emulated is None else self.options.arm_emulated,
         )
         receive_ids = [0x100 + j.node_id for j in self.profile.joints] + [0x280 + j.node_id for j in self.profile.joints]
         receive_ids += [0x300 + j.node_id for j in self.profile.joints]

@@ -174,3 +174,19 @@ def test_a_log_without_cycles_cannot_be_replayed(tmp_path):
         w(can.Message(arbitration_id=0x101, data=b"\x00" * 8, is_extended_id=False))
     result = runner.invoke(app, ["replay", str(path)])
     assert result.exit_code == 5 and "no /cycle records" in result.output
+
+
+def test_a_proposed_controller_log_replays_bit_for_bit(tmp_path):
+    """The full estimator chain with its calibration table from the log's attachment, and the
+    controller built as in the logged (emulated) session: no tare where the session had none."""
+    import _method_support as ms
+
+    profile = load_profile("mrm2").with_overrides(bus={"channel": "test-replay-proposed"}, human={"ramp_in_s": 0.2})
+    path = tmp_path / "proposed.mcap"
+    result = Session(profile, SessionOptions(controller="proposed", duration_s=0.6, lockstep=True, log_path=path,
+                                             seed=2, calibration=ms.gravity_table(profile))).run()
+    assert result.exit_code == 0, result.reason
+    assert "calibration.npz" in open_log(path).attachments
+    report = replay_log(path)
+    assert report.identical, report.one_line()
+    assert report.max_deviation == 0.0 and report.cycles_compared == result.cycles
