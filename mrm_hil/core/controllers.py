@@ -339,6 +339,19 @@ class _InteractionBase(Controller):
         self.torque_estimator.reset(inp.torsion_rad)
         self._sat_prev = (False,) * self.n
 
+    def _sensor_front_end(self, inp: ControlInput, static_feedforward: bool):
+        """What both sensor-fed baselines compute first: the drive-torque estimate, the sensor's
+        force, the hand's pose and the intention reference, and the static feed-forward."""
+        n, m, q, qd = self.n, self.task_dim, inp.q_rad, inp.qd_rad_s
+        tau = self.torque_estimator.update(inp.torsion_rad)
+        fs = self._sensor_force(inp)
+        jac = kinematics.jacobian(self.geometry, q)
+        z = kinematics.forward_kinematics(self.geometry, q)
+        zd = tuple(sum(jac[k][j] * qd[j] for j in range(n)) for k in range(m))
+        ref = self.reference.update(fs, z, zd, not any(self._sat_prev))
+        tdb = self._static(q, qd) if static_feedforward else (0.0,) * n
+        return tau, fs, jac, z, ref, tdb
+
     def _sensor_force(self, inp: ControlInput) -> tuple[float, ...]:
         f = inp.f_sensor_n
         m = self.task_dim
@@ -460,7 +473,6 @@ class ProposedController(_InteractionBase):
         gn = self.gains
         geom = self.geometry
         n = self.n
-        m = self.task_dim
         dt = inp.dt_s
         q = inp.q_rad
         qd = inp.qd_rad_s
@@ -692,19 +704,11 @@ class DRC(_InteractionBase):
 
     def update(self, inp: ControlInput) -> ControlOutput:
         gn = self.gains
-        geom = self.geometry
         n = self.n
-        m = self.task_dim
         q = inp.q_rad
         qd = inp.qd_rad_s
-        tau = self.torque_estimator.update(inp.torsion_rad)
-        fs = self._sensor_force(inp)
-        jac = kinematics.jacobian(geom, q)
-        z = kinematics.forward_kinematics(geom, q)
-        zd = tuple(sum(jac[k][j] * qd[j] for j in range(n)) for k in range(m))
-        ref = self.reference.update(fs, z, zd, not any(self._sat_prev))
+        tau, fs, jac, z, ref, tdb = self._sensor_front_end(inp, gn.static_feedforward)
         qh, qhd, qhdd = ref.q_hat, ref.q_hat_d, ref.q_hat_dd
-        tdb = self._static(q, qd) if gn.static_feedforward else (0.0,) * n
         kp = gn.kp_per_s
         inv_ev = 1.0 / gn.eps_v_rad_per_s
         motor_vel = gn.velocity_source is VelocitySource.MOTOR
@@ -823,20 +827,12 @@ class DISMC(_InteractionBase):
 
     def update(self, inp: ControlInput) -> ControlOutput:
         gn = self.gains
-        geom = self.geometry
         n = self.n
-        m = self.task_dim
         dt = inp.dt_s
         q = inp.q_rad
         qd = inp.qd_rad_s
-        tau = self.torque_estimator.update(inp.torsion_rad)
-        fs = self._sensor_force(inp)
-        jac = kinematics.jacobian(geom, q)
-        z = kinematics.forward_kinematics(geom, q)
-        zd = tuple(sum(jac[k][j] * qd[j] for j in range(n)) for k in range(m))
-        ref = self.reference.update(fs, z, zd, not any(self._sat_prev))
+        tau, fs, jac, z, ref, tdb = self._sensor_front_end(inp, gn.static_feedforward)
         qh, qhd, qhdd = ref.q_hat, ref.q_hat_d, ref.q_hat_dd
-        tdb = self._static(q, qd) if gn.static_feedforward else (0.0,) * n
         kp, ki = gn.kp_per_s, gn.ki_per_s2
         inv_ev = 1.0 / gn.eps_v_rad_per_s
         motor_vel = gn.velocity_source is VelocitySource.MOTOR
