@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import gc
 import json
-import math
 import sys
 import threading
 from dataclasses import dataclass, field
@@ -611,7 +610,7 @@ class Session:
             )
             if step.verdict is not Verdict.ok:
                 return _worse(decision, step)  # implausible: keep the last value
-        theta_m, q = tracker.update(msg.motor_count24, msg.link_count)
+        tracker.commit()
         self.theta_m[i], self.q[i] = theta_m, q
         previous_ok_k = self._last_ok_k[i]
         self._last_ok_k[i] = self.k

@@ -73,6 +73,7 @@ class JointTracker:
         self._motor_full: int | None = None
         self._link_turns = 0
         self._link_last: float | None = None
+        self._pending: tuple[int, float, int] = (0, 0.0, 0)
         self.homed = False
 
     def set_home(self, home_counter_value: int) -> None:
@@ -80,30 +81,27 @@ class JointTracker:
         self._motor_full = signed32(home_counter_value)
         self.homed = True
 
-    def update(self, raw_motor24: int, raw_link_count: int) -> tuple[float, float]:
-        """(theta_m_rad, q_rad) for a new frame; both continuous across wraps."""
-        if self._motor_full is None:
-            self._motor_full = raw_motor24
-        self._motor_full = nearest_unwrap(raw_motor24, MOTOR_FIELD_BITS, self._motor_full)
-        theta_m = (self._motor_full + 0.5) * self.spec.motor_rad_per_count
-
-        single = link_angle_single_turn(self.spec, raw_link_count)
-        if self._link_last is not None:
-            step = single - self._link_last
-            if step > math.pi:
-                self._link_turns -= 1
-            elif step < -math.pi:
-                self._link_turns += 1
-        self._link_last = single
-        return theta_m, single + TWO_PI * self._link_turns
-
     def peek(self, raw_motor24: int, raw_link_count: int) -> tuple[float, float]:
-        """What update() would return, without changing the tracker (for plausibility checks)."""
-        full = raw_motor24 if self._motor_full is None else nearest_unwrap(raw_motor24, MOTOR_FIELD_BITS, self._motor_full)
-        theta_m = (full + 0.5) * self.spec.motor_rad_per_count
+        """(theta_m_rad, q_rad) of a new frame, without accepting it yet (plausibility checks):
+        commit() accepts it, a later peek() forgets it."""
+        if self._motor_full is None:
+            full = raw_motor24
+        else:
+            full = nearest_unwrap(raw_motor24, MOTOR_FIELD_BITS, self._motor_full)
         single = link_angle_single_turn(self.spec, raw_link_count)
         turns = self._link_turns
         if self._link_last is not None:
             step = single - self._link_last
             turns += -1 if step > math.pi else (1 if step < -math.pi else 0)
-        return theta_m, single + TWO_PI * turns
+        self._pending = (full, single, turns)
+        return (full + 0.5) * self.spec.motor_rad_per_count, single + TWO_PI * turns
+
+    def commit(self) -> None:
+        """Accept the frame of the last peek()."""
+        self._motor_full, self._link_last, self._link_turns = self._pending
+
+    def update(self, raw_motor24: int, raw_link_count: int) -> tuple[float, float]:
+        """(theta_m_rad, q_rad) for a new frame, accepted; both continuous across wraps."""
+        angles = self.peek(raw_motor24, raw_link_count)
+        self.commit()
+        return angles
