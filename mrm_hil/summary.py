@@ -46,17 +46,6 @@ def print_summary(summary: dict) -> None:
     print_run_summary(summary)
 
 
-def _print_flat_summary(summary: dict) -> None:
-    table = Table(title="mrm-hil session", show_header=False)
-    for key in ("state", "reason", "cycles", "skipped_periods", "dropped_records", "log"):
-        table.add_row(key, _fmt(summary.get(key)))
-    for key, value in summary.get("stats", {}).items():
-        table.add_row(key, _fmt(value))
-    for key, value in summary.get("metrics", {}).items():
-        table.add_row(key, _fmt(value))
-    Console(stderr=False).print(table)
-
-
 def print_inspect(report: dict) -> None:
     console = Console()
     table = Table(title=f"log {report['log']}", show_header=False)
