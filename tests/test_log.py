@@ -706,7 +706,7 @@ def test_dead_writer_process_is_a_log_error_not_silence(tmp_path):
     os.kill(w.writer_pid, signal.SIGKILL)
     time.sleep(0.1)
     with pytest.raises(LogError, match="writer process is gone"):
-        for _ in range(500):  # the sender thread notices, the next hand-over raises
+        for _ in range(500):  # the next hand-over notices and raises
             write_session(w, 20)
             time.sleep(0.01)
     with pytest.raises(LogError):

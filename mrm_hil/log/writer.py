@@ -4,13 +4,11 @@
 
 * the calling (control) thread: ``write(topic, log_time_ns, values)`` appends a tuple to a
   deque (~0.3 us). Once the log time has advanced by ``batch_interval_ns`` (10 ms), or
-  ``batch_max_records`` records are waiting, it wakes the sender thread (a SimpleQueue put).
-* a sender thread in the same process: drains the deque, pickles frames of at most
-  ``batch_max_records`` records (~25 us for 10 ms of a 2-joint session) and writes each with
-  one non-blocking ``writev`` into a pipe. It runs while the control thread sleeps until its next
-  deadline, so the pickling costs the control loop nothing in real time. The channel is
-  bounded (frames in flight and bytes, checked against counters the writer process publishes in
-  shared memory): if it is full the frame is dropped and its records counted in
+  ``batch_max_records`` records are waiting, it pickles them (~2 us a 2-joint cycle) and
+  writes the frame with one non-blocking ``writev`` into a pipe. (A sender thread doing this
+  was measured first: its GIL hand-offs slowed the control thread's own work by ~40 %.) The
+  channel is bounded (frames in flight and bytes, checked against counters the writer process
+  publishes in shared memory): if it is full the frame is dropped and its records counted in
   ``dropped_records``; the next frame that gets through tells the writer process, which writes
   an ``/events`` record (kind ``log_drop``). Never blocks, never silent. (``on_full="block"``
   waits instead, for lock-step runs.)
@@ -42,7 +40,6 @@ import mmap
 import operator
 import os
 import pickle
-import queue
 import select
 import signal
 import struct
@@ -804,8 +801,6 @@ _PAGE = 4096
 _F_SETPIPE_SZ = 1031
 _F_GETPIPE_SZ = 1032
 _WANTED_PIPE_BYTES = 1 << 20
-_WAKE_DATA = 1
-_WAKE_STOP = 2
 
 # The writer process is a fresh interpreter started with subprocess, given exactly its three
 # file descriptors. Unlike multiprocessing's spawn it does not re-run the parent's __main__
@@ -879,9 +874,7 @@ class LogWriter:
         self._topics = spec.topics
         self._topic_info = {t: (i, len(rt.fields)) for i, (t, rt) in enumerate(zip(spec.topics, spec.types))}
         self._buf: collections.deque[tuple[int, int, tuple[Any, ...]]] = collections.deque()
-        self._wake: queue.SimpleQueue[int] = queue.SimpleQueue()
-        self._block_records = 8 * self._batch_max
-        self._close_deadline = float("inf")
+        self._send_lock = threading.Lock()  # one drain at a time (write() may come from several threads)
         self._batch_t0 = 0
         self._dropped = 0
         self._unreported = 0
@@ -904,10 +897,6 @@ class LogWriter:
         # a write into a pipe can waste up to a page per write; keep that much room spare
         self._max_inflight = max(1, min(max_inflight, capacity // (4 * _PAGE)))
         self._budget = capacity - (self._max_inflight + 2) * _PAGE
-        self._sender = threading.Thread(
-            target=self._send_loop, name=f"mrm-hil-log-sender:{Path(self.path).name}", daemon=True
-        )
-        self._sender.start()
         _LIVE.add(self)
 
     def _start_child(self, spec: _Spec, timeout_s: float) -> None:
@@ -971,7 +960,8 @@ class LogWriter:
 
     def write(self, topic: str, log_time_ns: int, values: tuple[Any, ...]) -> None:
         """Log one record (values in field order): one deque append (~0.3 us); once per batch
-        interval also a wake-up of the sender thread. Never blocks (unless on_full="block").
+        interval also the batch's encoding and a non-blocking pipe write (~10-20 us). Never
+        blocks (unless on_full="block").
         LogError for an unknown topic, a wrong number of values, or once the log has failed."""
         info = self._topic_info.get(topic)
         if info is None:
@@ -984,23 +974,31 @@ class LogWriter:
             self._hand_over(log_time_ns)
 
     def _hand_over(self, log_time_ns: int) -> None:
+        # Sent from the calling thread: a batch is ~60 records, encoded in ~10 us and written with
+        # one non-blocking writev. A sender thread (measured) cost more than that in GIL hand-offs
+        # and slowed the process's other Python work by ~40 %.
         self._batch_t0 = log_time_ns
         if self._failed is not None:
             raise self._failed
         if os.getpid() != self._owner_pid:
             raise LogError(f"log {self.path}: written from a forked child; only the process that opened it may")
-        if self._block:
-            while len(self._buf) > self._block_records and self._failed is None and self._sender.is_alive():
-                time.sleep(0.0002)  # lock-step: let the sender catch up
-        self._wake.put(_WAKE_DATA)
+        if not self._send_lock.acquire(blocking=False):
+            return  # another thread is sending; the next hand-over takes these records
+        try:
+            self._drain(float("inf") if self._block else None)
+        except LogError as e:
+            self._failed = e
+            raise
+        finally:
+            self._send_lock.release()
 
     def event(self, log_time_ns: int, kind: str, source: str, message: str, state: str = "") -> None:
         """Convenience: one /events record."""
         self.write(TOPIC_EVENTS, log_time_ns, (log_time_ns, kind, source, message, state))
 
     def flush(self) -> None:
-        """Hand everything written so far to the sender thread now (it sends without blocking;
-        a full channel drops and counts, as always)."""
+        """Send everything written so far now (without blocking; a full channel drops and
+        counts, as always)."""
         if not self._closed:
             self._hand_over(self._batch_t0)
 
@@ -1023,26 +1021,7 @@ class LogWriter:
         """Frames in the pipe or in the writer process, not yet written."""
         return self._sent_batches - self._consumed[1]
 
-    # ---- sender thread: pickles what write() queued and puts it into the pipe
-
-    def _send_loop(self) -> None:
-        wake = self._wake
-        try:
-            while True:
-                item = wake.get()  # sleeps without the GIL
-                stop = item == _WAKE_STOP
-                while True:  # one drain for all wake-ups so far
-                    try:
-                        stop = wake.get_nowait() == _WAKE_STOP or stop
-                    except queue.Empty:
-                        break
-                self._drain(self._close_deadline if stop else None)
-                if stop:
-                    return
-        except LogError as e:
-            self._failed = e
-        except BaseException as e:  # never die silently
-            self._failed = LogError(f"log {self.path}: sender thread failed: {type(e).__name__}: {e}")
+    # ---- the channel: batches of records into the pipe to the writer process
 
     def _drain(self, deadline: float | None) -> None:
         """Send everything queued, in frames of at most batch_max_records records. deadline:
@@ -1060,19 +1039,19 @@ class LogWriter:
             if may_drop and self._sent_batches - self._consumed[1] >= self._max_inflight:
                 self._count_dropped(records)  # no room: do not even pickle it
                 continue
-            payload = self._pickle_records(records)
-            if self._try_send(_KIND_BATCH, payload):
+            kind, payload = self._encode_records(records)
+            if self._try_send(kind, payload):
                 continue
-            if deadline is None and self._block:
-                deadline = float("inf")
-            if deadline is not None and self._send_waiting(_KIND_BATCH, payload, deadline):
+            if deadline is not None and self._send_waiting(kind, payload, deadline):
                 continue
             self._count_dropped(records)
 
-    def _pickle_records(self, records: list[tuple[int, int, Any]]) -> bytes:
+    def _encode_records(self, records: list[tuple[int, int, Any]]) -> tuple[int, bytes]:
         head = (self._dropped, self._drop_t0, self._drop_t1)
+        # pickle, not marshal: marshal is ~1 us a cycle faster but turns a numpy array into its
+        # raw bytes without a word
         try:
-            return pickle.dumps((*head, records), 5)
+            return _KIND_BATCH, pickle.dumps((*head, records), 5)
         except Exception:
             # a value that cannot be pickled: send the others, and a marker the writer
             # process turns into a counted, reported bad record
@@ -1083,7 +1062,7 @@ class LogWriter:
                 except Exception as e:
                     values = f"value not serializable: {type(e).__name__}: {e}"
                 fixed.append((ti, t, values))
-            return pickle.dumps((*head, fixed), 5)
+            return _KIND_BATCH, pickle.dumps((*head, fixed), 5)
 
     def _count_dropped(self, records: list[tuple[int, int, Any]]) -> None:
         if self._unreported == 0:  # log-time range of the drops the writer has not heard of yet
@@ -1196,11 +1175,12 @@ class LogWriter:
         self._closed = True
         deadline = time.monotonic() + timeout_s
         try:
-            self._close_deadline = deadline
-            self._wake.put(_WAKE_STOP)  # the sender drains everything, waiting for room
-            self._sender.join(max(0.0, deadline - time.monotonic()))
-            if self._sender.is_alive():
-                raise LogError(f"log {self.path}: the sender thread did not finish within {timeout_s} s")
+            with self._send_lock:
+                if self._failed is None:
+                    try:
+                        self._drain(deadline)  # everything left, waiting for room
+                    except LogError as e:
+                        self._failed = e
             if self._failed is not None and self._proc is not None and self._proc.poll() is not None:
                 raise self._failed  # the writer process is gone: nothing can finish the file
             payload = pickle.dumps((self._dropped, self._drop_t0, self._drop_t1, reason, final), 5)
