@@ -25,7 +25,7 @@ from mrm_hil.core import compliance, kinematics
 from mrm_hil.core.controllers import ControlInput
 from mrm_hil.core.filters import DifferentiatorVector
 from mrm_hil.core.measurement import EncoderSpec, JointTracker, home_count, signed32
-from mrm_hil.core.safety import Decision, Supervisor, Verdict
+from mrm_hil.core.safety import OK, Decision, Supervisor, Verdict
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator.faults import FaultSpec, check_faults
 from mrm_hil.errors import BusError, LogError, ModuleMissingError, MrmHilError, ProtocolError, SafetyStop
@@ -489,7 +489,7 @@ class Session:
 
     # ============================================================ measurements
     def _process(self, frames: list[RawFrame]) -> Decision:
-        worst: Decision = Decision(Verdict.ok)
+        worst: Decision = OK
         got = [False] * self.n
         corrupt = [False] * self.n
         self.f_sensor_fresh = False
@@ -563,7 +563,7 @@ class Session:
             self._bus_fault_reason = f"bus: {text}"
             return Decision(Verdict.stop, self._bus_fault_reason)
         self._event("warning", "bus", text)
-        return Decision(Verdict.ok)
+        return OK
 
     def _update_velocities(self) -> None:
         """Velocity filters over the time that really passed between samples, per joint: a joint
@@ -598,7 +598,7 @@ class Session:
         tracker = self.trackers[i]
         flags = int(msg.status_flags)
         self.status_flags[i] = flags
-        decision = Decision(Verdict.ok)
+        decision = OK
         theta_m, q = tracker.peek(msg.motor_count24, msg.link_count)
         if self._fresh_home[i]:
             self._fresh_home[i] = False

@@ -364,6 +364,16 @@ class Transport:
 
     # ------------------------------------------------------------------------------- send
     def send(self, arbitration_id: int, data: bytes) -> RawFrame:
+        """Send one frame; returns it as sent, stamped with the session time it left."""
+        return RawFrame(self._put(arbitration_id, data), arbitration_id, bytes(data), False)
+
+    def send_all(self, frames) -> None:
+        """Send (arbitration_id, data) pairs in order (a sender that keeps no record of them)."""
+        put = self._put
+        for arbitration_id, data in frames:
+            put(arbitration_id, data)
+
+    def _put(self, arbitration_id: int, data: bytes) -> int:
         # stamped before it leaves: nothing can answer it earlier than this (the runtime relies on it)
         sent_ns = self._now_ns()
         if self._stamp_sends:
@@ -400,7 +410,7 @@ class Transport:
         if self._echo is not None and arbitration_id in self._echo_ids:
             now = time.monotonic_ns()
             self._echo.append((arbitration_id, bytes(data), now + _ECHO_TTL_NS))
-        return RawFrame(sent_ns, arbitration_id, bytes(data), False)
+        return sent_ns
 
     # ---------------------------------------------------------------------------- receive
     def receive(self, timeout_s: float) -> RawFrame | None:

@@ -155,6 +155,8 @@ class EmulatedArm:
         return False
 
     def _silent(self, i: int, t_s: float) -> bool:
+        if not self.faults:
+            return False
         return any(True for _ in self._faults_of(FaultKind.never_appear, i, t_s)) or any(
             True for _ in self._faults_of(FaultKind.silence, i, t_s)
         )
@@ -336,10 +338,11 @@ class EmulatedArm:
         """Heartbeat/status frames due at now_ns, and a babbling node's flood."""
         t_s = now_ns * 1e-9
         out = []
+        brakes = self.plant.brake_engaged
         for i, m in enumerate(self.modules):
             if self._silent(i, t_s):
                 continue
-            flags = self._flags(m, self.plant.brake_engaged[i])
+            flags = self._flags(m, brakes[i])
             key = (m.state, m.fault_code, flags)
             if now_ns >= m.next_status_ns or key != m.last_status_key:
                 m.last_status_key = key
@@ -349,7 +352,7 @@ class EmulatedArm:
                     m.node_id, m.state, m.fault_code, flags, now_ns // 1_000_000, m.status_counter
                 )
                 out.append((frame.arbitration_id, frame.data))
-        for _, f in self._faults_of(FaultKind.babble, None, t_s):
+        for _, f in self._faults_of(FaultKind.babble, None, t_s) if self.faults else ():
             per_cycle = max(1, int(f.rate_hz * self.period_ns * 1e-9))
             out.extend((BABBLE_ID, bytes([0xFF] * 8)) for _ in range(min(per_cycle, 40)))
         self.frames_out += len(out)
@@ -360,7 +363,7 @@ class EmulatedArm:
         """Integrate the plant up to t_ns in whole sub-steps, applying module timeouts and faults."""
         t_s = self.t_ns * 1e-9
         for i, m in enumerate(self.modules):
-            for _, f in self._faults_of(FaultKind.module_fault, i, t_s):
+            for _, f in self._faults_of(FaultKind.module_fault, i, t_s) if self.faults else ():
                 if m.state is not ModuleState.FAULT:
                     m.fail(f.code)
             if (
@@ -384,14 +387,14 @@ class EmulatedArm:
         p = self.plant
         return (
             self.t_ns,
-            [float(v) for v in p.q_rad],
-            [float(v) for v in p.qd_rad_s],
-            [float(v) for v in p.theta_m_rad],
-            [float(v) for v in p.tau_f_nm],
+            list(p.q_rad),
+            list(p.qd_rad_s),
+            list(p.theta_m_rad),
+            list(p.tau_f_nm),
             list(self._last_applied),
             # task space is (x, y, phi) for 3 joints: the human applies no moment
-            [float(v) for v in p.f_h_n] + ([0.0] if self.n == 3 else []),
+            [*p.f_h_n, 0.0] if self.n == 3 else list(p.f_h_n),
             [float(v) for v in p.z],
             [float(v) for v in p.z_hd],
-            [bool(v) for v in p.brake_engaged],
+            list(p.brake_engaged),
         )

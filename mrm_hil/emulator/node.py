@@ -24,8 +24,8 @@ class EmulatorNode:
         self.truth_sink = truth_sink
 
     def _send_all(self, frames) -> None:
-        for arbitration_id, data in frames:
-            self.transport.send(arbitration_id, data)
+        if frames:
+            self.transport.send_all(frames)
 
     def service(self, now_ns: int) -> None:
         """Handle every frame waiting on the bus at now_ns and send the answers (lock-step)."""

@@ -761,12 +761,26 @@ class Plant:
             brk[i] = 1.0 if brake_engage[i] else 0.0
         _advance(float(duration_s), tau, brk, self._x, self._t, self._jp, self._gp, self._hp, self._aux,
                  self._out, self._fh, self._mm, self._am, self._bv, self._wk, self._stages, self._htab)
+        self._snapshot()
 
     def _evaluate(self) -> None:
         """Re-evaluate outputs and friction modes at the current state (no time step)."""
         _fill_time_terms(self.t_s, self._gp, self._hp, self._htab[0])
         _rhs(self._x, self._stages[0], self._tau_m, self._jp, self._gp, self._htab[0], self._aux,
              self._out, self._fh, self._mm, self._am, self._bv, self._wk, True)
+        self._snapshot()
+
+    def _snapshot(self) -> None:
+        # The emulated modules read the state several times a period; converting numpy slices
+        # on every read cost ~15 us a lock-step cycle. The state only changes here.
+        n = self.n
+        x = self._x.tolist()
+        out = self._out.tolist()
+        self._q, self._qd = tuple(x[:n]), tuple(x[n : 2 * n])
+        self._th, self._thd, self._hyst = tuple(x[2 * n : 3 * n]), tuple(x[3 * n : 4 * n]), tuple(x[4 * n :])
+        self._tau_f = tuple(row[_O_TAUF] for row in out)
+        self._brake_act = tuple(v > 0.5 for v in self._aux[:, _A_BACT].tolist())
+        self._f_h = (float(self._fh[0]), float(self._fh[1]))
 
     # -------------------------------------------------------------- read-only state
     @property
@@ -775,29 +789,29 @@ class Plant:
 
     @property
     def q_rad(self) -> tuple:
-        return tuple(self._x[: self.n].tolist())
+        return self._q
 
     @property
     def qd_rad_s(self) -> tuple:
-        return tuple(self._x[self.n : 2 * self.n].tolist())
+        return self._qd
 
     @property
     def theta_m_rad(self) -> tuple:
-        return tuple(self._x[2 * self.n : 3 * self.n].tolist())
+        return self._th
 
     @property
     def theta_m_d_rad_s(self) -> tuple:
-        return tuple(self._x[3 * self.n : 4 * self.n].tolist())
+        return self._thd
 
     @property
     def hysteresis_nm(self) -> tuple:
         """Dahl hysteresis torque state per joint, N·m (link side)."""
-        return tuple(self._x[4 * self.n : 5 * self.n].tolist())
+        return self._hyst
 
     @property
     def tau_f_nm(self) -> tuple:
         """True torque the drive delivers to the link: tau_el + d_t dtheta_dot + z_hyst, N·m."""
-        return tuple(self._out[:, _O_TAUF].tolist())
+        return self._tau_f
 
     @property
     def tau_el_nm(self) -> tuple:
@@ -817,7 +831,7 @@ class Plant:
     @property
     def f_h_n(self) -> tuple:
         """Force (fx, fy) the human applies at the hand, N (zeros without a human)."""
-        return (float(self._fh[0]), float(self._fh[1]))
+        return self._f_h
 
     @property
     def z(self) -> tuple:
@@ -845,7 +859,7 @@ class Plant:
     @property
     def brake_engaged(self) -> tuple:
         """Actual brake state per joint (after the engage/release delays)."""
-        return tuple(bool(v > 0.5) for v in self._aux[:, _A_BACT])
+        return self._brake_act
 
     @property
     def holding_torque_nm(self) -> tuple:
