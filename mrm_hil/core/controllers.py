@@ -36,7 +36,6 @@ import abc
 import enum
 import itertools
 import math
-import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -126,8 +125,6 @@ class ControlOutput(NamedTuple):
     saturated: tuple[bool, ...]
     interaction_force_n: float | None = None
 
-
-_mul = operator.mul
 
 #: eq. 13 fixed-point passes of the torque estimate that DRC and DISMC report (they do not use it
 #: for control); the same as ProposedGains.estimator_iterations so that METHOD.md 7's torque
@@ -342,12 +339,10 @@ class _InteractionBase(Controller):
     def _sensor_front_end(self, inp: ControlInput, static_feedforward: bool):
         """What both sensor-fed baselines compute first: the drive-torque estimate, the sensor's
         force, the hand's pose and the intention reference, and the static feed-forward."""
-        n, m, q, qd = self.n, self.task_dim, inp.q_rad, inp.qd_rad_s
+        n, q, qd = self.n, inp.q_rad, inp.qd_rad_s
         tau = self.torque_estimator.update(inp.torsion_rad)
         fs = self._sensor_force(inp)
-        jac = kinematics.jacobian(self.geometry, q)
-        z = kinematics.forward_kinematics(self.geometry, q)
-        zd = tuple(sum(jac[k][j] * qd[j] for j in range(n)) for k in range(m))
+        z, jac, zd = kinematics.pose_jacobian_velocity(self.geometry, q, qd)
         ref = self.reference.update(fs, z, zd, not any(self._sat_prev))
         tdb = self._static(q, qd) if static_feedforward else (0.0,) * n
         return tau, fs, jac, z, ref, tdb
@@ -453,10 +448,11 @@ class ProposedController(_InteractionBase):
         }
 
     def _precompute(self) -> None:
+        """Constants of the per-cycle law (from the gains, motors and the period dt_s), so that
+        update reads them with one tuple unpacking instead of some 25 attribute loads."""
         gn = self.gains
         self._pj = tuple(
             (
-                g,
                 1.0 / g,
                 mo.viscous_nm_s_per_rad,
                 mo.coulomb_nm,
@@ -468,11 +464,41 @@ class ProposedController(_InteractionBase):
             )
             for g, mo in zip(self.gammas, self.motors)
         )
+        self._law = (
+            gn.kp_per_s,
+            gn.k_tau_rad_per_nm_s2,
+            gn.kappa,
+            1.0 - gn.kappa,
+            gn.k_lin_nm_s_per_rad,
+            1.0 / gn.eps_s_rad_per_s,
+            1.0 / gn.eps_v_rad_per_s,
+            gn.velocity_source is VelocitySource.MOTOR,
+            gn.friction_reference_weight,
+            gn.inertial_feedforward,
+            gn.rho_viscous_nm_s_per_rad,
+            gn.rho_coulomb_nm,
+            gn.rho_stribeck_nm,
+            gn.rho_coupling_nm,
+            gn.rho_coupling_adapt_max_nm,
+            gn.int_e_tau_max_nm_s,
+        )
+        self._set_rates(self.dt_s)
+
+    def _set_rates(self, dt_s: float) -> None:
+        """Adaptation rates times the period (update recomputes them if inp.dt_s differs)."""
+        gn = self.gains
+        self._rates_dt_s = dt_s
+        self._rates = (
+            gn.k_adapt_viscous_nm_s2_per_rad3 * dt_s,
+            gn.k_adapt_coulomb_nm_per_rad * dt_s,
+            gn.k_adapt_stribeck_nm_per_rad * dt_s,
+            gn.k_adapt_coupling_nm_per_rad * dt_s,
+            gn.adapt_leak_per_s * dt_s,
+        )
 
     def update(self, inp: ControlInput) -> ControlOutput:
         gn = self.gains
         geom = self.geometry
-        n = self.n
         dt = inp.dt_s
         q = inp.q_rad
         qd = inp.qd_rad_s
@@ -480,25 +506,21 @@ class ProposedController(_InteractionBase):
 
         # --- estimation (METHOD.md 4.1-4.4)
         tau = self.torque_estimator.update(inp.torsion_rad)
-        tdb = self._static(q, qd)
+        db = self.database
+        tdb = db.lookup(q, qd) if db is not None else kinematics.gravity_torque(geom, q)
         # model torque M(q) q_hat_dd + C(q, q_d) q_d with the previous cycle's q_hat_dd (the
         # reference of this cycle depends on f_ext); the same term feeds the feed-forward
         model = self._invdyn(q, qd, self._qhdd)
         if gn.model_inertia_in_f_ext:
-            text = tuple([tdb[i] - tau[i] + model[i] for i in range(n)])
+            text = tuple([a - b + c for a, b, c in zip(tdb, tau, model)])
         else:
-            text = tuple([tdb[i] - tau[i] for i in range(n)])
-        jac = kinematics.jacobian(geom, q)
+            text = tuple([a - b for a, b in zip(tdb, tau)])
+        z, jac, zd = kinematics.pose_jacobian_velocity(geom, q, qd)
         f_raw = dls_transpose(jac, text, gn.dls_damping_m, gn.dls_manipulability_threshold_m2)
-        z = kinematics.forward_kinematics(geom, q)
-        zd = tuple([sum(map(_mul, row, qd)) for row in jac])
 
         # --- intention -> reference (frozen while a torque saturates)
         ref = self.reference.update(f_raw, z, zd, not (True in self._sat_prev))
-        f = ref.f_filtered
-        qh = ref.q_hat
-        qhd = ref.q_hat_d
-        qhdd = ref.q_hat_dd
+        f, z_hd_hat, _, qh, qhd, qhdd = ref
 
         # --- force dead zone with norm saturation
         fd, fnorm = force_dead_zone(f, gn.f_safe_n)
@@ -506,58 +528,32 @@ class ProposedController(_InteractionBase):
             limited = 1.0
             d0 = fd[0] - f[0]
             d1 = fd[1] - f[1]
-            r0 = jac[0]
-            r1 = jac[1]
-            etau = tuple([r0[i] * d0 + r1[i] * d1 for i in range(n)])
+            etau = tuple([a * d0 + b * d1 for a, b in zip(jac[0], jac[1])])
         else:
             limited = 0.0
-            etau = (0.0,) * n
+            etau = (0.0,) * self.n
 
         # --- per joint law
-        kp = gn.kp_per_s
-        ktau = gn.k_tau_rad_per_nm_s2
-        kap = gn.kappa
-        kap1 = 1.0 - kap
-        klin = gn.k_lin_nm_s_per_rad
-        inv_es = 1.0 / gn.eps_s_rad_per_s
-        inv_ev = 1.0 / gn.eps_v_rad_per_s
-        motor_vel = gn.velocity_source is VelocitySource.MOTOR
-        fr_w = gn.friction_reference_weight
-        inertial_ff = gn.inertial_feedforward
-        rho_b = gn.rho_viscous_nm_s_per_rad
-        rho_c = gn.rho_coulomb_nm
-        rho_s = gn.rho_stribeck_nm
-        rho_z = gn.rho_coupling_nm
-        ka_b = gn.k_adapt_viscous_nm_s2_per_rad3 * dt
-        ka_c = gn.k_adapt_coulomb_nm_per_rad * dt
-        ka_s = gn.k_adapt_stribeck_nm_per_rad * dt
-        ka_z = gn.k_adapt_coupling_nm_per_rad * dt
-        leak = gn.adapt_leak_per_s * dt
-        rmax = gn.rho_coupling_adapt_max_nm
-        imax = gn.int_e_tau_max_nm_s
+        (kp, ktau, kap, kap1, klin, inv_es, inv_ev, motor_vel, fr_w, inertial_ff,
+         rho_b, rho_c, rho_s, rho_z, rmax, imax) = self._law
+        if dt != self._rates_dt_s:
+            self._set_rates(dt)
+        ka_b, ka_c, ka_s, ka_z, leak = self._rates
+        exp = math.exp
         int_e = self._int_etau
         th_b = self._th_b
         th_c = self._th_c
         th_s = self._th_s
         rz = self._rz
-        sat_l = [False] * n
-        u_l = [0.0] * n
-        e_l = [0.0] * n
-        ed_l = [0.0] * n
-        s_l = [0.0] * n
-        u1_l = [0.0] * n
-        u2_l = [0.0] * n
-        u3_l = [0.0] * n
+        rows = []  # per joint: (u, e_q, e_q_d, s, u1, u2, u3, saturated)
         coupling = 0.0
-        pj = self._pj
-        for i in range(n):
-            g, inv_g, b_v, f_c, f_s, f_tau, lim, im_c, img = pj[i]
+        for i, (inv_g, b_v, f_c, f_s, f_tau, lim, im_c, img) in enumerate(self._pj):
             v = tmd[i] * inv_g
             e = q[i] - qh[i]
             ed = (v if motor_vel else qd[i]) - qhd[i]
             s = ed + kp * e + ktau * int_e[i]
             sv = _friction_direction(v, qhd[i], inv_ev, fr_w)
-            ex = math.exp(-f_tau * v * v)
+            ex = exp(-f_tau * v * v)
             tmod = tdb[i] + model[i] if inertial_ff else tdb[i]
             u1 = b_v * v + (f_c + f_s * ex) * sv + (kap * tau[i] + kap1 * tmod) * inv_g
             ss = s * inv_es
@@ -577,11 +573,12 @@ class ProposedController(_InteractionBase):
             u = u1 + u2 + u3
             if u > lim:
                 u = lim
-                sat_l[i] = True
+                sat = True
             elif u < -lim:
                 u = -lim
-                sat_l[i] = True
+                sat = True
             else:
+                sat = False
                 # conditional integration (anti-windup): integrals move only while not saturated
                 x = int_e[i] + etau[i] * dt
                 int_e[i] = imax if x > imax else (-imax if x < -imax else x)
@@ -595,23 +592,14 @@ class ProposedController(_InteractionBase):
                 th_s[i] = rho_s if x > rho_s else (-rho_s if x < -rho_s else x)
                 x = rz[i] + ka_z * (s if s >= 0.0 else -s) - leak * rz[i]
                 rz[i] = rmax if x > rmax else (0.0 if x < 0.0 else x)
-            u_l[i] = u
-            e_l[i] = e
-            ed_l[i] = ed
-            s_l[i] = s
-            u1_l[i] = u1
-            u2_l[i] = u2
-            u3_l[i] = u3
-        sat = tuple(sat_l)
+            rows.append((u, e, ed, s, u1, u2, u3, sat))
+        # one tuple per quantity, joints in order
+        u_t, e_t, ed_t, s_t, u1_t, u2_t, u3_t, sat = zip(*rows)
         self._sat_prev = sat
         self._qhdd = qhdd
-        clamped = self.torque_estimator.clamped
-        terms = (
-            tau, tdb, text, qh, qhd, qhdd, tuple(e_l), tuple(ed_l), etau, tuple(int_e),
-            tuple(s_l), tuple(u1_l), tuple(u2_l), tuple(u3_l),
-        )
-        scalars = f + fd + z + ref.z_hd_hat + (fnorm, limited, float(sum(clamped)))
-        return ControlOutput(tuple(u_l), terms, scalars, sat, fnorm)
+        terms = (tau, tdb, text, qh, qhd, qhdd, e_t, ed_t, etau, tuple(int_e), s_t, u1_t, u2_t, u3_t)
+        scalars = f + fd + z + z_hd_hat + (fnorm, limited, float(sum(self.torque_estimator.clamped)))
+        return ControlOutput(u_t, terms, scalars, sat, fnorm)
 
     def linear_law(
         self,

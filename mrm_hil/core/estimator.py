@@ -96,6 +96,8 @@ class InverseDynamics:
 
     def __call__(self, q: Sequence[float], qd: Sequence[float], qdd: Sequence[float]) -> tuple[float, ...]:
         n = self.n
+        if n == 2:
+            return self._two_links(q, qd, qdd)
         cos = math.cos
         sin = math.sin
         a = 0.0
@@ -142,6 +144,49 @@ class InverseDynamics:
             out[j] = t
         return tuple(out)
 
+    def _two_links(self, q, qd, qdd) -> tuple[float, float]:
+        """The general pass above written out for 2 links (the per-cycle case, ~2x faster), with
+        the same operations in the same order. A point of zero mass adds an exact 0.0 here
+        where the general pass skips it."""
+        (l0, m_rod0, h0, inertia0, m_tip0), (l1, m_rod1, h1, inertia1, m_tip1) = self._links
+        cos = math.cos
+        sin = math.sin
+        # link 0 (joint 0 at the origin, at rest)
+        a = q[0]
+        w = qd[0]
+        al = qdd[0]
+        c = cos(a)
+        s = sin(a)
+        ex = -al * s - w * w * c
+        ey = al * c - w * w * s
+        rod0 = m_rod0 * (h0 * c * (h0 * ey) - h0 * s * (h0 * ex))
+        rot0 = inertia0 * al
+        px = l0 * c  # joint 1 = tip of link 0: position, acceleration
+        py = l0 * s
+        ax = l0 * ex
+        ay = l0 * ey
+        tip0 = m_tip0 * (px * ay - py * ax)
+        # link 1
+        a += q[1]
+        w += qd[1]
+        al += qdd[1]
+        c = cos(a)
+        s = sin(a)
+        ex = -al * s - w * w * c
+        ey = al * c - w * w * s
+        rx = px + h1 * c  # rod centre
+        ry = py + h1 * s
+        rax = ax + h1 * ex
+        ray = ay + h1 * ey
+        rot1 = inertia1 * al
+        tx = px + l1 * c  # tip
+        ty = py + l1 * s
+        tax = ax + l1 * ex
+        tay = ay + l1 * ey
+        tau0 = (rod0 + tip0 + m_rod1 * (rx * ray - ry * rax) + m_tip1 * (tx * tay - ty * tax)) + rot0 + rot1
+        tau1 = m_rod1 * ((rx - px) * ray - (ry - py) * rax) + m_tip1 * ((tx - px) * tay - (ty - py) * tax) + rot1
+        return (tau0, tau1)
+
 
 # =============================================================================== eq. 13
 
@@ -156,7 +201,7 @@ class TorqueEstimator:
     (StiffnessIdentifier's intercept, mrm_hil/calibration.py).
     """
 
-    __slots__ = ("drives", "n", "iterations", "max_tan_argument_rad", "_gammas", "tau", "clamped", "offsets_rad")
+    __slots__ = ("drives", "n", "iterations", "max_tan_argument_rad", "_eq13", "tau", "clamped", "offsets_rad")
 
     def __init__(self, drives: Sequence[DriveParams], iterations: int = 1, max_tan_argument_rad: float = 1.5,
                  offsets_rad: Sequence[float] | None = None):
@@ -168,7 +213,12 @@ class TorqueEstimator:
         self.n = len(self.drives)
         self.iterations = int(iterations)
         self.max_tan_argument_rad = float(max_tan_argument_rad)
-        self._gammas = tuple(p.gear_ratio for p in self.drives)
+        # per joint: gamma, c_f k_f0, -c_w, gamma c_w k_w0, c_f (eq. 13's constants, see update)
+        self._eq13 = tuple(
+            (p.gear_ratio, p.c_f_per_nm * p.k_f0_nm_per_rad, -p.c_w_per_nm,
+             p.gear_ratio * p.c_w_per_nm * p.k_w0_nm_per_rad, p.c_f_per_nm)
+            for p in self.drives
+        )
         self.tau = [0.0] * self.n
         self.clamped = (False,) * self.n
         self.offsets_rad = (0.0,) * self.n
@@ -200,18 +250,34 @@ class TorqueEstimator:
         self.clamped = (False,) * self.n
 
     def update(self, torsion_rad: Sequence[float]) -> tuple[float, ...]:
-        est = compliance.estimate_torque_eq13
+        # eq. 13 as compliance.estimate_torque_eq13 computes it (same operations in the same
+        # order, so the same bits), written out here with the per-joint constants of __init__:
+        # the two function calls per pass and joint cost more than the arithmetic.
+        exp = math.exp
+        tan = math.tan
         lim = self.max_tan_argument_rad
+        passes = self.iterations
         tau = self.tau
         off = self.offsets_rad
         clamped = []
         for i in range(self.n):
-            p = self.drives[i]
-            g = self._gammas[i]
+            g, ck, neg_cw, wave_den, c_f = self._eq13[i]
             d = torsion_rad[i] - off[i]
-            t, c = est(p, d, tau[i] / g, lim)
-            for _ in range(self.iterations - 1):
-                t, c = est(p, d, t / g, lim)
+            t = tau[i]
+            c = False
+            for _ in range(passes):
+                tw = t / g  # tau_w = previous estimate / gamma (motor side)
+                mag = (1.0 - exp(neg_cw * abs(tw))) / wave_den  # wave-generator torsion, link side
+                arg = ck * (d - (mag if tw >= 0.0 else -mag))
+                if arg > lim:
+                    arg = lim
+                    c = True
+                elif arg < -lim:
+                    arg = -lim
+                    c = True
+                else:
+                    c = False
+                t = tan(arg) / c_f
             tau[i] = t
             clamped.append(c)
         self.clamped = tuple(clamped)
@@ -296,6 +362,7 @@ class TorqueDatabase:
             acc *= m
         self._strides = tuple(reversed(strides))
         self._inv_blend = 1.0 / self.blend_velocity_rad_s
+        self._tops = tuple(m - 1 for m in self.n_points)
 
     # ------------------------------------------------------------------ lookup
     def grid_axes(self) -> list[np.ndarray]:
@@ -304,6 +371,52 @@ class TorqueDatabase:
     def lookup(self, q: Sequence[float], qd: Sequence[float]) -> tuple[float, ...]:
         """tau_db(q, q_d), N*m link side, one per joint."""
         n = self.n
+        if n == 2:
+            # the per-cycle case written out (no per-joint loop or corner list): the same
+            # arithmetic as the general path below
+            lo0, lo1 = self.q_min
+            inv0, inv1 = self._inv_step
+            top0, top1 = self._tops
+            u = (q[0] - lo0) * inv0
+            if u <= 0.0:
+                i0, w0 = 0, 0.0
+            elif u >= top0:
+                i0, w0 = top0 - 1, 1.0
+            else:
+                i0 = int(u)
+                if i0 >= top0:
+                    i0 = top0 - 1
+                w0 = u - i0
+            u = (q[1] - lo1) * inv1
+            if u <= 0.0:
+                i1, w1 = 0, 0.0
+            elif u >= top1:
+                i1, w1 = top1 - 1, 1.0
+            else:
+                i1 = int(u)
+                if i1 >= top1:
+                    i1 = top1 - 1
+                w1 = u - i1
+            s1 = self._strides[0]
+            b0 = i0 * s1 + i1
+            b1 = b0 + s1
+            c00 = (1.0 - w0) * (1.0 - w1)
+            c01 = (1.0 - w0) * w1
+            c10 = w0 * (1.0 - w1)
+            c11 = w0 * w1
+            inv_blend = self._inv_blend
+            tp, tn = self._pos[0], self._neg[0]
+            vp = c00 * tp[b0] + c01 * tp[b0 + 1] + c10 * tp[b1] + c11 * tp[b1 + 1]
+            vn = c00 * tn[b0] + c01 * tn[b0 + 1] + c10 * tn[b1] + c11 * tn[b1 + 1]
+            x = qd[0] * inv_blend
+            x = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+            t0 = vn + (0.5 + 0.5 * x) * (vp - vn)
+            tp, tn = self._pos[1], self._neg[1]
+            vp = c00 * tp[b0] + c01 * tp[b0 + 1] + c10 * tp[b1] + c11 * tp[b1 + 1]
+            vn = c00 * tn[b0] + c01 * tn[b0 + 1] + c10 * tn[b1] + c11 * tn[b1 + 1]
+            x = qd[1] * inv_blend
+            x = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+            return (t0, vn + (0.5 + 0.5 * x) * (vp - vn))
         base = 0
         fr = []
         strides = self._strides
@@ -323,23 +436,6 @@ class TorqueDatabase:
                 w = u - i
             base += i * strides[d]
             fr.append(w)
-        if n == 2:
-            s1 = strides[0]
-            w0, w1 = fr
-            c00 = (1.0 - w0) * (1.0 - w1)
-            c01 = (1.0 - w0) * w1
-            c10 = w0 * (1.0 - w1)
-            c11 = w0 * w1
-            b1 = base + s1
-            out = []
-            for j in range(2):
-                tp = self._pos[j]
-                tn = self._neg[j]
-                vp = c00 * tp[base] + c01 * tp[base + 1] + c10 * tp[b1] + c11 * tp[b1 + 1]
-                vn = c00 * tn[base] + c01 * tn[base + 1] + c10 * tn[b1] + c11 * tn[b1 + 1]
-                a = 0.5 + 0.5 * _sat(qd[j] * self._inv_blend)
-                out.append(vn + a * (vp - vn))
-            return tuple(out)
         # generic 1..3 joints: 2^n corners
         corners = []
         for mask in range(1 << n):

@@ -39,10 +39,12 @@ damped second-order filter (omega_n ~30 rad/s) and returns q_hat, q_hat_d, q_hat
 from __future__ import annotations
 
 import math
-import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
+
+import numpy as np
+from numba import njit
 
 from mrm_hil.core import kinematics
 from mrm_hil.core.filters import (
@@ -52,8 +54,6 @@ from mrm_hil.core.filters import (
     LowPassVector,
 )
 from mrm_hil.core.kinematics import ArmGeometry
-
-_mul = operator.mul
 
 __all__ = ["IntentionParams", "RBFAxis", "IntentionEstimator", "IntentionOutput", "IntentionReference"]
 
@@ -101,10 +101,80 @@ class IntentionParams:
             raise ValueError("rbf_centres needs at least one centre")
 
 
-class RBFAxis:
-    """One task axis: 3 inputs, len(centres)^3 separable Gaussian nodes, weights W."""
+@njit(cache=True)
+def _rbf_step(w, centres, neg_inv_2b2, l_f, l_z, l_zd, k, decay, offset, last, rebase, lo, hi):
+    """One RBFAxis.update step (see there) on the weights w (updated in place).
 
-    __slots__ = ("centres", "inv_2b2", "scales", "max_offset", "n_nodes", "w", "offset", "z0", "last", "_rebase")
+    Compiled because it is the controller's largest per-cycle cost in Python: with 27 nodes the
+    list comprehensions took ~6 us per axis on the 2-core VM, this ~0.8 us including numba's
+    dispatch. Same operations in the same order as the Python form it replaced, so the same
+    bits (math.exp is libm's exp in both). Returns (z_Hd_hat, offset).
+    """
+    m = centres.shape[0]
+    g = np.empty((3, m))  # the per-input Gaussians
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    for i in range(m):
+        d = l_f - centres[i]
+        g[0, i] = math.exp(neg_inv_2b2 * d * d)
+        d = l_z - centres[i]
+        g[1, i] = math.exp(neg_inv_2b2 * d * d)
+        d = l_zd - centres[i]
+        g[2, i] = math.exp(neg_inv_2b2 * d * d)
+        s0 += g[0, i] * g[0, i]
+        s1 += g[1, i] * g[1, i]
+        s2 += g[2, i] * g[2, i]
+    # sum(H^2) of a separable basis is the product of the per-input sums
+    h2 = s0 * s1 * s2
+    # H in node order (force slowest, velocity fastest), W.H
+    n_nodes = m * m * m
+    h = np.empty(n_nodes)
+    wh = 0.0
+    j = 0
+    for a in range(m):
+        for b in range(m):
+            ab = g[0, a] * g[1, b]
+            for c in range(m):
+                h[j] = ab * g[2, c]
+                wh += w[j] * h[j]
+                j += 1
+    if rebase:
+        offset = last - wh
+    dk = k * h2 - (1.0 - decay) * wh
+    out = offset + wh + dk
+    if lo <= out <= hi or (out > hi and dk < 0.0) or (out < lo and dk > 0.0):
+        if decay != 1.0:
+            for j in range(n_nodes):
+                w[j] = decay * w[j] + k * h[j]
+        elif k != 0.0:
+            for j in range(n_nodes):
+                w[j] = w[j] + k * h[j]
+    else:
+        # reaching the bound while pushing outward: integrate only up to it (anti-windup)
+        room = (hi if out > hi else lo) - (offset + wh)
+        frac = room / dk if (dk != 0.0 and room * dk > 0.0) else 0.0
+        if frac > 0.0:
+            kk = frac * k
+            dec = 1.0 - frac * (1.0 - decay)
+            for j in range(n_nodes):
+                w[j] = dec * w[j] + kk * h[j]
+            out = offset + wh + frac * dk
+        else:
+            out = offset + wh
+    out = hi if out > hi else (lo if out < lo else out)
+    return out, offset
+
+
+class RBFAxis:
+    """One task axis: 3 inputs, len(centres)^3 separable Gaussian nodes, weights W.
+
+    ``w`` reads as a list of the node weights (a copy; assigning a sequence sets them): they are
+    kept in a float64 array for the compiled per-cycle step (:func:`_rbf_step`).
+    """
+
+    __slots__ = ("centres", "inv_2b2", "scales", "max_offset", "n_nodes", "_w", "_centres_arr", "offset", "z0", "last",
+                 "_rebase")
 
     def __init__(self, centres: Sequence[float], width: float, scales: tuple[float, float, float], max_offset: float):
         self.centres = tuple(float(c) for c in centres)
@@ -112,14 +182,29 @@ class RBFAxis:
         self.scales = (1.0 / scales[0], 1.0 / scales[1], 1.0 / scales[2])
         self.max_offset = float(max_offset)
         self.n_nodes = len(self.centres) ** 3
-        self.w = [0.0] * self.n_nodes
+        self._w = np.zeros(self.n_nodes)
+        self._centres_arr = np.array(self.centres)
         self.offset = 0.0
         self.z0 = 0.0
         self.last = 0.0
         self._rebase = False
+        # compile (or load from numba's cache, ~0.5 s) the kernel now, not in the first control cycle
+        _rbf_step(np.zeros(self.n_nodes), self._centres_arr, -self.inv_2b2, 0.0, 0.0, 0.0, 0.0, 1.0,
+                  0.0, 0.0, False, -1.0, 1.0)
+
+    @property
+    def w(self) -> list[float]:
+        return self._w.tolist()
+
+    @w.setter
+    def w(self, values: Sequence[float]) -> None:
+        w = np.array(values, dtype=float)
+        if w.shape != (self.n_nodes,):
+            raise ValueError(f"w needs {self.n_nodes} values")
+        self._w = w
 
     def reset(self, z0: float) -> None:
-        self.w = [0.0] * self.n_nodes
+        self._w = np.zeros(self.n_nodes)
         self.offset = self.z0 = self.last = float(z0)
         self._rebase = False
 
@@ -152,42 +237,20 @@ class RBFAxis:
         self, f: float, z: float, zd: float, gain: float, f_input: float | None = None, decay: float = 1.0
     ) -> float:
         """One step: gain = alpha*dt; f drives the update, f_input (default f) is the node input;
-        decay = 1 - leak*dt multiplies W (sigma-modification). Returns z_Hd_hat for this axis."""
+        decay = 1 - leak*dt multiplies W (sigma-modification). Returns z_Hd_hat for this axis.
+
+        W_new = decay W + gain f H; output offset + W.H + (that step's change), bounded to
+        z0 +- max_offset (W stops integrating outward at the bound). After a hold the offset is
+        re-based so that the output continues from the held value."""
         sc = self.scales
-        g0 = self._gauss((f if f_input is None else f_input) * sc[0])
-        g1 = self._gauss((z - self.z0) * sc[1])
-        g2 = self._gauss(zd * sc[2])
-        ab = [a * b for a in g0 for b in g1]
-        h = [x * c for x in ab for c in g2]
-        # sum(H^2) of a separable basis is the product of the per-input sums
-        h2 = sum([v * v for v in g0]) * sum([v * v for v in g1]) * sum([v * v for v in g2])
-        w = self.w
-        wh = sum(map(_mul, w, h))
-        if self._rebase:
-            self.offset = self.last - wh
-            self._rebase = False
-        k = gain * f
-        dk = k * h2 - (1.0 - decay) * wh
-        out = self.offset + wh + dk
-        lo = self.z0 - self.max_offset
-        hi = self.z0 + self.max_offset
-        if lo <= out <= hi or (out > hi and dk < 0.0) or (out < lo and dk > 0.0):
-            if decay != 1.0:
-                self.w = [decay * wi + k * hi_ for wi, hi_ in zip(w, h)]
-            elif k != 0.0:
-                self.w = [wi + k * hi_ for wi, hi_ in zip(w, h)]
-        else:
-            # reaching the bound while pushing outward: integrate only up to it (anti-windup)
-            room = (hi if out > hi else lo) - (self.offset + wh)
-            frac = room / dk if (dk != 0.0 and room * dk > 0.0) else 0.0
-            if frac > 0.0:
-                kk = frac * k
-                dec = 1.0 - frac * (1.0 - decay)
-                self.w = [dec * wi + kk * hi_ for wi, hi_ in zip(w, h)]
-                out = self.offset + wh + frac * dk
-            else:
-                out = self.offset + wh
-        out = hi if out > hi else (lo if out < lo else out)
+        z0 = self.z0
+        mo = self.max_offset
+        out, self.offset = _rbf_step(
+            self._w, self._centres_arr, -self.inv_2b2,
+            (f if f_input is None else f_input) * sc[0], (z - z0) * sc[1], zd * sc[2],
+            float(gain * f), float(decay), self.offset, self.last, self._rebase, z0 - mo, z0 + mo,
+        )  # float(): an int argument would make numba compile another version, in the cycle
+        self._rebase = False
         self.last = out
         return out
 
@@ -244,16 +307,16 @@ class IntentionEstimator:
     ) -> tuple[float, ...]:
         """One period with the filtered force f (task space), hand pose z and velocity z_dot;
         f_input (default f) is the force the nodes see."""
-        out = []
         a = self.alpha
         fi = f if f_input is None else f_input
         decay = 1.0 - self.params.leak_per_s * dt_s
-        for k in range(2):
-            ax = self.axes[k]
-            if learn and a > 0.0:
-                out.append(ax.update(f[k], z[k], z_dot[k], a * dt_s, fi[k], decay))
-            else:
-                out.append(ax.hold())
+        ax_x, ax_y = self.axes
+        if learn and a > 0.0:
+            gain = a * dt_s
+            out = [ax_x.update(f[0], z[0], z_dot[0], gain, fi[0], decay),
+                   ax_y.update(f[1], z[1], z_dot[1], gain, fi[1], decay)]
+        else:
+            out = [ax_x.hold(), ax_y.hold()]
         if self.rot_axis is not None:
             ar = self.alpha_rot
             if learn and ar > 0.0:

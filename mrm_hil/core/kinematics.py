@@ -22,12 +22,14 @@ plant adds it through its own coordinates (mrm_hil/emulator/plant.py).
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass
 
 __all__ = [
     "ArmGeometry",
     "forward_kinematics",
     "jacobian",
+    "pose_jacobian_velocity",
     "jacobian_dot_times_qd",
     "mass_matrix",
     "coriolis_times_qd",
@@ -40,6 +42,7 @@ __all__ = [
 ]
 
 STANDARD_GRAVITY_MPS2 = 9.81
+_mul = operator.mul
 
 
 @dataclass(frozen=True)
@@ -165,6 +168,27 @@ def jacobian(geom: ArmGeometry, q) -> tuple:
     if n == 3:
         return (tuple(row_x), tuple(row_y), (1.0, 1.0, 1.0))
     return (tuple(row_x), tuple(row_y))
+
+
+def pose_jacobian_velocity(geom: ArmGeometry, q, qd) -> tuple:
+    """(forward_kinematics(q), jacobian(q), J(q) q_d) in one pass: the controller needs all three
+    every cycle and the link angles' cos/sin once. The same values as the three separately
+    (for 2 joints computed here directly, otherwise by the three calls)."""
+    lengths = geom.link_length_m
+    if len(lengths) != 2:
+        jac = jacobian(geom, q)
+        return forward_kinematics(geom, q), jac, tuple([sum(map(_mul, row, qd)) for row in jac])
+    l0, l1 = lengths
+    a1 = q[0] + q[1]
+    lx0 = l0 * math.cos(q[0])
+    ly0 = l0 * math.sin(q[0])
+    lx1 = l1 * math.cos(a1)
+    ly1 = l1 * math.sin(a1)
+    j00 = -(ly1 + ly0)
+    j01 = -ly1
+    j10 = lx1 + lx0
+    j11 = lx1
+    return (lx0 + lx1, ly0 + ly1), ((j00, j01), (j10, j11)), (j00 * qd[0] + j01 * qd[1], j10 * qd[0] + j11 * qd[1])
 
 
 def jacobian_dot_times_qd(geom: ArmGeometry, q, qd) -> tuple:
@@ -359,9 +383,12 @@ def _det_small(a) -> float:
 # Inverse kinematics
 
 
+_TWO_PI = 2.0 * math.pi
+
+
 def _nearest_branch(angle: float, reference: float) -> float:
     """angle + 2*pi*k closest to reference: keep joint angles continuous with the guess."""
-    return angle + 2.0 * math.pi * round((reference - angle) / (2.0 * math.pi))
+    return angle + _TWO_PI * round((reference - angle) / _TWO_PI)
 
 
 def _wrap_pi(angle: float) -> float:
@@ -382,7 +409,8 @@ def _ik_two_link(l1: float, l2: float, x: float, y: float, q1_guess: float, q2_g
         s2 = -s2
     q2 = math.atan2(s2, c2)
     q1 = math.atan2(y, x) - math.atan2(l2 * s2, l1 + l2 * c2)
-    return _nearest_branch(q1, q1_guess), _nearest_branch(q2, q2_guess)
+    # _nearest_branch of both, written out (this runs every control cycle)
+    return (q1 + _TWO_PI * round((q1_guess - q1) / _TWO_PI), q2 + _TWO_PI * round((q2_guess - q2) / _TWO_PI))
 
 
 def inverse_kinematics(
@@ -404,8 +432,8 @@ def inverse_kinematics(
     For n = 1, 2 the returned angles are the 2*pi branch nearest to q_guess (n = 3 moves
     continuously from q_guess).
     """
-    n = geom.n
     lengths = geom.link_length_m
+    n = len(lengths)
     if n == 1:
         return (_nearest_branch(math.atan2(z[1], z[0]), q_guess[0]),)
     if n == 2:
