@@ -35,6 +35,11 @@ class BusConfig(_Model):
     bitrate_bps: Annotated[int, Field(ge=10_000, le=1_000_000)] = 1_000_000
     protocol: str = "mrmcan"
     receive_window_s: Annotated[float, Field(gt=0, le=0.01)] = 0.0007
+    # Polling halves the udp_multicast round trip on an idle 2-vCPU VM (410 -> 171 us, `mrm-hil
+    # bench` floor) but on a loaded one the polling host starves the emulator process of CPU
+    # (feedback lost in 17 % of cycles instead of 2.5 %, 15 s PD sessions): off unless asked for.
+    busy_poll: bool = Field(False, description="wait for frames by polling (no sleep in the kernel) on buses "
+                            "shared with other processes (a dedicated core); never on the in-process virtual bus")
 
 
 class ControlConfig(_Model):

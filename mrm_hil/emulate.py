@@ -7,7 +7,11 @@ whatever else python-can opens) and runs until stopped: SIGINT/SIGTERM (Ctrl-C) 
 
 One loop, no threads: wait for a frame (at most `idle_timeout_s`), integrate the plant up to now,
 answer what arrived at once (FEEDBACK/FT_FEEDBACK to a TORQUE_CMD, CONTROL_ACK to a CONTROL), send
-what is due (STATUS heartbeats, a babbler's flood), write the ground truth once a period.
+what is due (STATUS heartbeats, a babbler's flood), write the ground truth once a period. The
+wait sleeps in the kernel, except from `poll_lead_s` before the host's next TORQUE_CMD is due
+(one period after the last) until it arrives, where it polls the bus: a module answers at once,
+and a process woken from sleep answers ~60 us late per frame on this VM (the host polls for the
+answers the same way, see transport.Transport.busy_poll).
 
 Host sessions and time. The runtime is the clock master and its log is stamped with its own
 session time. The emulator works that time out from HOST_HEARTBEAT, which the host sends at every
@@ -66,6 +70,7 @@ class EmulateOptions:
     duration_s: float | None = None  # None: until stopped
     human: bool | None = None  # None: the profile says
     idle_timeout_s: float = 0.0005  # longest wait for a frame before the plant is advanced anyway
+    poll_lead_s: float = 0.0003  # poll the bus from this long before the next command is due (0: never)
     stall_threshold_s: float = 0.003  # a loop gap longer than this is a stall (counted, reported)
     realtime: RealtimeOptions = RealtimeOptions(gc_freeze=False)
     zero_copy_bus: bool = True
@@ -324,6 +329,7 @@ class Emulator:
             self.transport = Transport(
                 self.interface, self.channel, self.profile.bus.bitrate_bps, self.clock.now_ns,
                 receive_ids=module_receive_ids(self.profile), zero_copy=opts.zero_copy_bus,
+                busy_poll=self.profile.bus.busy_poll and self.interface != "virtual",
             )
         for warning in apply_realtime_options(opts.realtime):
             self._warnings.append(warning)
@@ -484,8 +490,14 @@ class Emulator:
         send = transport.send
         next_poll = 0
         heartbeat_id = codec.HOST_HEARTBEAT_ID
+        poll_lead_ns = int(self.options.poll_lead_s * 1e9) if transport.busy_poll else 0
+        idle_ns = int(idle * 1e9)
+        next_cmd_ns: int | None = None  # when the host's next TORQUE_CMD is due (its last + a period)
         while not self._stop.is_set():
-            frame = transport.receive(idle)
+            if poll_lead_ns and next_cmd_ns is not None and now_in_window(clock.now_ns(), next_cmd_ns, poll_lead_ns, idle_ns):
+                frame = transport.receive(idle, poll=True)
+            else:
+                frame = transport.receive(idle, poll=False)
             now = clock.now_ns()
             if stats.gap(now, now - last):
                 s = tracker.session
@@ -506,6 +518,8 @@ class Emulator:
                             events = tracker.frame(arrived)
                     else:
                         events = tracker.frame(arrived)
+                        if aid & 0x7E0 == codec.TORQUE_CMD_BASE_ID:
+                            next_cmd_ns = arrived + period
                     if events:
                         self._on_host(events, now)
                     for out_id, data in arm.handle(aid, frame.data, now):
@@ -529,6 +543,11 @@ class Emulator:
                     self._on_host(events, now)
                 if end_ns is not None and now >= end_ns:
                     self.request_stop(f"duration {self.options.duration_s:g} s reached")
+
+
+def now_in_window(now_ns: int, due_ns: int, lead_ns: int, late_ns: int) -> bool:
+    """Whether to poll: from lead_ns before the next command is due until late_ns after."""
+    return due_ns - lead_ns <= now_ns <= due_ns + late_ns
 
 
 def _reset_fault_state(arm) -> None:

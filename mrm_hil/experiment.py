@@ -35,6 +35,7 @@ import numpy as np
 
 from mrm_hil.config import Profile
 from mrm_hil.errors import LogError
+from mrm_hil.metrics import sample_times_ns
 
 __all__ = ["ExperimentResult", "run_experiment", "comparison_rows", "write_figures", "LABELS"]
 
@@ -292,7 +293,7 @@ def _load_run(name: str, path: Path, ramp_s: float) -> _Run:
         raise LogError(f"{path}: the session never ran")
     sel = np.nonzero(running)[0][1:]  # the first running cycle logs the reset (no output)
     tt = np.asarray(truth["t_ns"], dtype=np.int64)
-    tj = np.clip(np.searchsorted(tt, t_ns[sel], side="right") - 1, 0, len(tt) - 1)
+    tj = np.clip(np.searchsorted(tt, sample_times_ns(cyc)[sel], side="right") - 1, 0, len(tt) - 1)
     t = (t_ns[sel] - t_ns[sel][0]) * 1e-9
     run = _Run(name, t, cyc, truth, t >= ramp_s)
     run.sel = sel

@@ -37,6 +37,12 @@ def _finite_or_none(value):
     return value
 
 
+def sample_times_ns(cyc: dict) -> np.ndarray:
+    """When each /cycle record's measurements were sampled (the time to join /truth on); logs
+    written before the field existed sampled at t_ns."""
+    return np.asarray(cyc["sample_t_ns"] if "sample_t_ns" in cyc else cyc["t_ns"], dtype=np.int64)
+
+
 def _join(cycle_t: np.ndarray, truth_t: np.ndarray) -> np.ndarray:
     """Index into truth for every cycle time: the latest truth sample at or before it."""
     idx = np.searchsorted(truth_t, cycle_t, side="right") - 1
@@ -85,7 +91,7 @@ def session_metrics(cyc: dict, truth: dict | None, profile: dict, ramp_in_s: flo
 
     if truth and len(truth.get("t_ns", [])):
         tt = np.asarray(truth["t_ns"], dtype=np.int64)
-        j = _join(t[window], tt)
+        j = _join(sample_times_ns(cyc)[window], tt)
         f_h = np.asarray(truth["f_h_n"])[j][:, :2]
         f_norm = np.linalg.norm(f_h, axis=1)
         out["force_rms_n"] = _rms(f_norm)

@@ -41,6 +41,7 @@ import numpy as np
 from mrm_hil.errors import ConfigError, LogError
 from mrm_hil.log import TOPIC_CYCLE, TOPIC_TRUTH, open_log
 from mrm_hil.log.reader import LogFile
+from mrm_hil.metrics import sample_times_ns
 
 __all__ = ["PlotResult", "plot_session", "plot_fields", "default_out_dir", "parse_field_path", "FIGURES"]
 
@@ -93,6 +94,7 @@ class _Session:
         self.cyc = log.columns(TOPIC_CYCLE)
         self.units = log.units.get(TOPIC_CYCLE, {})
         self.t = np.asarray(self.cyc["t_ns"], dtype=np.int64) * 1e-9
+        self.t_sample = sample_times_ns(self.cyc) * 1e-9  # what to join /truth on
         self.truth: dict[str, Any] | None = None
         self.notes: list[str] = []
         if truth_log is None and TOPIC_TRUTH in log.topics and not counts.get(TOPIC_TRUTH):
@@ -270,7 +272,7 @@ def _fig_torque(s: _Session, out: Path, r: PlotResult) -> None:
         if has_est and not _all_nan(est[:, i]):
             label = "tau_f_hat estimate"
             if has_tru:
-                err = est[:, i] - tru[_join(s.t, s.tt), i]
+                err = est[:, i] - tru[_join(s.t_sample, s.tt), i]
                 window = s.running if s.running.any() else np.ones(len(err), dtype=bool)
                 label += f" (RMS error {_rms(err[window]):.3g} N·m while running)"
             _line(ax, s.t, est[:, i], color=_C["estimate"], lw=0.9, alpha=0.85, label=label)

@@ -13,9 +13,11 @@ except the wall-clock timing (wake_lateness_ns, compute_ns). The frames the repl
 (/can tx: torque commands, control requests, heartbeats) are compared too. Equality is exact:
 two floats are equal when == holds, and NaN equals NaN. A lock-step log replays bit for bit.
 
-Grouping of the logged rx frames into cycles: a frame belongs to the last cycle whose t_ns is at
-or before its timestamp (lock-step logs stamp every frame with its cycle's t_ns; real-time logs
-stamp at reception, between t_ns of cycle k and of the next executed cycle).
+Grouping of the logged frames into cycles: the runtime logs each cycle's frames in the cycle's
+order, the rx frames it read, then the tx frames it sent (stamped with the cycle's t_ns), so in
+file order a cycle's frames are the rx frames up to its first tx frame, then its tx frames. This
+is exact for real-time logs too, whatever the frames' arrival stamps (a frame that arrived while
+cycle k computed is read, and logged, by cycle k+1).
 
 What-if replays: overrides (e.g. "controllers.pd.stiffness_nm_per_rad=300") change the profile
 through Profile.with_overrides before the session is built; the report then names the first
@@ -53,7 +55,7 @@ __all__ = [
     "render_report",
 ]
 
-EXCLUDED_FIELDS = ("wake_lateness_ns", "compute_ns")  # wall-clock timing: not recomputable
+EXCLUDED_FIELDS = ("wake_lateness_ns", "compute_ns", "sample_t_ns")  # wall-clock timing: not recomputable
 EXIT_DIFFERS = 1  # `mrm-hil replay` exit code when the replay departs from the log
 
 
@@ -277,10 +279,15 @@ class _Frames:
         self._it = records
         self._peek = next(records, None)
 
-    def take_before(self, t_end_ns: int | None) -> list[dict[str, Any]]:
+    def take_cycle(self, t_ns: int) -> list[dict[str, Any]]:
+        """The frames of the cycle at t_ns: rx frames up to the first tx frame, then the tx
+        frames stamped t_ns."""
         out = []
         peek, it = self._peek, self._it
-        while peek is not None and (t_end_ns is None or peek["timestamp_ns"] < t_end_ns):
+        while peek is not None and peek["direction"] != "tx":
+            out.append(peek)
+            peek = next(it, None)
+        while peek is not None and peek["direction"] == "tx" and peek["timestamp_ns"] == t_ns:
             out.append(peek)
             peek = next(it, None)
         self._peek = peek
@@ -290,13 +297,10 @@ class _Frames:
 class _ReplayTransport:
     """Transport double: sends go nowhere; drain() returns the logged rx frames of the cycle."""
 
-    def __init__(self, cycles: _Cycles, frames: _Frames, clock, last_window_ns: int | None) -> None:
+    def __init__(self, cycles: _Cycles, frames: _Frames, clock) -> None:
         self._cycles = cycles
         self._frames = frames
         self._clock = clock
-        # the last logged cycle of a cut log takes only its own period's frames (the frames of a
-        # cycle whose /cycle record was cut off may be in the file); of a finished log, all
-        self._last_window_ns = last_window_ns
         self.logged_tx: list[dict[str, Any]] = []
         self.closed = False
 
@@ -314,12 +318,7 @@ class _ReplayTransport:
             raise _ReplayAbort(
                 f"replay clock at {self._clock.now_ns()} ns but the logged cycle {cur['period_index']} is at {cur['t_ns']} ns"
             )
-        nxt = self._cycles.next
-        if nxt is not None:
-            end = nxt["t_ns"]
-        else:
-            end = None if self._last_window_ns is None else cur["t_ns"] + self._last_window_ns
-        recs = self._frames.take_before(end)
+        recs = self._frames.take_cycle(cur["t_ns"])
         rx: list[RawFrame] = []
         tx: list[dict[str, Any]] = []
         for r in recs:
@@ -574,7 +573,7 @@ def replay_log(path: str | Path, overrides: Sequence[str] = ()) -> ReplayReport:
     clock = SteppedClock()
     cycles = _Cycles(log.messages(topics.TOPIC_CYCLE))
     frames = _Frames(log.messages(topics.TOPIC_CAN))
-    transport = _ReplayTransport(cycles, frames, clock, None if log.finished else profile.period_ns)
+    transport = _ReplayTransport(cycles, frames, clock)
     comparator = _Comparator(report, cycles, transport, log.record_type(topics.TOPIC_CYCLE))
     first = cycles.current
     if first is None:

@@ -170,6 +170,7 @@ class Session:
         self._fresh_home = [False] * self.n
         self._last_ok_k = [0] * self.n
         self._t_cmd_ns = 0
+        self._sample_t_ns = 0
         self._sample_t: list[int | None] = [None] * self.n  # arrival of each joint's last accepted sample
         self._vel_t: list[int | None] = [None] * self.n  # ... and of the one the velocity filters last saw
         self._vel_last: list[tuple[float, float] | None] = [None] * self.n
@@ -267,7 +268,7 @@ class Session:
         else:
             self._transport = Transport(
                 self.interface, self.channel, self.profile.bus.bitrate_bps, self.clock.now_ns, receive_ids=receive_ids,
-                zero_copy=self.options.zero_copy_bus,
+                zero_copy=self.options.zero_copy_bus, busy_poll=self.profile.bus.busy_poll and self.interface != "virtual",
             )
         if self.emulate:
             arm = EmulatedArm(self.profile, self.options.seed, self.faults, human=self.options.human)
@@ -379,31 +380,21 @@ class Session:
                 gc.enable()
 
     def _cycle(self) -> None:
+        # read -> compute -> write (ros2_control's order): the answers to the last command arrived
+        # while the loop slept, so the cycle's busy time is its own work, not a bus round trip.
+        # The physics is the same as sending at the period's start and waiting for the answers:
+        # a sample taken when the command of period k-1 arrived drives the command of period k,
+        # which acts until the next one (one period of delay, METHOD.md 9).
         k = self.k
         deadline = k * self.period_ns
         wake = self.clock.wait_until(deadline)
         t_start = perf_ns()
         lateness = wake - deadline
         self._frames_tx = []
-        # 1. The command computed last cycle goes out at the period's start (it doubles as SYNC).
-        self._cmd_counter = k % 16
-        for group_start in range(0, self.n, 4):
-            group = group_start // 4
-            torques = self.u_next[group_start : group_start + 4]
-            enables = self.enable_next[group_start : group_start + 4]
-            frame, _ = codec.encode_torque_command(torques, enables, self._cmd_counter, group)
-            self._send(frame)
-        self._t_cmd_ns = self._frames_tx[0].timestamp_ns  # no answer to it can have arrived earlier
-        self.u_acting = self.u_sent  # what drove the plant during the last period
-        self.u_sent = list(self.u_next)
-        self._send_pending_controls()
-        if k % 100 == 0:
-            self._send(codec.encode_host_heartbeat(1, (k // 100) % 256))
-        # 2. Answers: lock-step services the emulator now; real time waits up to the window.
-        if self._emu is not None and not self.clock.is_realtime:
-            self._emu.service(deadline)
+        # 1. Read: the answers to the last command (real time waits for late ones up to the window).
+        self._sample_t_ns = self._t_cmd_ns  # the modules sampled when that command arrived
         received = self._receive(deadline)
-        # 3. Measurements, supervision, phase logic, controller.
+        # 2. Measurements, supervision, phase logic, controller.
         try:
             decision = self._process(received)
             if decision.verdict is not Verdict.ok:
@@ -414,6 +405,24 @@ class Session:
             self.cycles += 1
             self._write_cycle(k, deadline, lateness, perf_ns() - t_start, received)
             raise
+        # 3. Write: the command (it doubles as SYNC: the modules sample when it arrives), then
+        # the control requests and the heartbeat.
+        self._cmd_counter = k % 16
+        for group_start in range(0, self.n, 4):
+            group = group_start // 4
+            torques = self.u_next[group_start : group_start + 4]
+            enables = self.enable_next[group_start : group_start + 4]
+            frame, _ = codec.encode_torque_command(torques, enables, self._cmd_counter, group)
+            self._send(frame)
+        self._t_cmd_ns = self._frames_tx[0].timestamp_ns  # no answer to it can have arrived earlier
+        self.u_acting = self.u_sent  # what drove the plant up to the sample the answers will carry
+        self.u_sent = list(self.u_next)
+        self._send_pending_controls()
+        if k % 100 == 0:
+            self._send(codec.encode_host_heartbeat(1, (k // 100) % 256))
+        # lock-step: the modules answer now (sampled at t_k), read at the next cycle's start
+        if self._emu is not None and not self.clock.is_realtime:
+            self._emu.service(deadline)
         # 4. Log this cycle; lock-step advances the plant one period with the command sent.
         self.cycles += 1
         compute_ns = perf_ns() - t_start
@@ -464,27 +473,28 @@ class Session:
         self._frames_tx.append(raw)
 
     def _receive(self, deadline_ns: int) -> list[RawFrame]:
-        frames: list[RawFrame] = []
         if not self.clock.is_realtime:
             return self._transport.drain()
+        # Everything waiting, and while the last command's answers are not all in, until
+        # receive_window_s after it went out (normally over: they arrived while the loop slept).
+        frames = self._transport.drain()
         expected = self.n + (1 if self.sensor_node is not None else 0)
-        answers = 0
-        window_end = deadline_ns + int(self.profile.bus.receive_window_s * 1e9)
-        while True:
+        # only the last command's answers count: an older one (late, or its 4-bit counter aliasing
+        # after a stall) must not end the wait
+        answers = sum(1 for f in frames if _answer_counter(f) == self._cmd_counter and f.timestamp_ns >= self._t_cmd_ns)
+        window_end = self._t_cmd_ns + int(self.profile.bus.receive_window_s * 1e9)
+        while answers < expected:
             remaining = (window_end - self.clock.now_ns()) * 1e-9
-            frame = self._transport.receive(max(0.0, remaining))
+            if remaining <= 0:
+                break
+            frame = self._transport.receive(remaining)
             if frame is None:
                 break
             frames.append(frame)
-            # only this cycle's answers count: a late answer of the last cycle (or an older one whose
-            # 4-bit counter aliases after a stall) must not end the wait for this cycle's own
             if _answer_counter(frame) == self._cmd_counter and frame.timestamp_ns >= self._t_cmd_ns:
                 answers += 1
-                if answers >= expected:
-                    frames.extend(self._transport.drain())
-                    break
-            if remaining <= 0:
-                break
+        if answers >= expected:
+            frames.extend(self._transport.drain())
         return frames
 
     # ============================================================ measurements
@@ -933,16 +943,18 @@ class Session:
         if log is None:
             return
         channel = f"{self.interface}:{self.channel}"
-        for raw in self._frames_tx:
-            log.write(topics.TOPIC_CAN, deadline, (deadline, raw.arbitration_id, False, len(raw.data), raw.data, "tx", channel, False))
+        # in the order of the cycle (read, then write): replay groups frames into cycles by it
         for raw in received:
             t = raw.timestamp_ns
             log.write(topics.TOPIC_CAN, t, (t, raw.arbitration_id, raw.is_extended, len(raw.data), raw.data, "rx", channel, raw.is_error_frame))
+        for raw in self._frames_tx:
+            log.write(topics.TOPIC_CAN, deadline, (deadline, raw.arbitration_id, False, len(raw.data), raw.data, "tx", channel, False))
         out = getattr(self, "_last_output", None)
         terms = self.controller.log_values(out)
         record = (
             k,
             deadline,
+            self._sample_t_ns,
             lateness,
             compute_ns,
             self.skipped,

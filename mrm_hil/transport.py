@@ -12,7 +12,9 @@ Interfaces and what the Transport does for each:
   ``[ff15::1234]:43200`` or a bare IPv6 group; a symbolic name (a profile's ``channel = "mrm2"``)
   means python-can's default group. Multicast loops every datagram back to the sender, and
   python-can cannot turn that off (``receive_own_messages`` is "unsupported" there, i.e. always on):
-  the Transport filters the profile's receive ids in software and drops the echo of its own sends.
+  the Transport filters the profile's receive ids itself and drops the echo of its own sends. (Not
+  python-can's software filter: ``recv(timeout=0)`` returns None after discarding one frame that
+  fails it, so draining the socket stopped at our own looped-back command with the answers behind it.)
   Sessions on one machine are kept apart by the *port* (Linux delivers a group joined by any socket
   to every socket bound to the port, IP_MULTICAST_ALL), not by the group alone.
 - ``socketcan`` (the production path; vcan0/can0): kernel receive filters for the profile's ids
@@ -312,12 +314,18 @@ class Transport:
         *,
         send_retry_s: float = DEFAULT_SEND_RETRY_S,
         bus_timestamps: bool | None = None,
+        busy_poll: bool | None = None,
     ):
         self.interface = interface
         self.channel = default_channel(interface, channel)
         self._now_ns = now_ns
         self.receive_ids = None if receive_ids is None else sorted(set(receive_ids))
         self.send_retry_s = send_retry_s
+        # Waiting by polling: a sleeping receiver on this VM wakes ~60 us after its datagram
+        # arrives (a cross-CPU wake-up), several times a cycle; polling a udp_multicast round trip of
+        # one command and three answers took 35 us instead of 159 us (raw sockets, same machine).
+        # Never on the in-process virtual bus: a polling thread would hold the GIL its peer needs.
+        self.busy_poll = interface != "virtual" if busy_poll is None else bool(busy_poll)
         # RawFrame.timestamp_ns of a received frame: its arrival (kernel timestamp) where the interface
         # has one (None: socketcan, udp_multicast), else the time receive() returned it (virtual:
         # lock-step logs must not depend on the wall clock)
@@ -339,9 +347,11 @@ class Transport:
         # udp_multicast always loops our sends back; we drop them ourselves (see _receive_udp)
         self._echo: deque | None = None
         self._echo_ids: frozenset[int] = frozenset()
+        self._accept: frozenset[int] | None = None  # ids filtered here (udp_multicast), None: all
         if interface == "udp_multicast":
             group, port = parse_udp_channel(channel)
-            kwargs = {"interface": interface, "channel": group, "port": port, "can_filters": filters}
+            kwargs = {"interface": interface, "channel": group, "port": port}
+            self._accept = None if self.receive_ids is None else frozenset(self.receive_ids)
             if not receive_own_messages:
                 self._echo = deque()
                 # only frames that pass our own filter can come back to us
@@ -413,21 +423,36 @@ class Transport:
         return sent_ns
 
     # ---------------------------------------------------------------------------- receive
-    def receive(self, timeout_s: float) -> RawFrame | None:
-        """One frame, or None when nothing arrives within timeout_s (0 polls)."""
+    def receive(self, timeout_s: float, poll: bool | None = None) -> RawFrame | None:
+        """One frame, or None when nothing arrives within timeout_s (0 polls once). poll: wait by
+        polling instead of sleeping in the kernel (default: self.busy_poll)."""
+        if timeout_s > 0 and (self.busy_poll if poll is None else poll):
+            end = time.monotonic_ns() + int(timeout_s * 1e9)
+            while True:
+                frame = self._receive_dropping_echo(0.0) if self._echo else self._receive_one(0.0)
+                if frame is not None or time.monotonic_ns() >= end:
+                    return frame
         if self._echo:
             return self._receive_dropping_echo(timeout_s)
         return self._receive_one(timeout_s)
 
     def _receive_one(self, timeout_s: float) -> RawFrame | None:
-        try:
-            msg = self.bus.recv(timeout=timeout_s)
-        except (can.CanError, OSError) as e:
-            raise BusError(f"CAN receive failed on {self.interface}:{self.channel}: {_why(e)}") from e
-        if msg is None:
-            return None
-        self.received_frames += 1
-        return self._frame_from(msg)
+        accept = self._accept
+        end_ns = None
+        while True:
+            try:
+                msg = self.bus.recv(timeout=timeout_s)
+            except (can.CanError, OSError) as e:
+                raise BusError(f"CAN receive failed on {self.interface}:{self.channel}: {_why(e)}") from e
+            if msg is None:
+                return None
+            if accept is None or msg.is_error_frame or msg.arbitration_id in accept:
+                self.received_frames += 1
+                return self._frame_from(msg)
+            if timeout_s > 0:  # not ours: wait on for the rest of the timeout
+                now = time.monotonic_ns()
+                end_ns = now + int(timeout_s * 1e9) if end_ns is None else end_ns
+                timeout_s = max(0.0, (end_ns - now) * 1e-9)
 
     def _frame_from(self, msg: can.Message) -> RawFrame:
         error = None

@@ -21,6 +21,7 @@ from mrm_hil.core.estimator import TorqueDatabase
 from mrm_hil.emulator.human import HumanParams
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
+from mrm_hil.metrics import sample_times_ns
 from mrm_hil.model import nominal_geometry
 from mrm_hil.runtime import Session, SessionOptions
 
@@ -76,7 +77,7 @@ class Logged:
         tc = np.asarray(c["t_ns"], dtype=np.int64)
         running = np.nonzero(np.asarray(c["state"]) == "running")[0][1:]  # the first logs the reset
         tt = np.asarray(t["t_ns"], dtype=np.int64)
-        j = np.clip(np.searchsorted(tt, tc[running], side="right") - 1, 0, len(tt) - 1)
+        j = np.clip(np.searchsorted(tt, sample_times_ns(c)[running], side="right") - 1, 0, len(tt) - 1)
         self.t = (tc[running] - tc[running][0]) * 1e-9
         self.plant_t = tt[j] * 1e-9
         self._c, self._t, self._k, self._j = c, t, running, j

@@ -196,13 +196,13 @@ def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path):
     tt = np.asarray(t.columns(topics.TOPIC_TRUTH)["t_ns"])
     ct = np.asarray(cyc["t_ns"])
     assert np.all(np.diff(tt) > 0) and tt[0] <= ct[states.index("running")] and tt[-1] >= ct[-1] - 50 * MS
-    from mrm_hil.metrics import inspect_log
+    from mrm_hil.metrics import inspect_log, sample_times_ns
 
     report = inspect_log(log, truth)
     assert report["metrics"]["force_rms_n"] is not None  # computed from /truth, joined by time
     # the joined truth is the plant the runtime measured: link angles agree within a few mrad
     running = np.asarray([st == "running" for st in states])
-    j = np.clip(np.searchsorted(tt, ct[running], side="right") - 1, 0, len(tt) - 1)
+    j = np.clip(np.searchsorted(tt, sample_times_ns(cyc)[running], side="right") - 1, 0, len(tt) - 1)
     q_true = np.asarray(t.columns(topics.TOPIC_TRUTH)["q_rad"])[j]
     assert np.median(np.abs(np.asarray(cyc["q_rad"])[running] - q_true)) < 0.005
 

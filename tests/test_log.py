@@ -48,6 +48,7 @@ def cycle_values(k: int, t: int, q0: float = 0.1) -> tuple:
     return (
         k,
         t,
+        t - MS,
         1200 + k % 7,
         40_000 + k % 13,
         0,
@@ -149,11 +150,11 @@ def test_field_and_record_validation():
 def test_record_types_have_the_contracted_fields():
     cyc = cycle_record_type(3, EXTRA)
     names = cyc.field_names
-    assert names[:12] == (
-        "period_index", "t_ns", "wake_lateness_ns", "compute_ns", "overruns", "state",
+    assert names[:13] == (
+        "period_index", "t_ns", "sample_t_ns", "wake_lateness_ns", "compute_ns", "overruns", "state",
         "q_rad", "qd_rad_s", "theta_m_rad", "torsion_rad", "tau_cmd_nm", "feedback_ok",
     )
-    assert names[12:] == tuple(f.name for f in EXTRA)
+    assert names[13:] == tuple(f.name for f in EXTRA)
     assert cyc.field("q_rad").repeated and cyc.field("q_rad").size == 3
     assert cyc.field("feedback_ok").kind == "bool"
     tr = truth_record_type(2, cartesian_dim=3)
@@ -171,6 +172,7 @@ def test_record_types_have_the_contracted_fields():
 SPECIAL_CYCLE = (
     -(2**63),
     2**63 - 1,
+    -(2**63),
     -5,
     0,
     3,
@@ -247,7 +249,7 @@ def test_units_docs_and_columns(tmp_path):
     assert cols["period_index"].tolist() == list(range(50))
     assert cols["log_time_ns"].dtype == np.int64
     assert cols["state"][0] == "RUNNING"
-    assert np.array_equal(cols["q_rad"][:, 1], np.array([cycle_values(k, 0)[6][1] for k in range(50)]))
+    assert np.array_equal(cols["q_rad"][:, 1], np.array([cycle_values(k, 0)[7][1] for k in range(50)]))
     can = log.columns("/can")
     assert can["data"].dtype == object and can["data"][0] == bytes((0, 1, 2, 3, 4, 5, 6, 7))
     assert can["arbitration_id"].dtype == np.uint32
@@ -422,7 +424,7 @@ RUNTIME = textwrap.dedent(
             if deadline > now:
                 time.sleep((deadline - now) / 1e9)
             t = time.time_ns()
-            w.write("/cycle", t, (k, t, 0, 0, 0, "RUNNING", (0.1, 0.2), (0.0, 0.0), (1.0, 2.0),
+            w.write("/cycle", t, (k, t, t, 0, 0, 0, "RUNNING", (0.1, 0.2), (0.0, 0.0), (1.0, 2.0),
                                   (0.0, 0.0), (0.5, -0.5), (True, True)) + (math.sin(k),) * 20)
             for j in range(5):
                 w.write("/can", t, (t, 0x100 + j, False, 8, b"12345678", "tx", "virtual:0", False))
@@ -638,9 +640,9 @@ def test_exception_inside_with_still_finishes_the_file(tmp_path, writer_cls):
 def test_bad_record_is_counted_and_reported_not_silent(tmp_path):
     path = tmp_path / "bad.mcap"
     bad = list(cycle_values(1, MS))
-    bad[6] = ("not a float", 0.0)
+    bad[7] = ("not a float", 0.0)
     short = list(cycle_values(2, 2 * MS))
-    short[6] = (0.1,)  # q_rad must have 2 values
+    short[7] = (0.1,)  # q_rad must have 2 values
     with LogWriter(path, TYPES, META) as w:
         w.write("/cycle", 0, cycle_values(0, 0))
         w.write("/cycle", MS, tuple(bad))
@@ -661,8 +663,8 @@ def test_numpy_scalars_and_arrays_are_accepted(tmp_path, writer_cls):
     path = tmp_path / "numpy.mcap"
     v = list(cycle_values(0, 0))
     v[0] = np.int64(9)
-    v[6] = np.array([0.5, np.nan])
-    v[12] = np.float64(2.5)
+    v[7] = np.array([0.5, np.nan])
+    v[13] = np.float64(2.5)
     with writer_cls(path, TYPES, META) as w:
         w.write("/cycle", np.int64(7), tuple(v))
     (rec,) = open_log(path).messages("/cycle")

@@ -50,7 +50,7 @@ def test_homing_torsion_matches_truth_within_two_link_counts(mrm2, tmp_path, cha
     states = np.asarray(cyc["state"])
     k = int(np.nonzero(states == "enabling")[0][0]) + 1  # first cycle after homing
     tt = np.asarray(truth["t_ns"])
-    j = int(np.searchsorted(tt, np.asarray(cyc["t_ns"])[k]))
+    j = int(np.searchsorted(tt, np.asarray(cyc["sample_t_ns"])[k]))
     measured = np.asarray(cyc["torsion_rad"])[k]
     true = np.asarray(truth["theta_m_rad"])[j] / 100.0 - np.asarray(truth["q_rad"])[j]
     count = 2 * math.pi / 2**19

@@ -11,6 +11,7 @@ from mrm_hil.control import JointPdController
 from mrm_hil.emulator.faults import FaultKind, FaultSpec
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
+from mrm_hil.metrics import sample_times_ns
 from mrm_hil.runtime import Session, SessionOptions
 
 LINK_COUNT = 2 * math.pi / 2**19
@@ -40,7 +41,7 @@ def test_session_crossing_both_encoder_boundaries_in_both_directions_has_no_glit
     running = np.asarray(cyc["state"]) == "running"
     q_host = np.asarray(cyc["q_rad"])[running, 0]
     theta_host = np.asarray(cyc["theta_m_rad"])[running, 0]
-    t_run = np.asarray(cyc["t_ns"])[running]
+    t_run = sample_times_ns(cyc)[running]
     j = np.searchsorted(np.asarray(truth["t_ns"]), t_run)
     q_true = np.asarray(truth["q_rad"])[j, 0]
     theta_true = np.asarray(truth["theta_m_rad"])[j, 0]

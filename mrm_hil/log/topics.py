@@ -77,6 +77,8 @@ def cycle_base_fields(n_joints: int) -> tuple[Field, ...]:
     return (
         Field("period_index", "int64", doc="index k of the period; a skipped period is a gap"),
         Field("t_ns", "int64", unit="ns", doc="session time of the period's deadline"),
+        Field("sample_t_ns", "int64", unit="ns", doc="session time the measurements of this record were sampled: "
+              "when the TORQUE_CMD they answer went out (the previous cycle's); join with /truth on this"),
         Field("wake_lateness_ns", "int64", unit="ns", doc="wake-up time minus deadline"),
         Field("compute_ns", "int64", unit="ns", doc="time from wake-up to command sent and logged"),
         Field("overruns", "int64", doc="overrun count so far in the session"),
