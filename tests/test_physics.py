@@ -461,6 +461,29 @@ def test_hysteresis_state_bounded_and_loop_has_width():
     assert max(hyst) > 0.2 and min(hyst) < -0.2
 
 
+@pytest.mark.parametrize("speed_rad_s", [0.5, 2.0, 5.0])
+def test_braking_a_spinning_rotor_stays_finite_and_the_hysteresis_bounded(speed_rad_s):
+    """The brake stops the rotor while the link swings on: the drive twists fast, the Dahl state's
+    rate constant is sigma*|twist rate|/H (h*lambda ~ 46 at 0.7 rad/s). Integrated by RK4 it went
+    to NaN within a millisecond at 2 and 5 rad/s; it must stay finite and within [-H, H]."""
+    from mrm_hil.config import load_profile
+    from mrm_hil.emulator.build import build_plant
+
+    plant = build_plant(load_profile("mrm2"), None)  # the shipped arm's true drives
+    params = plant.params
+    for _ in range(5000):
+        if abs(plant.qd_rad_s[1]) >= speed_rad_s:
+            break
+        plant.advance(1e-3, (0.0, 0.4), (False, False))
+    assert abs(plant.qd_rad_s[1]) >= speed_rad_s
+    h_max = max(params.hysteresis_nm) if isinstance(params.hysteresis_nm, tuple) else params.hysteresis_nm
+    for _ in range(300):
+        plant.advance(1e-3, (0.0, 0.0), (True, True))
+        assert np.all(np.isfinite(plant.plant_state_vector()))
+        assert max(abs(v) for v in plant.hysteresis_nm) <= h_max * (1 + 1e-9)
+    assert max(abs(v) for v in plant.qd_rad_s) < 0.2 * speed_rad_s  # the brakes took the motion out
+
+
 # ------------------------------------------------------------------ human
 def test_human_is_seeded_closed_form_and_follows_eq26():
     z0 = (0.3, -0.1)

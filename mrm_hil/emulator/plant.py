@@ -53,7 +53,11 @@ twice the rotor speed, so it excites the drive resonance when 2*theta_m_d crosse
 through that speed rang the 2-joint arm's drive to ~300 N·m, as a real lightly damped drive would.
 
 Hysteresis: Dahl torque state dz/dt = sigma dtheta_dot (1 - (z/H) sgn(dtheta_dot)), here sgn is
-tanh(dtheta_dot / 1e-6 rad/s): it is multiplied by dtheta_dot, so this adds no stiffness.
+tanh(dtheta_dot / 1e-6 rad/s). Its rate constant is sigma |dtheta_dot| / H, stiff when the drive
+twists fast: a braked rotor under a link swinging at 0.7 rad/s gives h*lambda ~ 46 at 0.2 ms, and
+RK4 blew up to NaN within a millisecond. So z is not an RK4 state: each sub-step integrates the
+other states with z held, then moves z exactly along the sub-step's torsion change (the ODE is
+linear in z for a constant twist rate: z(h) = z0 e^-b + a (1 - e^-b)/b), which stays in [-H, H].
 
 Beyond drive_torque_cap_nm (default 250 N·m, ~6x rated) the compliance law continues linearly
 with its stiffness at the cap. The law itself is bounded in torsion (its torque goes to infinity
@@ -410,11 +414,7 @@ def _rhs(x, dx, tau_m, jp, gp, ht, aux, out, fh, mm, am, bv, wk, decide):
         dthd = thd * ratio - qd
         tau_el, s = _tau_el(dth, jp, i, aux[i, _A_SWARM])
         aux[i, _A_SWARM] = s
-        hyst = jp[i, _HYST]
-        if hyst > 0.0:
-            dx[4 * n + i] = jp[i, _SIGMA] * dthd * (1.0 - (zh / hyst) * math.tanh(dthd / _HYST_SIGN_EPS_RAD_S))
-        else:
-            dx[4 * n + i] = 0.0
+        dx[4 * n + i] = 0.0  # z moves in _advance's exact step (see the module docstring)
         tau_f = tau_el + jp[i, _DT] * dthd + zh
         out[i, _O_TAUF] = tau_f
         out[i, _O_TAUEL] = tau_el
@@ -500,6 +500,34 @@ def _rhs(x, dx, tau_m, jp, gp, ht, aux, out, fh, mm, am, bv, wk, decide):
 
 
 @njit(cache=True)
+def _torsion(x, i, n, jp):
+    th = x[2 * n + i]
+    dth = th / jp[i, _GAMMA] - x[i]
+    kea = jp[i, _KEA]
+    if kea != 0.0:
+        dth += kea * math.sin(2.0 * th + jp[i, _KEP])
+    return dth
+
+
+@njit(cache=True)
+def _hysteresis_step(x0, x, i, n, jp, h):
+    """Dahl state over one sub-step, exact for the sub-step's constant twist rate."""
+    hyst = jp[i, _HYST]
+    z0 = x0[4 * n + i]
+    if hyst <= 0.0:
+        x[4 * n + i] = z0
+        return
+    twist = _torsion(x, i, n, jp) - _torsion(x0, i, n, jp)
+    a = jp[i, _SIGMA] * twist
+    b = a * math.tanh(twist / (h * _HYST_SIGN_EPS_RAD_S)) / hyst  # >= 0
+    if b > 1e-9:
+        e = math.exp(-b)
+        x[4 * n + i] = z0 * e + a * (1.0 - e) / b
+    else:
+        x[4 * n + i] = z0 * (1.0 - b) + a * (1.0 - 0.5 * b)
+
+
+@njit(cache=True)
 def _update_brakes(t, aux, gp, n):
     for i in range(n):
         cmd = aux[i, _A_BCMD]
@@ -564,6 +592,8 @@ def _advance(duration, tau_m, brake_cmd, x, tstate, jp, gp, hp, aux, out, fh, mm
         _rhs(xs, k4, tau_m, jp, gp, ht1, aux, out, fh, mm, am, bv, wk, False)
         for j in range(nx):
             x[j] = x0[j] + (h / 6.0) * (k1[j] + 2.0 * (k2[j] + k3[j]) + k4[j])
+        for i in range(n):
+            _hysteresis_step(x0, x, i, n, jp, h)
         for i in range(n):
             sg = aux[i, _A_SIGN]
             cap = jp[i, _FC] + jp[i, _FS] + aux[i, _A_BACT] * jp[i, _BRAKE]
