@@ -47,6 +47,10 @@ class ControlConfig(_Model):
     controller: Literal["proposed", "drc", "dismc", "pd"] = "proposed"
     duration_s: PositiveFloat = 10.0
     spin_window_s: Annotated[float, Field(ge=0, le=0.005)] = 0.0002
+    # a loop blackout (skipped periods or feedback lost from any joint) longer than this makes the
+    # controller continue from the measured state instead of pulling back to where its reference
+    # stopped (Controller.resync); 0 never
+    resync_gap_s: Annotated[float, Field(ge=0, le=10)] = 0.02
 
 
 class Plane(str, Enum):

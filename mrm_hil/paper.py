@@ -378,6 +378,11 @@ class PaperController:
             self._tare(inp)
         self.core.reset(inp)
 
+    def resync(self, inp) -> None:
+        """After a loop blackout: the core continues from the measured state (no new tare: a
+        human may be pushing now)."""
+        self.core.resync(inp)
+
     def _tare(self, inp) -> None:
         """Re-zero the torsion offsets at the start of the running phase (arm at rest, nobody
         pushing): the offset that makes tau_f_hat equal the table's static torque at this pose."""

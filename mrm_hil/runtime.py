@@ -171,6 +171,9 @@ class Session:
         self._last_ok_k = [0] * self.n
         self._t_cmd_ns = 0
         self._sample_t_ns = 0
+        self._fresh_t_ns: int | None = None  # arrival of the last set of new samples of every joint
+        self._blackout_ns = 0  # time since the set before it (a period: nothing lost), 0 if none now
+        self._resync_ns = int(profile.control.resync_gap_s * 1e9) if profile.control.resync_gap_s > 0 else None
         self._sample_t: list[int | None] = [None] * self.n  # arrival of each joint's last accepted sample
         self._vel_t: list[int | None] = [None] * self.n  # ... and of the one the velocity filters last saw
         self._vel_last: list[tuple[float, float] | None] = [None] * self.n
@@ -524,7 +527,7 @@ class Session:
                     self.supervisor.frame_rejected(i)  # stale, reordered or duplicated
                     continue
                 got[i] = True
-                worst = _worse(worst, self._accept_feedback(i, msg))
+                worst = _worse(worst, self._accept_feedback(i, msg, raw.timestamp_ns))
                 if self._last_ok_k[i] == self.k:
                     self._sample_t[i] = raw.timestamp_ns  # its arrival: the time of the sample
             elif isinstance(msg, codec.FtFeedback):
@@ -554,6 +557,15 @@ class Session:
             elif self.feedback_seen[i]:
                 worst = _worse(worst, self.supervisor.feedback_missing(i))
         self.feedback_ok = got
+        # A new sample of every joint ends a blackout: the time between such samples on the arm
+        # (arrival stamps; after a host stall the first answers read are old, the next ones new).
+        sample_t = self._sample_t
+        if all(self._last_ok_k[i] == self.k and sample_t[i] is not None for i in range(self.n)):
+            t = min(sample_t)
+            self._blackout_ns = t - self._fresh_t_ns if self._fresh_t_ns is not None else 0
+            self._fresh_t_ns = t
+        else:
+            self._blackout_ns = 0
         self._update_velocities()
         if self.state in (SessionState.running, SessionState.holding):
             worst = _worse(worst, self.supervisor.limits(self.q, self.qd))
@@ -604,7 +616,7 @@ class Session:
     def _module_must_be_healthy(self) -> bool:
         return self.state not in (SessionState.discovering, SessionState.stopping)
 
-    def _accept_feedback(self, i: int, msg) -> Decision:
+    def _accept_feedback(self, i: int, msg, arrival_ns: int) -> Decision:
         tracker = self.trackers[i]
         flags = int(msg.status_flags)
         self.status_flags[i] = flags
@@ -613,8 +625,12 @@ class Session:
         if self._fresh_home[i]:
             self._fresh_home[i] = False
         elif self.feedback_seen[i] and tracker.homed:
-            # the bound scales with the time since the last accepted sample (lost frames, skips)
+            # the bound scales with the time since the last accepted sample (lost frames, skips),
+            # counted in periods and in arrival times: after a host stall the first answer read is
+            # old and the next one new, a period apart here but the stall apart on the arm
             elapsed_s = (self.k - self._last_ok_k[i]) * self.dt_s
+            if self._sample_t[i] is not None:
+                elapsed_s = max(elapsed_s, (arrival_ns - self._sample_t[i]) * 1e-9)
             step = self.supervisor.encoder_step(
                 i, q - self.q[i], (theta_m - self.theta_m[i]) / self.gammas[i], elapsed_s
             )
@@ -891,6 +907,14 @@ class Session:
 
     def _command_from(self, controller, enable: bool, scale: float = 1.0) -> None:
         inp = self._control_input()
+        if (
+            controller is self.controller
+            and self._resync_ns is not None
+            and self._blackout_ns > self._resync_ns
+            and hasattr(controller, "resync")
+        ):
+            controller.resync(inp)
+            self._event("warning", "runtime", f"controller re-anchored at the measured state after a {self._blackout_ns / 1e6:.0f} ms blackout")
         self._last_control_k = self.k
         out = controller.update(inp)
         if self._core_hook is not None and controller is self.controller:

@@ -116,8 +116,9 @@ def test_replay_uses_the_logged_feedback_frames(lockstep_log, tmp_path):
     d = report.first_difference
     # the answer sampled at t_k is read at the start of the next period (read -> compute -> write)
     assert d is not None and d["t_s"] == pytest.approx(records[target]["timestamp_ns"] * 1e-9 + 1e-3)
-    # the first field in record order that the lost sample changes: the held link velocity, or the flag
-    assert d["field"] in ("qd_rad_s", "feedback_ok") and d["element"] == 0
+    # the first field in record order that the lost sample changes: the held link angle (if the
+    # link moved a count since the sample before), its velocity, or the flag
+    assert d["field"] in ("q_rad", "qd_rad_s", "feedback_ok") and d["element"] == 0
 
 
 def test_parse_overrides():

@@ -77,3 +77,37 @@ def test_runtime_refuses_a_profile_above_full_bus_load_and_warns_above_70_percen
     assert result.exit_code == 0
     warnings = [e["message"] for e in open_log(tmp_path / "b.mcap").messages("/events") if e["kind"] == "warning"]
     assert any("above 70 %" in w for w in warnings)
+
+
+def test_a_loop_blackout_re_anchors_the_controller_instead_of_yanking_the_arm_back(tmp_path, channel):
+    """Skipped periods (a stalled host) while the human moves the arm: afterwards the proposed
+    controller continues from where the arm is (Controller.resync), instead of pulling it back to
+    where its reference stopped. Measured: tracking error after 60-120 ms gaps ~2 mrad with the
+    resync, ~0.1 rad (and saturated torques) without."""
+    from mrm_hil.config import load_profile
+
+    gaps = {2500: 80, 4000: 120, 5500: 60}  # period index -> periods skipped
+
+    def plan():
+        k = 0
+        while True:
+            k += 1
+            k += gaps.get(k, 0)
+            yield k
+
+    worst = {}
+    for resync_gap_s in (0.02, 0.0):
+        profile = load_profile("mrm2-vm").with_overrides(control={"resync_gap_s": resync_gap_s}, bus={"channel": channel})
+        path = tmp_path / f"gap-{resync_gap_s}.mcap"
+        result = Session(profile, SessionOptions(controller="proposed", duration_s=7, lockstep=True, seed=3, log_path=path),
+                         period_plan=plan()).run()
+        assert result.exit_code == 0, result.reason
+        log = open_log(path)
+        cyc = log.columns(topics.TOPIC_CYCLE)
+        k = np.asarray(cyc["period_index"])
+        err = np.abs(np.asarray(cyc["q_rad"]) - np.asarray(cyc["q_hat_rad"]))
+        worst[resync_gap_s] = max(float(np.max(err[(k > at) & (k < at + n + 150)])) for at, n in gaps.items())
+        anchored = [e for e in log.messages(topics.TOPIC_EVENTS) if "re-anchored" in e["message"]]
+        assert len(anchored) == (3 if resync_gap_s else 0)
+    assert worst[0.02] < 0.005, worst
+    assert worst[0.0] > 0.05, worst  # the case the resync exists for

@@ -336,6 +336,21 @@ class _InteractionBase(Controller):
         self.torque_estimator.reset(inp.torsion_rad)
         self._sat_prev = (False,) * self.n
 
+    def resync(self, inp: ControlInput) -> None:
+        """After a loop blackout (skipped periods or lost feedback long enough for the arm to have
+        moved away from the reference): continue from the measured state, bumpless. The intention
+        and the reference restart at the measured pose and velocity and the tracking integrals
+        at zero; what was identified (friction and coupling adaptation, offsets) is kept. Without
+        it, the first cycle after a 60 ms stall saw a 0.14 rad tracking error and saturated."""
+        alpha = self.reference.estimator.alpha
+        self.reference.resync(inp.q_rad, inp.qd_rad_s)
+        self.reference.set_alpha(alpha)
+        self._sat_prev = (False,) * self.n
+        self._resync_integrals()
+
+    def _resync_integrals(self) -> None:
+        """Zero the integrals of the tracking error (subclasses that have them)."""
+
     def _sensor_front_end(self, inp: ControlInput, static_feedforward: bool):
         """What both sensor-fed baselines compute first: the drive-torque estimate, the sensor's
         force, the hand's pose and the intention reference, and the static feed-forward."""
@@ -436,6 +451,10 @@ class ProposedController(_InteractionBase):
     def reset(self, inp: ControlInput) -> None:
         self._reset_common(inp)
         self._reset_states()
+
+    def _resync_integrals(self) -> None:
+        self._int_etau = [0.0] * self.n
+        self._qhdd = (0.0,) * self.n
 
     @property
     def adaptive_state(self) -> dict[str, tuple[float, ...]]:
@@ -810,6 +829,9 @@ class DISMC(_InteractionBase):
 
     def reset(self, inp: ControlInput) -> None:
         self._reset_common(inp)
+        self._resync_integrals()
+
+    def _resync_integrals(self) -> None:
         self._int_e = [0.0] * self.n
         self._w = [0.0] * self.n
 

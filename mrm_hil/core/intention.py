@@ -375,6 +375,16 @@ class IntentionReference:
         zero = (0.0,) * self.n
         self.last = IntentionOutput((0.0,) * self.task_dim, tuple(z0), q0, q0, zero, zero)
 
+    def resync(self, q: Sequence[float], qd: Sequence[float] | None = None) -> None:
+        """Re-anchor at the measured joint state after a loop blackout (the arm moved while the
+        loop could not see it): the intention restarts at the hand's pose, the reference at q,
+        moving with qd; the force filters keep their state (the force did not stop)."""
+        q = tuple(float(v) for v in q)
+        z0 = kinematics.forward_kinematics(self.geometry, q)
+        self.estimator.reset(z0)
+        self.ref_filter.reset(q, None if qd is None else tuple(float(v) for v in qd))
+        self.q_target = q
+
     def set_alpha(self, alpha_m_per_n_s: float, alpha_rot_rad_per_nm_s: float | None = None) -> None:
         self.estimator.set_alpha(alpha_m_per_n_s, alpha_rot_rad_per_nm_s)
 
