@@ -52,7 +52,7 @@ def register(app: typer.Typer) -> None:
             seed=seed,
             duration_s=duration,
             human=False if no_human else None,
-            realtime=RealtimeOptions(fifo_priority=fifo, cpu=cpu, timer_slack_1ns=timer_slack, gc_freeze=False),
+            realtime=RealtimeOptions(fifo_priority=fifo, cpu=cpu, timer_slack_1ns=timer_slack),
         )
         result = Emulator(prof, options).run()
         if json_out:

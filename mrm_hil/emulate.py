@@ -32,6 +32,7 @@ host has started: counter 0 where a later one was due). Per session:
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import sys
 import threading
@@ -72,7 +73,7 @@ class EmulateOptions:
     idle_timeout_s: float = 0.0005  # longest wait for a frame before the plant is advanced anyway
     poll_lead_s: float = 0.0003  # poll the bus from this long before the next command is due (0: never)
     stall_threshold_s: float = 0.003  # a loop gap longer than this is a stall (counted, reported)
-    realtime: RealtimeOptions = RealtimeOptions(gc_freeze=False)
+    realtime: RealtimeOptions = RealtimeOptions()
     zero_copy_bus: bool = True
 
 
@@ -281,6 +282,10 @@ class Emulator:
             self._setup()
             t0 = self.clock.now_ns()
             self.ready.set()
+            if self.options.realtime.gc_freeze:
+                # what the imports and the set-up allocated (numpy, numba, python-can) is moved out
+                # of the collector's reach: a collection then scans only the loop's own objects
+                gc.freeze()
             self._loop()
             reason = self._stop_reason or "stopped"
         finally:
