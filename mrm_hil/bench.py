@@ -11,8 +11,10 @@ measured in the same run, so that a disturbed machine disturbs both sides alike.
   limits are sized to this VM's stalls) and, in the same run, the bus I/O floor: the same frames
   (one TORQUE_CMD out, FEEDBACK x n + FT_FEEDBACK back from a responder of the same kind, thread
   or process) with no computation, paced at the same rate. Compute per cycle is the runtime's own
-  /cycle compute_ns (wake-up to command computed: it includes waiting for the modules' answers);
-  the ratio to the floor is what the runtime adds to the bus round trip. Logging cost is the time
+  /cycle compute_ns (wake-up to command sent: reading the answers that arrived while the loop
+  slept, or waiting for late ones, the work, sending); host work is that less the time in bus
+  I/O (Session._receive and Session._send, timed), the cycle's own computation; both are put
+  against the floor. Logging cost is the time
   spent handing the cycle's records to the log writer (Session._write_cycle, timed), per cycle,
   as a share of the period and of the cycle's work. The session's log is checked for lost
   records: /cycle count = executed cycles, period-index gaps = the counted skips, 0 dropped.
@@ -276,7 +278,14 @@ def _timed_session_class():
             finally:
                 self.receive_ns.append((self.k, time.perf_counter_ns() - t0))
 
-    has_hook = hasattr(Session, "_write_cycle") and hasattr(Session, "_receive")
+        def _send(self, *args, **kwargs):  # a frame handed to the bus (udp: ~90 us a datagram here)
+            t0 = time.perf_counter_ns()
+            try:
+                return super()._send(*args, **kwargs)
+            finally:
+                self.receive_ns.append((self.k, time.perf_counter_ns() - t0))
+
+    has_hook = all(hasattr(Session, name) for name in ("_write_cycle", "_receive", "_send"))
     return TimedSession, has_hook
 
 
@@ -318,10 +327,14 @@ def check_log_records(log_path: Path, result) -> dict:
     out["_lateness"] = lat
     out["_compute_running"] = comp[running] if running.any() else comp
 
-    def host_work(receive_by_k: dict) -> list:
-        """compute_ns minus the time blocked in _receive: the cycle's own CPU work."""
+    def host_work(bus_io: list) -> list:
+        """compute_ns minus the time in bus I/O (reading and waiting for the answers, sending the
+        frames): the cycle's own work."""
+        io_by_k: dict = {}
+        for kk, ns in bus_io:
+            io_by_k[kk] = io_by_k.get(kk, 0) + ns
         sel = running if running.any() else np.ones(len(k), bool)
-        return [int(c - receive_by_k.get(int(kk), 0)) for kk, c in zip(k[sel], comp[sel])]
+        return [int(c - io_by_k.get(int(kk), 0)) for kk, c in zip(k[sel], comp[sel])]
 
     out["_host_work_running"] = host_work
     return out
@@ -409,7 +422,7 @@ def session_benchmark(interface: str, controller: str = "proposed", duration_s: 
     records = check_log_records(log_path, result)
     lat = records.pop("_lateness")
     comp = records.pop("_compute_running")
-    host_work = records.pop("_host_work_running")(dict(session.receive_ns)) if has_hook else []
+    host_work = records.pop("_host_work_running")(session.receive_ns) if has_hook else []
     log_cost = session.log_cost_ns if has_hook else []
     out = {
         "interface": interface,
@@ -427,6 +440,8 @@ def session_benchmark(interface: str, controller: str = "proposed", duration_s: 
     }
     if floor.get("median_us") and out["compute"].get("median_us") is not None:
         out["compute_over_floor_median"] = out["compute"]["median_us"] / floor["median_us"]
+        if out["host_work"].get("median_us") is not None:
+            out["host_work_over_floor_median"] = out["host_work"]["median_us"] / floor["median_us"]
     if log_cost:
         lc = _stats_us(log_cost)
         work = out["compute"].get("median_us", 0) + lc["median_us"]
@@ -589,10 +604,13 @@ def render_report(report: dict) -> str:
                      f"{r['skipped_periods']} skipped; {r['reason']}")
         lines.append(row("wake lateness", s["wake_lateness"]))
         lines.append(row("compute per cycle (running)", s["compute"]))
-        lines.append(row("  of which host work (no waiting)", s.get("host_work")))
+        lines.append(row("  of which host work (no bus I/O)", s.get("host_work")))
         lines.append(row("bus I/O floor (same frames)", s["floor"]) + f"   missed {s['floor'].get('missed_window')}")
         if "compute_over_floor_median" in s:
-            lines.append(f"  {'compute / floor (median)':<34} {s['compute_over_floor_median']:.2f}")
+            ratio = f"  {'compute / floor (median)':<34} {s['compute_over_floor_median']:.2f}"
+            if "host_work_over_floor_median" in s:
+                ratio += f"; host work / floor {s['host_work_over_floor_median']:.2f}"
+            lines.append(ratio)
         lc = s.get("log_cost", {})
         if "median_us" in lc:
             lines.append(row("logging cost per cycle", lc, ("median_us", "mean_us", "p99_us")) +

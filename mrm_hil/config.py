@@ -118,6 +118,11 @@ class JointConfig(_Model):
     position_max_rad: float = math.pi
     speed_limit_rad_s: PositiveFloat = 3.0
     command_timeout_s: Annotated[float, Field(gt=0, le=1.0)] = 0.02
+    # module firmware: after this long without a command (lost frames, a stalled host) the module
+    # adds link-side viscous damping to the last torque until commands return or the timeout trips,
+    # so that a torque meant for a moving arm does not keep accelerating it (0: no damping)
+    silence_damping_after_s: Annotated[float, Field(gt=0, le=1.0)] = 0.003
+    silence_damping_nm_s_per_rad: NonNegativeFloat = 10.0
     drive: DriveConfig = DriveConfig()
     friction: FrictionConfig = FrictionConfig()
 
@@ -252,7 +257,8 @@ class Profile(_Model):
         data = self.model_dump(mode="json")
         part = {k: data[k] for k in ("arm", "emulator")}
         # supervision settings of a joint (timeouts, limits) do not change what a calibration measured
-        supervision = ("command_timeout_s", "position_min_rad", "position_max_rad", "speed_limit_rad_s")
+        supervision = ("command_timeout_s", "position_min_rad", "position_max_rad", "speed_limit_rad_s",
+                       "silence_damping_after_s", "silence_damping_nm_s_per_rad")
         part["joints"] = [{k: v for k, v in j.items() if k not in supervision} for j in data["joints"]]
         part["emulator"] = {k: v for k, v in data["emulator"].items() if k != "faults"}
         return hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()[:16]

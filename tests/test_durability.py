@@ -94,7 +94,8 @@ def test_modules_brake_and_drop_torque_when_the_host_stops_sending(mrm2):
     while t < t_stop + timeout_ns + engage_ns + 200 * period:  # the host is gone: no more frames
         t += period
         arm.advance_to(t)
-        samples.append((t - t_stop, [m.applied_torque() for m in arm.modules], list(arm.plant.brake_engaged),
+        thd = arm.plant.theta_m_d_rad_s
+        samples.append((t - t_stop, [m.applied_torque(thd[i], t) for i, m in enumerate(arm.modules)], list(arm.plant.brake_engaged),
                         np.abs(arm.plant.qd_rad_s).max()))
     torque_off_at = next(dt for dt, tau, _, _ in samples if all(v == 0.0 for v in tau))
     braked_at = next(dt for dt, _, brk, _ in samples if all(brk))
@@ -105,3 +106,29 @@ def test_modules_brake_and_drop_torque_when_the_host_stops_sending(mrm2):
     assert np.max(np.abs(np.array(arm.plant.q_rad) - q_before)) < 0.01
     assert max(s[3] for s in samples) < 0.2
     assert samples[-1][3] < 0.02
+
+
+def test_a_silent_host_gets_damping_then_the_timeout_even_inside_one_long_advance(mrm2):
+    """Module firmware while commands are missing: the last torque plus link-side damping from
+    silence_damping_after_s (a torque meant for a moving arm must not keep accelerating it), and
+    the command timeout applies within one long advance (the lock-step emulator crossing periods
+    the host skipped), not only at its end."""
+    profile = mrm2.with_overrides(human={"present": False})
+    arm = EmulatedArm(profile, seed=1)
+    period = profile.period_ns
+    t = 0
+    enable = [codec.encode_control(n, codec.ControlCommand.ENABLE, 0, n) for n in (1, 2)]
+    for c in enable:
+        arm.handle(*_frame(c), t)
+    frame, _ = codec.encode_torque_command([0.0, 0.2], [True, True], 1)  # spins the elbow up
+    arm.handle(*_frame(frame), t)
+    m = arm.modules[1]
+    assert m.applied_torque(50.0, t + period) == pytest.approx(0.2)  # within the silence window
+    damping = profile.joints[1].silence_damping_nm_s_per_rad / profile.joints[1].gear_ratio ** 2
+    late = t + int(profile.joints[1].silence_damping_after_s * 1e9) + period
+    assert m.applied_torque(50.0, late) == pytest.approx(0.2 - damping * 50.0)
+    timeout_ns = int(profile.joints[1].command_timeout_s * 1e9)
+    arm.advance_to(t + timeout_ns + 50 * period)  # one call across the whole silence
+    assert all(mod.state is codec.ModuleState.FAULT and mod.command_timeout for mod in arm.modules)
+    # the elbow was driven for the timeout only (20 ms), then braked: it never got fast
+    assert abs(arm.plant.qd_rad_s[1]) < 0.2

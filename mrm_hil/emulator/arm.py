@@ -45,6 +45,8 @@ BUS_FRAMES_PER_S_AT_1MBIT = 7400  # worst-case 8-byte frames (135 bits) at 1 Mbi
 class _Module:
     node_id: int
     timeout_ns: int
+    silence_ns: int  # command silence after which the module damps (silence_damping_after_s)
+    silence_damping: float  # motor side, N*m*s/rad of theta_m_d (link-side damping / gamma^2)
     limit_nm: float
     counts_per_rev: int
     link_bits: int
@@ -66,10 +68,14 @@ class _Module:
     last_status_key: tuple = ()
     held_frames: list = field(default_factory=list)
 
-    def applied_torque(self) -> float:
-        if self.state is ModuleState.ENABLED and self.enable_bit:
-            return self.torque_nm
-        return 0.0
+    def applied_torque(self, theta_m_d_rad_s: float, now_ns: int) -> float:
+        if self.state is not ModuleState.ENABLED or not self.enable_bit:
+            return 0.0
+        tau = self.torque_nm
+        if self.silence_damping > 0.0 and self.last_cmd_ns is not None and now_ns - self.last_cmd_ns > self.silence_ns:
+            tau -= self.silence_damping * theta_m_d_rad_s
+            tau = max(-self.limit_nm, min(self.limit_nm, tau))
+        return tau
 
     def fail(self, code: int) -> None:
         self.state = ModuleState.FAULT
@@ -97,6 +103,8 @@ class EmulatedArm:
             _Module(
                 node_id=j.node_id,
                 timeout_ns=int(j.command_timeout_s * 1e9),
+                silence_ns=int(j.silence_damping_after_s * 1e9),
+                silence_damping=j.silence_damping_nm_s_per_rad / (j.gear_ratio * j.gear_ratio),
                 limit_nm=j.torque_limit_nm,
                 counts_per_rev=j.motor_encoder_counts_per_rev,
                 link_bits=j.link_encoder_bits,
@@ -360,7 +368,14 @@ class EmulatedArm:
 
     # ---------------------------------------------------------------- physics
     def advance_to(self, t_ns: int) -> None:
-        """Integrate the plant up to t_ns in whole sub-steps, applying module timeouts and faults."""
+        """Integrate the plant up to t_ns in whole sub-steps, applying module timeouts, silence
+        damping and faults at least once a period (a long advance, e.g. over periods the host
+        skipped, is not one constant torque)."""
+        while t_ns - self.t_ns > self.period_ns:
+            self._advance_once(self.t_ns + self.period_ns)
+        self._advance_once(t_ns)
+
+    def _advance_once(self, t_ns: int) -> None:
         t_s = self.t_ns * 1e-9
         for i, m in enumerate(self.modules):
             for _, f in self._faults_of(FaultKind.module_fault, i, t_s) if self.faults else ():
@@ -376,7 +391,8 @@ class EmulatedArm:
         steps = (t_ns - self.t_ns) // self._substep_ns
         if steps <= 0:
             return
-        torques = [m.applied_torque() for m in self.modules]
+        thd = self.plant.theta_m_d_rad_s
+        torques = [m.applied_torque(thd[i], self.t_ns) for i, m in enumerate(self.modules)]
         brakes = [m.brake_engaged_cmd for m in self.modules]
         self._last_applied = torques
         self.plant.advance(steps * self._substep_ns * 1e-9, torques, brakes)
