@@ -174,6 +174,7 @@ class Session:
         self._fresh_t_ns: int | None = None  # arrival of the last set of new samples of every joint
         self._blackout_ns = 0  # time since the set before it (a period: nothing lost), 0 if none now
         self._resync_ns = int(profile.control.resync_gap_s * 1e9) if profile.control.resync_gap_s > 0 else None
+        self._resync_max_gap = max(1, round(profile.control.resync_gap_s / self.dt_s))
         self._sample_t: list[int | None] = [None] * self.n  # arrival of each joint's last accepted sample
         self._vel_t: list[int | None] = [None] * self.n  # ... and of the one the velocity filters last saw
         self._vel_last: list[tuple[float, float] | None] = [None] * self.n
@@ -893,6 +894,11 @@ class Session:
     def _control_input(self) -> ControlInput:
         # the time since the controller last ran: one period, or more after skipped periods
         gap = 1 if self._last_control_k is None else max(1, self.k - self._last_control_k)
+        if self._resync_ns is not None and gap > self._resync_max_gap:
+            # a blackout longer than resync_gap_s is not integrated: the first samples after it
+            # are from before it, and the controller re-anchors at the measured state when new
+            # ones arrive (a step over the whole 80 ms left the reference 0.03-0.13 rad off)
+            gap = 1
         return ControlInput(
             period_index=self.k,
             dt_s=gap * self.dt_s,
@@ -913,6 +919,9 @@ class Session:
             and self._blackout_ns > self._resync_ns
             and hasattr(controller, "resync")
         ):
+            # re-anchored at the measured state, the controller's step is one period: the
+            # blackout's time is not integrated
+            inp = inp._replace(dt_s=self.dt_s)
             controller.resync(inp)
             self._event("warning", "runtime", f"controller re-anchored at the measured state after a {self._blackout_ns / 1e6:.0f} ms blackout")
         self._last_control_k = self.k

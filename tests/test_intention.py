@@ -60,6 +60,47 @@ def test_differentiator_ramp_slope_and_wrap():
     assert w.update(-math.pi + 0.001) == pytest.approx(2.0, rel=1e-6)  # 0.002 rad in 1 ms across the wrap
 
 
+def test_a_step_over_two_periods_equals_two_steps_of_one():
+    """set_dt gives the exact discretization of the longer step (a skipped period): with the input
+    held, one step of 2*dt lands where two steps of dt do, so a filter stepped over the time that
+    really passed keeps time."""
+    one, two = CriticalFilter2(30.0, DT), CriticalFilter2(30.0, DT)
+    lp1, lp2 = LowPassVector(2, 8.0, DT), LowPassVector(2, 8.0, DT)
+    for f in (one, two):
+        f.reset(0.2, -0.5)
+    for x in (1.0, -0.3, 0.7):
+        one.update(x)
+        a = one.update(x)
+        lp1.update((x, 2 * x))
+        a_lp = lp1.update((x, 2 * x))
+        two.set_dt(2 * DT)
+        lp2.set_dt(2 * DT)
+        b = two.update(x)
+        b_lp = lp2.update((x, 2 * x))
+        two.set_dt(DT)
+        lp2.set_dt(DT)
+        assert b == pytest.approx(a, rel=1e-12, abs=1e-12)
+        assert b_lp == pytest.approx(a_lp, rel=1e-12)
+
+
+def test_the_reference_keeps_time_across_skipped_periods():
+    """IntentionReference.update(dt_s=2*dt) once follows the same trajectory as two updates of dt
+    with the same input (to the first order the adaptation's step is exact too)."""
+    ref_each, ref_skip = IntentionReference(GEOM, dt_s=DT), IntentionReference(GEOM, dt_s=DT)
+    for r in (ref_each, ref_skip):
+        r.reset(START)
+        r.set_alpha(0.0)  # the RBF step is forward Euler; the filters are exact
+    z = kinematics.forward_kinematics(GEOM, START)
+    for k in range(200):
+        f = (3.0 * math.sin(k * 0.02), -1.0)
+        ref_each.update(f, z, (0.0, 0.0))
+        a = ref_each.update(f, z, (0.0, 0.0))
+        b = ref_skip.update(f, z, (0.0, 0.0), dt_s=2 * DT)
+        assert b.f_filtered == pytest.approx(a.f_filtered, rel=1e-9, abs=1e-12)
+        assert b.q_hat == pytest.approx(a.q_hat, abs=1e-12)
+    assert ref_skip.dt_s == 2 * DT
+
+
 def test_filters_reject_bad_dt():
     with pytest.raises(ValueError):
         LowPass1(5.0, 0.0)

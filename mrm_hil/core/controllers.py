@@ -327,10 +327,8 @@ class _InteractionBase(Controller):
 
     def _reset_common(self, inp: ControlInput) -> None:
         alpha = self.reference.estimator.alpha  # keep a gain set by set_alpha across resets
-        if inp.dt_s != self.dt_s:
-            # filter coefficients follow the period given at reset (updates assume it stays)
-            self.dt_s = float(inp.dt_s)
-            self.reference = IntentionReference(self.geometry, self.intention_params, self.dt_s)
+        self.dt_s = float(inp.dt_s)
+        self.reference.set_dt(self.dt_s)
         self.reference.reset(inp.q_rad)
         self.reference.set_alpha(alpha)
         self.torque_estimator.reset(inp.torsion_rad)
@@ -358,7 +356,7 @@ class _InteractionBase(Controller):
         tau = self.torque_estimator.update(inp.torsion_rad)
         fs = self._sensor_force(inp)
         z, jac, zd = kinematics.pose_jacobian_velocity(self.geometry, q, qd)
-        ref = self.reference.update(fs, z, zd, not any(self._sat_prev))
+        ref = self.reference.update(fs, z, zd, not any(self._sat_prev), inp.dt_s)
         tdb = self._static(q, qd) if static_feedforward else (0.0,) * n
         return tau, fs, jac, z, ref, tdb
 
@@ -538,7 +536,7 @@ class ProposedController(_InteractionBase):
         f_raw = dls_transpose(jac, text, gn.dls_damping_m, gn.dls_manipulability_threshold_m2)
 
         # --- intention -> reference (frozen while a torque saturates)
-        ref = self.reference.update(f_raw, z, zd, not (True in self._sat_prev))
+        ref = self.reference.update(f_raw, z, zd, not (True in self._sat_prev), dt)
         f, z_hd_hat, _, qh, qhd, qhdd = ref
 
         # --- force dead zone with norm saturation

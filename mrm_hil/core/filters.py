@@ -2,7 +2,8 @@
 
 Every filter is a small class holding its state; ``update(x)`` advances it by one period and
 returns the new output; ``reset(...)`` puts it back to a known state. Coefficients are computed
-once in the constructor, so the hot path is a few float multiplications.
+in the constructor, and again by ``set_dt`` when a step covers another time (a skipped period),
+so the hot path is a few float multiplications.
 
 * :class:`LowPass1` - first-order low-pass, the exact (step-invariant) discretization of
   ``1/(tau*s + 1)``: ``y_k = y_{k-1} + a*(x_k - y_{k-1})`` with ``a = 1 - exp(-2*pi*f_c*dt)``.
@@ -92,6 +93,11 @@ class LowPass1:
         self.a = 1.0 - lowpass_coefficient(cutoff_hz, dt_s)
         self.y = float(initial)
 
+    def set_dt(self, dt_s: float) -> None:
+        """The period of the following updates (the state is kept)."""
+        self.dt_s = _check_dt(dt_s)
+        self.a = 1.0 - lowpass_coefficient(self.cutoff_hz, dt_s)
+
     def reset(self, value: float = 0.0) -> None:
         self.y = float(value)
 
@@ -108,13 +114,18 @@ class LowPass1:
 class LowPassVector:
     """n independent :class:`LowPass1` channels with the same cut-off; tuples in and out."""
 
-    __slots__ = ("n", "a", "y")
+    __slots__ = ("n", "cutoff_hz", "a", "y")
 
     def __init__(self, n: int, cutoff_hz: float | None, dt_s: float, initial: Sequence[float] | None = None):
         self.n = int(n)
+        self.cutoff_hz = cutoff_hz
         self.a = 1.0 - lowpass_coefficient(cutoff_hz, dt_s)
         self.y = [0.0] * self.n
         self.reset(initial)
+
+    def set_dt(self, dt_s: float) -> None:
+        """The period of the following updates (the state is kept)."""
+        self.a = 1.0 - lowpass_coefficient(self.cutoff_hz, dt_s)
 
     def reset(self, values: Sequence[float] | None = None) -> None:
         if values is None:
@@ -157,6 +168,18 @@ class CriticalFilter2:
         if not (w > 0.0 and math.isfinite(w)):
             raise ValueError(f"omega_rad_s must be positive, got {omega_rad_s!r}")
         self.omega = w
+        self._w2 = w * w
+        self._2w = 2.0 * w
+        self.set_dt(h)
+        self.y = float(initial)
+        self.yd = 0.0
+        self.ydd = 0.0
+
+    def set_dt(self, dt_s: float) -> None:
+        """The period of the following updates (the state is kept): the exact discretization
+        for that step, so a filter stepped over the time that really passed stays on time."""
+        self.dt_s = h = _check_dt(dt_s)
+        w = self.omega
         e = math.exp(-w * h)
         self._a11 = e * (1.0 + w * h)
         self._a12 = e * h
@@ -164,11 +187,6 @@ class CriticalFilter2:
         self._a22 = e * (1.0 - w * h)
         self._b1 = 1.0 - e * (1.0 + w * h)
         self._b2 = w * w * h * e
-        self._w2 = w * w
-        self._2w = 2.0 * w
-        self.y = float(initial)
-        self.yd = 0.0
-        self.ydd = 0.0
 
     def reset(self, value: float = 0.0, derivative: float = 0.0) -> None:
         self.y = float(value)
@@ -194,6 +212,10 @@ class CriticalFilter2Vector:
         self.n = int(n)
         self._f = [CriticalFilter2(omega_rad_s, dt_s) for _ in range(self.n)]
         self.reset(initial)
+
+    def set_dt(self, dt_s: float) -> None:
+        for f in self._f:
+            f.set_dt(dt_s)
 
     def reset(self, values: Sequence[float] | None = None, derivatives: Sequence[float] | None = None) -> None:
         for i, f in enumerate(self._f):

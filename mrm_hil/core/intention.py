@@ -388,7 +388,23 @@ class IntentionReference:
     def set_alpha(self, alpha_m_per_n_s: float, alpha_rot_rad_per_nm_s: float | None = None) -> None:
         self.estimator.set_alpha(alpha_m_per_n_s, alpha_rot_rad_per_nm_s)
 
-    def update(self, f_ext: Sequence[float], z: Sequence[float], z_dot: Sequence[float], learn: bool = True) -> IntentionOutput:
+    def set_dt(self, dt_s: float) -> None:
+        """The time the following updates cover (the states are kept)."""
+        self.dt_s = float(dt_s)
+        self.force_filter.set_dt(self.dt_s)
+        if self.input_filter is not None:
+            self.input_filter.set_dt(self.dt_s)
+        self.ref_filter.set_dt(self.dt_s)
+
+    def update(self, f_ext: Sequence[float], z: Sequence[float], z_dot: Sequence[float], learn: bool = True,
+               dt_s: float | None = None) -> IntentionOutput:
+        """One step; dt_s, when given, is the time since the last update (more than the period
+        after skipped periods): the filters and the adaptation step over the time that really
+        passed, so that the reference keeps time with the human. A reference stepped by one period
+        for two that passed lagged the hand, and its q_hat_dd fed back into f_ext through the
+        model inertia (METHOD.md 9.4): 20 % skipped periods drove the arm to the speed limit."""
+        if dt_s is not None and dt_s != self.dt_s:
+            self.set_dt(dt_s)
         ff = self.force_filter.update(f_ext)
         fin = None if self.input_filter is None else self.input_filter.update(f_ext)
         zh = self.estimator.update(ff, z, z_dot, self.dt_s, learn, fin)
