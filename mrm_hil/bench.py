@@ -520,10 +520,29 @@ def lockstep_speed(profile_name: str, controller: str, duration_s: float = 3.0, 
         "speedup_median": statistics.median(speedups),
         "speedup_runs": speedups,
         "wall_per_cycle_us_median": statistics.median(per_cycle_us),
+        "python_reference_us": python_reference_us(),
     }
 
 
 # ============================================================================== driver
+def _reference_step(x: float, v: float) -> tuple[float, float]:
+    return x + 1e-3 * v, v - 1e-3 * (x + 0.1 * v)
+
+
+def python_reference_us(repeats: int = 31) -> float:
+    """Median time of a fixed pure-Python workload (1,000 small function calls on floats and
+    tuples, the kind of code the cycle is made of). The VMs this runs on differ from day to day
+    by 2-3x in this figure; figures of different runs compare after dividing by it."""
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter_ns()
+        x, v = 1.0, 0.0
+        for _ in range(1000):
+            x, v = _reference_step(x, v)
+        samples.append(time.perf_counter_ns() - t0)
+    return statistics.median(samples) / 1e3
+
+
 def machine_info() -> dict:
     try:
         load = os.getloadavg()
@@ -532,7 +551,8 @@ def machine_info() -> dict:
     from mrm_hil.realtime import describe_realtime
 
     return {"cpus": os.cpu_count(), "loadavg": load, "python": sys.version.split()[0],
-            "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "realtime": describe_realtime()}
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "realtime": describe_realtime(),
+            "python_reference_us": python_reference_us()}
 
 
 def run_benchmark(duration_s: float = 4.0, buses=("virtual", "udp_multicast"), controller: str = "proposed",
@@ -581,6 +601,10 @@ def run_benchmark(duration_s: float = 4.0, buses=("virtual", "udp_multicast"), c
 def render_report(report: dict) -> str:
     lines = [f"mrm-hil bench {report.get('version', '')}  (load before {report['machine_before'].get('loadavg')}, "
              f"after {report.get('machine_after', {}).get('loadavg')}; {report['machine_before'].get('cpus')} CPUs)"]
+    ref = [report.get(m, {}).get("python_reference_us") for m in ("machine_before", "machine_after")]
+    if ref[0] is not None:
+        lines.append(f"pure-Python reference workload (bench.python_reference_us): {ref[0]:.0f} us before, "
+                     f"{ref[1] or float('nan'):.0f} us after (compare runs of different days by it)")
 
     def row(label: str, d: dict | None, keys=("median_us", "p90_us", "p99_us", "max_us")) -> str:
         if not d or "error" in d:
