@@ -386,13 +386,17 @@ def _finish_emulator(proc) -> dict:
 
 
 def session_benchmark(interface: str, controller: str = "proposed", duration_s: float = 4.0, profile_name: str = "mrm2-vm",
-                      port: int = 47610, tmp: Path | None = None, truth: bool = False, seed: int = 1) -> dict:
-    """A real-time session on the bus, its compute and logging cost, its records, its floor."""
+                      port: int = 47610, tmp: Path | None = None, truth: bool = False, seed: int = 1,
+                      rate_hz: float | None = None) -> dict:
+    """A real-time session on the bus, its compute and logging cost, its records, its floor;
+    rate_hz overrides the profile's control rate (host and emulator process)."""
     from mrm_hil.realtime import RealtimeOptions
     from mrm_hil.runtime import SessionOptions
 
     tmpdir = tmp or Path(tempfile.mkdtemp(prefix="mrm-bench-"))
     profile = load_profile(profile_name)
+    if rate_hz is not None:
+        profile = profile.with_overrides(control={"rate_hz": rate_hz})
     n, sensor = profile.n_joints, profile.emulator.force_sensor.present
     if interface == "virtual":
         channel = f"bench-session-{os.getpid()}"
@@ -405,7 +409,8 @@ def session_benchmark(interface: str, controller: str = "proposed", duration_s: 
     emu = None
     truth_path = tmpdir / f"truth-{interface}.mcap" if truth else None
     if interface != "virtual":
-        emu, _ = _start_emulator(profile_name, bus, duration_s + 30, truth_path)
+        rate = () if rate_hz is None else ("--rate", f"{rate_hz:g}")
+        emu, _ = _start_emulator(profile_name, bus, duration_s + 30, truth_path, rate)
     TimedSession, has_hook = _timed_session_class()
     log_path = tmpdir / f"session-{interface}.mcap"
     options = SessionOptions(controller=controller, duration_s=duration_s, bus=bus, log_path=log_path, seed=seed,
@@ -427,6 +432,7 @@ def session_benchmark(interface: str, controller: str = "proposed", duration_s: 
     out = {
         "interface": interface,
         "profile": profile_name,
+        "rate_hz": profile.control.rate_hz,
         "controller": controller,
         "joints": n,
         "result": {"state": result.state.value, "exit_code": result.exit_code, "reason": result.reason,
@@ -557,7 +563,7 @@ def machine_info() -> dict:
 
 def run_benchmark(duration_s: float = 4.0, buses=("virtual", "udp_multicast"), controller: str = "proposed",
                   lockstep_s: float = 3.0, wake_cycles: int = 3000, soak_s: float = 0.0, soak_profile: str = "mrm2-vm",
-                  port: int = 47610, soak_controller: str | None = None, progress: Callable[[str], None] = lambda line: None) -> dict:
+                  port: int = 47610, soak_controller: str | None = None, soak_rate_hz: float | None = None, progress: Callable[[str], None] = lambda line: None) -> dict:
     from mrm_hil import __version__
 
     report: dict = {"benchmark": "mrm-hil bench", "version": __version__, "machine_before": machine_info()}
@@ -590,7 +596,7 @@ def run_benchmark(duration_s: float = 4.0, buses=("virtual", "udp_multicast"), c
             report["soak"] = part(
                 f"soak {soak_s:g} s udp_multicast",
                 lambda: session_benchmark("udp_multicast", soak_controller or controller, soak_s, soak_profile, port=port + 50, tmp=Path(tmp),
-                                          truth=True),
+                                          truth=True, rate_hz=soak_rate_hz),
             )
             report["soak"].pop("log_path", None)
     report["machine_after"] = machine_info()
@@ -624,7 +630,7 @@ def render_report(report: dict) -> str:
             lines.append(f"  error: {s['error']}")
             return
         r = s["result"]
-        lines.append(f"  {s['profile']} / {s['controller']}: {r['state']} (exit {r['exit_code']}), {r['cycles']} cycles, "
+        lines.append(f"  {s['profile']} / {s['controller']} at {s.get('rate_hz', 0):g} Hz: {r['state']} (exit {r['exit_code']}), {r['cycles']} cycles, "
                      f"{r['skipped_periods']} skipped; {r['reason']}")
         lines.append(row("wake lateness", s["wake_lateness"]))
         lines.append(row("compute per cycle (running)", s["compute"]))

@@ -67,6 +67,7 @@ def run(
     profile: str = typer.Argument(..., help="Profile path or shipped name (mrm2, mrm3)."),
     controller: Optional[str] = typer.Option(None, "--controller", "-c", help="proposed | drc | dismc | pd"),
     duration: Optional[float] = typer.Option(None, "--duration", "-d", help="Run time in s (after enabling)."),
+    rate: Optional[float] = typer.Option(None, "--rate", help="Control rate in Hz (default: the profile's control.rate_hz)."),
     lockstep: bool = typer.Option(False, "--lockstep/--realtime", help="Deterministic lock-step or real time."),
     bus: Optional[str] = typer.Option(None, "--bus", help="INTERFACE[:CHANNEL], e.g. udp_multicast or socketcan:can0."),
     emulate: Optional[bool] = typer.Option(None, "--emulate/--no-emulate", help="Start the in-process emulator."),
@@ -90,6 +91,8 @@ def run(
     from mrm_hil.runtime import Session, SessionOptions
 
     prof = load_profile(profile)
+    if rate is not None:
+        prof = prof.with_overrides(control={"rate_hz": rate})
     if controller is not None and controller not in ("proposed", "drc", "dismc", "pd"):
         raise ConfigError(f"--controller {controller!r}: choose proposed, drc, dismc or pd")
     if duration is not None and not duration > 0:

@@ -27,6 +27,7 @@ def register(app: typer.Typer) -> None:
         truth: Optional[Path] = typer.Option(None, "--truth", help="Write ground truth (/truth, /events) to this MCAP file."),
         seed: int = typer.Option(0, "--seed", help="Seeds the human, the sensor noise and fault timing."),
         duration: Optional[float] = typer.Option(None, "--duration", "-d", help="Stop after S seconds (default: until Ctrl-C)."),
+        rate: Optional[float] = typer.Option(None, "--rate", help="Control rate in Hz the modules expect (as the host's --rate)."),
         no_human: bool = typer.Option(False, "--no-human", help="No human at the hand."),
         timer_slack: bool = typer.Option(False, "--timer-slack", help="Timer slack 1 ns."),
         cpu: Optional[int] = typer.Option(None, "--cpu", min=0, help="Pin to this CPU."),
@@ -42,6 +43,8 @@ def register(app: typer.Typer) -> None:
         from mrm_hil.realtime import RealtimeOptions
 
         prof = load_profile(profile)
+        if rate is not None:
+            prof = prof.with_overrides(control={"rate_hz": rate})
         if duration is not None and not duration > 0:
             raise ConfigError(f"--duration {duration}: must be > 0")
         faults = tuple(parse_fault(f) for f in fault)
@@ -72,6 +75,7 @@ def register(app: typer.Typer) -> None:
         soak: float = typer.Option(0.0, "--soak", help="Also run a SOAK-second udp_multicast session against an emulator process (e.g. 60)."),
         soak_profile: str = typer.Option("mrm2-vm", "--soak-profile", help="Profile of the soak session."),
         soak_controller: Optional[str] = typer.Option(None, "--soak-controller", help="Controller of the soak (default: --controller)."),
+        soak_rate: Optional[float] = typer.Option(None, "--soak-rate", help="Control rate of the soak in Hz (default: the profile's)."),
         port: int = typer.Option(47610, "--port", help="First UDP port the benchmark uses (loopback multicast)."),
         out: Optional[Path] = typer.Option(None, "--out", help="Also append the JSON line to this file."),
     ) -> None:
@@ -92,7 +96,7 @@ def register(app: typer.Typer) -> None:
         report = run_benchmark(
             duration_s=duration, buses=names, controller=controller, lockstep_s=lockstep_s,
             wake_cycles=wake_cycles, soak_s=soak, soak_profile=soak_profile, port=port, soak_controller=soak_controller,
-            progress=lambda line: print(f"bench: {line}", file=sys.stderr, flush=True),
+            soak_rate_hz=soak_rate, progress=lambda line: print(f"bench: {line}", file=sys.stderr, flush=True),
         )
         line = json.dumps(report, allow_nan=False, default=str)
         typer.echo(line)

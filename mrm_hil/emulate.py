@@ -27,6 +27,8 @@ host has started: counter 0 where a later one was due). Per session:
   (before its first heartbeat fixes the origin) is held back and written once the origin is known.
 - --fault SPEC: `at=` counts from the host session's start (as `run --fault` does in-process);
   each session gets the faults afresh.
+- the human starts its handshake at the host's time 0 (as in-process), from where the hand is, and
+  holds the hand still between sessions: the host homes an arm nobody is pulling.
 """
 
 from __future__ import annotations
@@ -325,6 +327,7 @@ class Emulator:
         self.arm = EmulatedArm(self.profile, opts.seed, opts.faults, human=opts.human)
         # faults count from the host session's start: none is live before a host appears
         self.arm.faults = ()
+        self.arm.hold_human()  # until a host session starts it (_start_session)
         self.arm.advance_to(0)
         if opts.truth_path is not None:
             self._open_writer(1)
@@ -450,18 +453,25 @@ class Emulator:
                 _reset_fault_state(self.arm)
         self._delay.clear()
         self._next_truth_ns = now
+        # the human starts its handshake with the host's session (in-process it starts at time 0
+        # too) and waits between sessions: one already shaking the braked arm loaded and rang the
+        # drives while the host homed them, and the torque estimate kept that offset for the
+        # session (measured: torsion off by 2.2e-4 rad, estimated force 2 N for a true 16 N)
+        self.arm.start_human(s.first_frame_emu_ns)
         if self._writer is None and self.options.truth_path is not None:
             self._open_writer(s.index)
         s.truth_path = self._writer_path
         self._say(f"host session {s.index} started")
 
     def _aligned(self, s: HostSession, now: int) -> None:
+        self.arm.start_human(s.offset_ns, from_here=False)  # the host's time 0, now known
         if self.options.faults:
             # faults count from the host's time 0 (it may have run before its first heartbeat came)
             self.arm.faults = shift_faults(self.options.faults, s.offset_ns * 1e-9)
         self._event(s, "info", f"host session {s.index}: host time 0 found at emulator time {s.offset_ns} ns", now)
 
     def _end_session(self, s: HostSession, why: str) -> None:
+        self.arm.hold_human()
         self._event(s, "info", f"host session {s.index} ended: {why}", s.last_frame_emu_ns)
         if s.offset_ns is None and self._delay:
             self._warnings.append(f"host session {s.index}: no HOST_HEARTBEAT seen, its truth is not written")

@@ -31,6 +31,17 @@ def test_run_lockstep_then_inspect_json(tmp_path):
     assert len(m["tracking_rms_rad"]) == 2 and m["force_peak_n"] > 0
 
 
+def test_run_at_another_rate(tmp_path):
+    """--rate overrides the profile's control rate: 0.5 s at 500 Hz is 250 running cycles of 2 ms."""
+    log = tmp_path / "r500.mcap"
+    result = runner.invoke(app, ["run", "mrm2", "--controller", "pd", "--lockstep", "--rate", "500", "--duration", "0.5",
+                                 "--log", str(log), "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(runner.invoke(app, ["inspect", str(log), "--json"]).stdout)
+    assert report["period_ns"] == 2_000_000
+    assert 250 <= report["cycles"] < 250 + 200  # + discovery, homing, enabling, stop
+
+
 @pytest.mark.parametrize("name, joints, sensor_load_max", [("mrm2", 2, 0.70), ("mrm3", 3, 0.70)])
 def test_busload_on_shipped_profiles(name, joints, sensor_load_max):
     result = runner.invoke(app, ["busload", name])
@@ -55,6 +66,8 @@ def test_profile_check_prints_the_resolved_profile():
         (["run", "mrm2", "--lockstep", "--controller", "mpc"], 2, "--controller 'mpc'"),
         (["run", "mrm2", "--lockstep", "--fault", "meteor"], 2, "unknown kind 'meteor'"),
         (["run", "mrm2", "--lockstep", "--duration", "-1"], 2, "--duration"),
+        (["run", "mrm2", "--lockstep", "--rate", "5"], 2, "control.rate_hz"),
+        (["emulate", "mrm2", "--bus", "udp_multicast", "--rate", "nan"], 2, "control.rate_hz"),
         (["inspect", "missing.mcap"], 5, "no such log file"),
         (["profile", "check", "nope.toml"], 2, "no such file"),
     ],

@@ -166,6 +166,7 @@ def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path):
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         _wait_ready(emu)
+        time.sleep(1.5)  # the emulator runs before a host comes, as a user's would (its human waits)
         run = subprocess.run(
             _cli("run", "mrm2-vm", "--bus", bus, "--controller", "pd", "--duration", "2", "--log", str(log), "--json",
                  "--no-live"),
@@ -205,6 +206,13 @@ def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path):
     j = np.clip(np.searchsorted(tt, sample_times_ns(cyc)[running], side="right") - 1, 0, len(tt) - 1)
     q_true = np.asarray(t.columns(topics.TOPIC_TRUTH)["q_rad"])[j]
     assert np.median(np.abs(np.asarray(cyc["q_rad"])[running] - q_true)) < 0.005
+    # homing found the true motor-to-link offset: the human started with the host's session, not
+    # with the emulator process (one already shaking the braked arm loaded the drives while they
+    # were homed: measured torsion off by 2.2e-4 rad, ~4 N·m of torque estimate, for the session)
+    tr = t.columns(topics.TOPIC_TRUTH)
+    assert np.max(np.abs(np.asarray(tr["f_h_n"])[tt < 100 * MS])) < 1.0
+    torsion_true = (np.asarray(tr["theta_m_rad"]) / 100.0 - np.asarray(tr["q_rad"]))[j]
+    assert np.median(np.abs(np.asarray(cyc["torsion_rad"])[running] - torsion_true), axis=0).max() < 3e-5
 
 
 def test_emulate_cli_rejects_bad_input():

@@ -485,6 +485,31 @@ def test_braking_a_spinning_rotor_stays_finite_and_the_hysteresis_bounded(speed_
 
 
 # ------------------------------------------------------------------ human
+def test_a_human_started_later_follows_the_same_trajectory_shifted_and_waits_before():
+    """start_human(t0): the handshake of a human started at t0 is the one started at 0, shifted;
+    before t0 it rests at z0 (an emulator process waits for its host with the human holding)."""
+    from mrm_hil.config import load_profile
+    from mrm_hil.emulator.arm import EmulatedArm
+
+    z0 = (0.3, -0.1)
+    a = make_human(7, z0)
+    late = replace(a, t_origin_s=2.5).as_array()
+    for tau in (0.0, 0.4, 1.3, 4.0):
+        assert intention(2.5 + tau, late) == pytest.approx(intention(tau, a.as_array()), abs=1e-12)
+    assert intention(1.0, late) == pytest.approx(z0, abs=0.0)
+    # the emulated arm's human holds while it waits: the braked arm stays in its equilibrium
+    arm = EmulatedArm(load_profile("mrm2"), 0)
+    arm.hold_human()
+    torsion0 = np.subtract(np.divide(arm.plant.theta_m_rad, 100.0), arm.plant.q_rad)
+    arm.advance_to(3_000_000_000)
+    assert max(abs(v) for v in arm.plant.f_h_n) < 1e-9
+    torsion = np.subtract(np.divide(arm.plant.theta_m_rad, 100.0), arm.plant.q_rad)
+    assert np.abs(torsion - torsion0).max() < 1e-9
+    arm.start_human(3_000_000_000)
+    arm.advance_to(3_500_000_000)
+    assert 0.0 < max(abs(v) for v in arm.plant.f_h_n) < 2.0  # ramping in from rest
+
+
 def test_human_is_seeded_closed_form_and_follows_eq26():
     z0 = (0.3, -0.1)
     a = make_human(7, z0)

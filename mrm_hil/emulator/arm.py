@@ -39,6 +39,8 @@ _LIMITED = int(StatusFlag.TORQUE_LIMITED)
 PROTOCOL_VERSION = 1
 BABBLE_ID = 0x001  # wins arbitration against every frame of the protocol
 BUS_FRAMES_PER_S_AT_1MBIT = 7400  # worst-case 8-byte frames (135 bits) at 1 Mbit/s
+# A human time origin no session reaches (1e9 s): a waiting human (finite, so its sines stay finite)
+HUMAN_WAITING_ORIGIN_S = 1e9
 
 
 @dataclass
@@ -365,6 +367,20 @@ class EmulatedArm:
             out.extend((BABBLE_ID, bytes([0xFF] * 8)) for _ in range(min(per_cycle, 40)))
         self.frames_out += len(out)
         return out
+
+    # ---------------------------------------------------------------- human
+    def start_human(self, t_ns: int, from_here: bool = True) -> None:
+        """The human starts its handshake at plant time t_ns (a host session's time 0), from the
+        hand's present position (from_here) or from where it last started."""
+        if self.human is None:
+            return
+        z0 = self.plant.z[:2] if from_here else None
+        self.plant.start_human(t_ns * 1e-9, z0)
+
+    def hold_human(self) -> None:
+        """The human holds the hand where it is and waits (no host session is running)."""
+        if self.human is not None:
+            self.plant.start_human(HUMAN_WAITING_ORIGIN_S, self.plant.z[:2])
 
     # ---------------------------------------------------------------- physics
     def advance_to(self, t_ns: int) -> None:

@@ -27,7 +27,7 @@ from numba import njit
 
 __all__ = [
     "HumanParams", "make_human", "intention", "impedance", "time_terms", "limb_force", "human_force",
-    "HUMAN_PARAM_COUNT",
+    "HUMAN_PARAM_COUNT", "HUMAN_X0", "HUMAN_Y0", "HUMAN_T0",
 ]
 
 
@@ -57,6 +57,10 @@ class HumanParams:
     phase_drift_phase_rad: float = 0.0
     z0_x_m: float = 0.0
     z0_y_m: float = 0.0
+    # The human's time 0 on the plant's clock: before it the intention rests at z0. An emulator
+    # process that runs before a host appears starts its human with each host session, so that
+    # nobody shakes a braked arm while it is homed.
+    t_origin_s: float = 0.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -82,9 +86,10 @@ class HumanParams:
 HUMAN_PARAM_COUNT = len(fields(HumanParams)) + 3
 
 # Indices into the parameter array (field order of HumanParams).
-_G, _C, _GV, _GF, _GP, _CV, _CF, _CP, _A, _F, _DIR, _RAMP, _AD, _ADF, _ADP, _PD, _PDF, _PDP, _X0, _Y0 = range(20)
-_COS_DIR, _SIN_DIR, _SIN_PDP = range(20, 23)
-assert HUMAN_PARAM_COUNT == 23
+_G, _C, _GV, _GF, _GP, _CV, _CF, _CP, _A, _F, _DIR, _RAMP, _AD, _ADF, _ADP, _PD, _PDF, _PDP, _X0, _Y0, _T0 = range(21)
+_COS_DIR, _SIN_DIR, _SIN_PDP = range(21, 24)
+assert HUMAN_PARAM_COUNT == 24
+HUMAN_X0, HUMAN_Y0, HUMAN_T0 = _X0, _Y0, _T0  # what Plant.start_human sets
 
 
 def make_human(
@@ -155,6 +160,7 @@ def _ramp(t: float, ramp_s: float) -> float:
 def intention(t: float, pa) -> tuple:
     """Hidden intention z_Hd(t) = (x, y) in m; pa is HumanParams.as_array()."""
     two_pi = 2.0 * math.pi
+    t = t - pa[_T0]
     amp = pa[_A] * (1.0 + pa[_AD] * math.sin(two_pi * pa[_ADF] * t + pa[_ADP]))
     # The phase drift is zero at t = 0, so every seed starts the oscillation in the same phase.
     ph = two_pi * pa[_F] * t + pa[_PD] * (math.sin(two_pi * pa[_PDF] * t + pa[_PDP]) - pa[_SIN_PDP])
@@ -166,6 +172,7 @@ def intention(t: float, pa) -> tuple:
 def impedance(t: float, pa) -> tuple:
     """(G_H in N/m, C_H in N·s/m) at time t."""
     two_pi = 2.0 * math.pi
+    t = t - pa[_T0]
     g = pa[_G] * (1.0 + pa[_GV] * math.sin(two_pi * pa[_GF] * t + pa[_GP]))
     c = pa[_C] * (1.0 + pa[_CV] * math.sin(two_pi * pa[_CF] * t + pa[_CP]))
     return (g, c)

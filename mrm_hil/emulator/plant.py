@@ -80,6 +80,7 @@ class preallocates every array once.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, fields
 
@@ -89,7 +90,9 @@ from numba import njit
 from mrm_hil.core import compliance, kinematics
 from mrm_hil.core.compliance import DriveParams
 from mrm_hil.core.kinematics import ArmGeometry
-from mrm_hil.emulator.human import HUMAN_PARAM_COUNT, HumanParams, human_force, intention, limb_force, time_terms
+from mrm_hil.emulator.human import (
+    HUMAN_PARAM_COUNT, HUMAN_T0, HUMAN_X0, HUMAN_Y0, HumanParams, human_force, intention, limb_force, time_terms,
+)
 
 __all__ = ["PlantParams", "Plant", "default_plant_params", "DEFAULT_DRIVE"]
 
@@ -791,6 +794,21 @@ class Plant:
             brk[i] = 1.0 if brake_engage[i] else 0.0
         _advance(float(duration_s), tau, brk, self._x, self._t, self._jp, self._gp, self._hp, self._aux,
                  self._out, self._fh, self._mm, self._am, self._bv, self._wk, self._stages, self._htab)
+        self._snapshot()
+
+    def start_human(self, t_origin_s: float, z0=None) -> None:
+        """Restart the human's trajectory at plant time t_origin_s, from hand position z0 = (x, y)
+        (default: where it started): before that time the intention rests at z0."""
+        if self.human is None:
+            return
+        changes = {"t_origin_s": float(t_origin_s)}
+        if z0 is not None:
+            changes.update(z0_x_m=float(z0[0]), z0_y_m=float(z0[1]))
+        self.human = dataclasses.replace(self.human, **changes)
+        self._hp[HUMAN_T0] = self.human.t_origin_s
+        self._hp[HUMAN_X0] = self.human.z0_x_m
+        self._hp[HUMAN_Y0] = self.human.z0_y_m
+        self._evaluate()
         self._snapshot()
 
     def _evaluate(self) -> None:
