@@ -183,6 +183,7 @@ class Session:
         self._prev_k = -1  # the period index of the cycle executed before this one
         self._bus_fault_reason: str | None = None
         self._last_control_k: int | None = None
+        self.stale_cycles = 0  # running cycles without a new sample of any joint (the command is held)
         self._lateness_max_ns = 0
         self._compute_max_ns = 0
         self.f_sensor_fresh = False
@@ -844,6 +845,18 @@ class Session:
         if self.state is SessionState.holding:
             self._command_from(self._hold, enable=True)
             return
+        if self._last_output is not None and not any(self.feedback_ok):
+            # Nothing new from any joint (lost or late answers, a stalled bus or module): the
+            # controller does not step on a state it has seen; the last command goes out again,
+            # and its next step covers the time that passed (or it re-anchors after resync_gap_s).
+            # Stepping on stale samples wound it up: its reference moved on while the measured
+            # arm stood still, and a 30 ms feedback blackout ended at the speed limit. Past
+            # resync_gap_s the held command becomes the gravity hold at the last measured pose:
+            # a saturated command held for 50 ms of blackout threw the arm at 1.6 rad/s.
+            self.stale_cycles += 1
+            if self._last_control_k is not None and (self.k - self._last_control_k) > self._resync_max_gap:
+                self.u_next = self._safe_command()
+            return
         self._command_from(self.controller, enable=True)
 
     def _begin_stop(self, final: SessionState, exit_code: int, reason: str) -> None:
@@ -1012,6 +1025,7 @@ class Session:
             "implausible_samples": [j.implausible_total for j in c.joints],
             "torque_saturated_cycles": [j.saturated_total for j in c.joints],
             "nonfinite_outputs": c.nonfinite_total,
+            "command_held_cycles": self.stale_cycles,
             "loop_wall_s": getattr(self, "loop_wall_s", None),
             "max_estimated_force_n": self.max_force_n,
         }

@@ -139,3 +139,24 @@ def test_the_proposed_controller_stays_stable_when_a_third_of_the_periods_are_sk
     assert 0.25 < np.mean(np.diff(k) == 2) < 0.35  # the plan really skipped
     err = np.asarray(cyc["q_rad"])[running] - np.asarray(cyc["q_hat_rad"])[running]
     assert float(np.sqrt(np.mean(err[1000:] ** 2))) < 2e-3
+
+
+def test_a_feedback_blackout_holds_the_command_instead_of_winding_the_controller_up(tmp_path, channel):
+    """No new sample of any joint for 40 ms, three times (lost answers: a bus or module stall).
+    The controller does not step on the samples it has seen; the last command goes out again and it
+    re-anchors when samples return. Measured when it stepped on stale samples: its reference moved
+    on while the measured arm stood still, and a 30 ms blackout ended at the 3 rad/s speed limit."""
+    from mrm_hil.config import load_profile
+
+    faults = tuple(parse_fault(f"drop-feedback:at={at},joint={j},count=40") for at in (2.0, 3.5, 5.0) for j in (1, 2))
+    profile = load_profile("mrm2-vm").with_overrides(bus={"channel": channel})
+    path = tmp_path / "blackout.mcap"
+    session = Session(profile, SessionOptions(controller="proposed", duration_s=6, lockstep=True, seed=1, faults=faults,
+                                              log_path=path))
+    result = session.run()
+    assert result.exit_code == 0, result.reason
+    assert 3 * 39 <= session.stale_cycles <= 3 * 41
+    cyc = open_log(path).columns(topics.TOPIC_CYCLE)
+    running = np.asarray(cyc["state"]) == SessionState.running.value
+    err = np.asarray(cyc["q_rad"])[running] - np.asarray(cyc["q_hat_rad"])[running]
+    assert float(np.nanmax(np.abs(err))) < 0.01
