@@ -433,7 +433,7 @@ def _fig_timing(s: _Session, out: Path, r: PlotResult) -> None:
         ax_lat.set_title(f"Wake lateness: {_stats_text(lat)}{_below_text(lat)}", fontsize=9, loc="left")
     ax_comp, ax_over = axes
     _hist(ax_comp, comp, period_us)
-    ax_comp.set_xlabel("compute time per cycle (µs): wake-up to command sent and logged")
+    ax_comp.set_xlabel("compute time per cycle (µs): wake-up to command sent (lock-step: and answered)")
     title = f"Compute time: {_stats_text(comp)}{_below_text(comp)}"
     if lockstep:
         title += "\n(real CPU time, also in lock-step; a lock-step log has no wall-clock wake lateness, so none is drawn)"
