@@ -183,7 +183,7 @@ class Session:
         self._prev_k = -1  # the period index of the cycle executed before this one
         self._bus_fault_reason: str | None = None
         self._last_control_k: int | None = None
-        self.stale_cycles = 0  # running cycles without a new sample of any joint (the command is held)
+        self.command_held_cycles = 0  # running cycles without a new sample of any joint (the command is held)
         self._lateness_max_ns = 0
         self._compute_max_ns = 0
         self.f_sensor_fresh = False
@@ -853,7 +853,7 @@ class Session:
             # arm stood still, and a 30 ms feedback blackout ended at the speed limit. Past
             # resync_gap_s the held command becomes the gravity hold at the last measured pose:
             # a saturated command held for 50 ms of blackout threw the arm at 1.6 rad/s.
-            self.stale_cycles += 1
+            self.command_held_cycles += 1
             if self._last_control_k is not None and (self.k - self._last_control_k) > self._resync_max_gap:
                 self.u_next = self._safe_command()
             return
@@ -1025,7 +1025,7 @@ class Session:
             "implausible_samples": [j.implausible_total for j in c.joints],
             "torque_saturated_cycles": [j.saturated_total for j in c.joints],
             "nonfinite_outputs": c.nonfinite_total,
-            "command_held_cycles": self.stale_cycles,
+            "command_held_cycles": self.command_held_cycles,
             "loop_wall_s": getattr(self, "loop_wall_s", None),
             "max_estimated_force_n": self.max_force_n,
         }
