@@ -27,7 +27,7 @@ from numba import njit
 
 __all__ = [
     "HumanParams", "make_human", "intention", "impedance", "time_terms", "limb_force", "human_force",
-    "HUMAN_PARAM_COUNT", "HUMAN_X0", "HUMAN_Y0", "HUMAN_T0",
+    "HUMAN_PARAM_COUNT",
 ]
 
 
@@ -89,7 +89,6 @@ HUMAN_PARAM_COUNT = len(fields(HumanParams)) + 3
 _G, _C, _GV, _GF, _GP, _CV, _CF, _CP, _A, _F, _DIR, _RAMP, _AD, _ADF, _ADP, _PD, _PDF, _PDP, _X0, _Y0, _T0 = range(21)
 _COS_DIR, _SIN_DIR, _SIN_PDP = range(21, 24)
 assert HUMAN_PARAM_COUNT == 24
-HUMAN_X0, HUMAN_Y0, HUMAN_T0 = _X0, _Y0, _T0  # what Plant.start_human sets
 
 
 def make_human(

@@ -80,9 +80,8 @@ class preallocates every array once.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 from numba import njit
@@ -90,9 +89,7 @@ from numba import njit
 from mrm_hil.core import compliance, kinematics
 from mrm_hil.core.compliance import DriveParams
 from mrm_hil.core.kinematics import ArmGeometry
-from mrm_hil.emulator.human import (
-    HUMAN_PARAM_COUNT, HUMAN_T0, HUMAN_X0, HUMAN_Y0, HumanParams, human_force, intention, limb_force, time_terms,
-)
+from mrm_hil.emulator.human import HUMAN_PARAM_COUNT, HumanParams, human_force, intention, limb_force, time_terms
 
 __all__ = ["PlantParams", "Plant", "default_plant_params", "DEFAULT_DRIVE"]
 
@@ -804,10 +801,8 @@ class Plant:
         changes = {"t_origin_s": float(t_origin_s)}
         if z0 is not None:
             changes.update(z0_x_m=float(z0[0]), z0_y_m=float(z0[1]))
-        self.human = dataclasses.replace(self.human, **changes)
-        self._hp[HUMAN_T0] = self.human.t_origin_s
-        self._hp[HUMAN_X0] = self.human.z0_x_m
-        self._hp[HUMAN_Y0] = self.human.z0_y_m
+        self.human = replace(self.human, **changes)
+        self._hp = self.human.as_array()
         self._evaluate()
         self._snapshot()
 
