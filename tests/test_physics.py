@@ -153,6 +153,16 @@ def test_inverse_kinematics_round_trip(n):
     q = (2 * math.pi + 0.3,) + (0.5,) * (n - 1)
     q_ik = kinematics.inverse_kinematics(geom, kinematics.forward_kinematics(geom, q), q)
     np.testing.assert_allclose(q_ik, q, atol=1e-9)
+    if n == 3:
+        # out of reach: the wrist lands on the boundary along its bearing, the orientation is kept
+        reach = sum(geom.link_length_m[:2])
+        q_ik = kinematics.inverse_kinematics(geom, (3 * reach, 0.0, 0.4), (0.1, 0.5, -0.2))
+        x, y, phi = kinematics.forward_kinematics(geom, q_ik)
+        assert phi == pytest.approx(0.4, abs=1e-12)
+        wrist = (x - geom.link_length_m[2] * math.cos(phi), y - geom.link_length_m[2] * math.sin(phi))
+        assert math.hypot(*wrist) == pytest.approx(reach, rel=1e-9)
+        target_wrist = (3 * reach - geom.link_length_m[2] * math.cos(0.4), -geom.link_length_m[2] * math.sin(0.4))
+        assert math.atan2(wrist[1], wrist[0]) == pytest.approx(math.atan2(target_wrist[1], target_wrist[0]), abs=1e-9)
 
 
 def test_solve_small_and_damped_transpose_solve():

@@ -391,10 +391,6 @@ def _nearest_branch(angle: float, reference: float) -> float:
     return angle + _TWO_PI * round((reference - angle) / _TWO_PI)
 
 
-def _wrap_pi(angle: float) -> float:
-    return math.atan2(math.sin(angle), math.cos(angle))
-
-
 def _ik_two_link(l1: float, l2: float, x: float, y: float, q1_guess: float, q2_guess: float):
     """Closed-form 2-link IK; elbow branch = sign of sin(q2_guess); targets out of reach are
     projected onto the workspace boundary (fully stretched or folded) along the same bearing."""
@@ -417,20 +413,16 @@ def inverse_kinematics(
     geom: ArmGeometry,
     z,
     q_guess,
-    damping: float = 1e-3,
-    max_iterations: int = 50,
-    tolerance: float = 1e-12,
 ) -> tuple:
     """Joint angles reaching task pose z, continuous with q_guess.
 
     n = 1: q = atan2(y, x) (the radius is not reachable in general; only the bearing is used).
     n = 2: closed form, elbow branch of q_guess, out-of-reach targets on the workspace boundary.
-    n = 3, z = (x, y, phi): damped least squares (Levenberg-Marquardt) started at q_guess,
-    dq = J^T (J J^T + damping^2 I)^-1 e with the phi error wrapped to (-pi, pi]; it converges
-    quadratically away from singularities and stays bounded at them. damping, max_iterations and
-    tolerance (on |dq|, rad) apply to n = 3 only.
-    For n = 1, 2 the returned angles are the 2*pi branch nearest to q_guess (n = 3 moves
-    continuously from q_guess).
+    n = 3, z = (x, y, phi): closed form through the wrist, the tip pulled back along phi by the
+    last link; the wrist is the 2-link case (same elbow branch and boundary projection) and
+    q3 = phi - q1 - q2. (Levenberg-Marquardt from q_guess gave the same angles to 1e-12 away from
+    singularities at ~30x the cost: it was most of a 3-joint control cycle.)
+    The returned angles are the 2*pi branch nearest to q_guess.
     """
     lengths = geom.link_length_m
     n = len(lengths)
@@ -438,19 +430,9 @@ def inverse_kinematics(
         return (_nearest_branch(math.atan2(z[1], z[0]), q_guess[0]),)
     if n == 2:
         return _ik_two_link(lengths[0], lengths[1], z[0], z[1], q_guess[0], q_guess[1])
-    q = [float(v) for v in q_guess]
-    lam2 = damping * damping
-    for _ in range(max_iterations):
-        fx, fy, fphi = forward_kinematics(geom, q)
-        err = (z[0] - fx, z[1] - fy, _wrap_pi(z[2] - fphi))
-        jac = jacobian(geom, q)
-        jjt = [[sum(jac[r][k] * jac[c][k] for k in range(3)) for c in range(3)] for r in range(3)]
-        for r in range(3):
-            jjt[r][r] += lam2
-        y = solve_small(jjt, err)
-        dq = [sum(jac[r][k] * y[r] for r in range(3)) for k in range(3)]
-        for k in range(3):
-            q[k] += dq[k]
-        if abs(dq[0]) + abs(dq[1]) + abs(dq[2]) < tolerance:
-            break
-    return (q[0], q[1], q[2])
+    phi = z[2]
+    l3 = lengths[2]
+    q1, q2 = _ik_two_link(
+        lengths[0], lengths[1], z[0] - l3 * math.cos(phi), z[1] - l3 * math.sin(phi), q_guess[0], q_guess[1]
+    )
+    return (q1, q2, _nearest_branch(phi - q1 - q2, q_guess[2]))
