@@ -38,7 +38,7 @@ def synthetic_cycle(k: int, rng: random.Random) -> list[tuple[str, int, tuple]]:
     q = tuple(round(0.3 * math.sin(k / (400 + 100 * j)) / 1.5e-5) * 1.5e-5 for j in range(2))
     th = tuple(round(100 * qi / 3.8e-4) * 3.8e-4 for qi in q)
     cyc = (
-        k, t, 1000 + rng.randrange(60_000), 70_000 + rng.randrange(30_000), 0, "RUNNING",
+        k, t, t - MS + rng.randrange(200_000), 1000 + rng.randrange(60_000), 70_000 + rng.randrange(30_000), 0, "RUNNING",
         q,
         tuple(rng.gauss(0, 0.01) for _ in range(2)),
         th,
