@@ -387,9 +387,10 @@ def _finish_emulator(proc) -> dict:
 
 def session_benchmark(interface: str, controller: str = "proposed", duration_s: float = 4.0, profile_name: str = "mrm2-vm",
                       port: int = 47610, tmp: Path | None = None, truth: bool = False, seed: int = 1,
-                      rate_hz: float | None = None) -> dict:
+                      rate_hz: float | None = None, spin_window_s: float | None = None) -> dict:
     """A real-time session on the bus, its compute and logging cost, its records, its floor;
-    rate_hz overrides the profile's control rate (host and emulator process)."""
+    rate_hz overrides the profile's control rate (host and emulator process), spin_window_s the
+    loop's spin window (>= the period: it never sleeps)."""
     from mrm_hil.realtime import RealtimeOptions
     from mrm_hil.runtime import SessionOptions
 
@@ -397,6 +398,8 @@ def session_benchmark(interface: str, controller: str = "proposed", duration_s: 
     profile = load_profile(profile_name)
     if rate_hz is not None:
         profile = profile.with_overrides(control={"rate_hz": rate_hz})
+    if spin_window_s is not None:
+        profile = profile.with_overrides(control={"spin_window_s": spin_window_s})
     n, sensor = profile.n_joints, profile.emulator.force_sensor.present
     if interface == "virtual":
         channel = f"bench-session-{os.getpid()}"
@@ -433,6 +436,7 @@ def session_benchmark(interface: str, controller: str = "proposed", duration_s: 
         "interface": interface,
         "profile": profile_name,
         "rate_hz": profile.control.rate_hz,
+        "spin_window_s": profile.control.spin_window_s,
         "controller": controller,
         "joints": n,
         "result": {"state": result.state.value, "exit_code": result.exit_code, "reason": result.reason,
@@ -563,7 +567,8 @@ def machine_info() -> dict:
 
 def run_benchmark(duration_s: float = 4.0, buses=("virtual", "udp_multicast"), controller: str = "proposed",
                   lockstep_s: float = 3.0, wake_cycles: int = 3000, soak_s: float = 0.0, soak_profile: str = "mrm2-vm",
-                  port: int = 47610, soak_controller: str | None = None, soak_rate_hz: float | None = None, progress: Callable[[str], None] = lambda line: None) -> dict:
+                  port: int = 47610, soak_controller: str | None = None, soak_rate_hz: float | None = None,
+                  spin_window_s: float | None = None, progress: Callable[[str], None] = lambda line: None) -> dict:
     from mrm_hil import __version__
 
     report: dict = {"benchmark": "mrm-hil bench", "version": __version__, "machine_before": machine_info()}
@@ -584,7 +589,8 @@ def run_benchmark(duration_s: float = 4.0, buses=("virtual", "udp_multicast"), c
         for i, bus in enumerate(buses):
             report["sessions"][bus] = part(
                 f"{bus} session {duration_s:g} s",
-                lambda bus=bus, i=i: session_benchmark(bus, controller, duration_s, port=port + 10 * i, tmp=Path(tmp)),
+                lambda bus=bus, i=i: session_benchmark(bus, controller, duration_s, port=port + 10 * i, tmp=Path(tmp),
+                                                         spin_window_s=spin_window_s),
             )
             report["sessions"][bus].pop("log_path", None)
         if lockstep_s > 0:
@@ -596,7 +602,7 @@ def run_benchmark(duration_s: float = 4.0, buses=("virtual", "udp_multicast"), c
             report["soak"] = part(
                 f"soak {soak_s:g} s udp_multicast",
                 lambda: session_benchmark("udp_multicast", soak_controller or controller, soak_s, soak_profile, port=port + 50, tmp=Path(tmp),
-                                          truth=True, rate_hz=soak_rate_hz),
+                                          truth=True, rate_hz=soak_rate_hz, spin_window_s=spin_window_s),
             )
             report["soak"].pop("log_path", None)
     report["machine_after"] = machine_info()
@@ -630,7 +636,9 @@ def render_report(report: dict) -> str:
             lines.append(f"  error: {s['error']}")
             return
         r = s["result"]
-        lines.append(f"  {s['profile']} / {s['controller']} at {s.get('rate_hz', 0):g} Hz: {r['state']} (exit {r['exit_code']}), {r['cycles']} cycles, "
+        spin = s.get("spin_window_s")
+        spin_text = "" if spin is None else f", spin window {spin * 1e6:g} us"
+        lines.append(f"  {s['profile']} / {s['controller']} at {s.get('rate_hz', 0):g} Hz{spin_text}: {r['state']} (exit {r['exit_code']}), {r['cycles']} cycles, "
                      f"{r['skipped_periods']} skipped; {r['reason']}")
         lines.append(row("wake lateness", s["wake_lateness"]))
         lines.append(row("compute per cycle (running)", s["compute"]))

@@ -68,6 +68,10 @@ def run(
     controller: Optional[str] = typer.Option(None, "--controller", "-c", help="proposed | drc | dismc | pd"),
     duration: Optional[float] = typer.Option(None, "--duration", "-d", help="Run time in s (after enabling)."),
     rate: Optional[float] = typer.Option(None, "--rate", help="Control rate in Hz (default: the profile's control.rate_hz)."),
+    spin_window: Optional[float] = typer.Option(
+        None, "--spin-window", help="Seconds the loop spins before each deadline instead of sleeping (default: the "
+        "profile's control.spin_window_s; >= the period: it never sleeps, see README 'Real time').",
+    ),
     lockstep: bool = typer.Option(False, "--lockstep/--realtime", help="Deterministic lock-step or real time."),
     bus: Optional[str] = typer.Option(None, "--bus", help="INTERFACE[:CHANNEL], e.g. udp_multicast or socketcan:can0."),
     emulate: Optional[bool] = typer.Option(None, "--emulate/--no-emulate", help="Start the in-process emulator."),
@@ -93,6 +97,8 @@ def run(
     prof = load_profile(profile)
     if rate is not None:
         prof = prof.with_overrides(control={"rate_hz": rate})
+    if spin_window is not None:
+        prof = prof.with_overrides(control={"spin_window_s": spin_window})
     if controller is not None and controller not in ("proposed", "drc", "dismc", "pd"):
         raise ConfigError(f"--controller {controller!r}: choose proposed, drc, dismc or pd")
     if duration is not None and not duration > 0:

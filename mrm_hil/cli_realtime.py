@@ -76,6 +76,7 @@ def register(app: typer.Typer) -> None:
         soak_profile: str = typer.Option("mrm2-vm", "--soak-profile", help="Profile of the soak session."),
         soak_controller: Optional[str] = typer.Option(None, "--soak-controller", help="Controller of the soak (default: --controller)."),
         soak_rate: Optional[float] = typer.Option(None, "--soak-rate", help="Control rate of the soak in Hz (default: the profile's)."),
+        spin_window: Optional[float] = typer.Option(None, "--spin-window", help="Spin window of the sessions in s (default: the profile's; >= the period: never sleep)."),
         port: int = typer.Option(47610, "--port", help="First UDP port the benchmark uses (loopback multicast)."),
         out: Optional[Path] = typer.Option(None, "--out", help="Also append the JSON line to this file."),
     ) -> None:
@@ -96,7 +97,7 @@ def register(app: typer.Typer) -> None:
         report = run_benchmark(
             duration_s=duration, buses=names, controller=controller, lockstep_s=lockstep_s,
             wake_cycles=wake_cycles, soak_s=soak, soak_profile=soak_profile, port=port, soak_controller=soak_controller,
-            soak_rate_hz=soak_rate, progress=lambda line: print(f"bench: {line}", file=sys.stderr, flush=True),
+            soak_rate_hz=soak_rate, spin_window_s=spin_window, progress=lambda line: print(f"bench: {line}", file=sys.stderr, flush=True),
         )
         line = json.dumps(report, allow_nan=False, default=str)
         typer.echo(line)

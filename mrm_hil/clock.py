@@ -2,7 +2,9 @@
 
 Two clocks share one interface:
 - RealTimeClock: absolute deadlines on CLOCK_MONOTONIC; sleeps until a spin window before the
-  deadline, then spins, because time.sleep alone wakes ~50-100 us late on these VMs.
+  deadline, then spins, because time.sleep alone wakes ~50-100 us late on these VMs. A spin
+  window of a whole period or more never sleeps: the loop keeps its CPU busy (a dedicated core),
+  which on these VMs halves the compute of every cycle.
 - SteppedClock: lock-step; time moves only when the scheduler waits for the next deadline, so a
   run depends on nothing but its inputs. Tests inject late wake-ups through `lateness_ns`.
 """
@@ -24,6 +26,9 @@ class Clock(Protocol):
     def is_realtime(self) -> bool: ...
 
 
+_PURE_SPIN_NS = 20_000  # the end of the spin window: no syscalls
+
+
 class RealTimeClock:
     """Session time = CLOCK_MONOTONIC minus the session's start, in ns."""
 
@@ -33,6 +38,7 @@ class RealTimeClock:
         if spin_window_ns < 0:
             raise ValueError("spin_window_ns must be >= 0")
         self.spin_window_ns = spin_window_ns
+        self.yield_gil = False  # set when another thread of this process needs the GIL meanwhile
         self._origin_ns = time.monotonic_ns()
 
     def restart(self) -> None:
@@ -48,7 +54,15 @@ class RealTimeClock:
         now = time.monotonic_ns()
         if now < sleep_until:
             time.sleep((sleep_until - now) * 1e-9)
-        # Spin the last stretch: a syscall-free busy wait has sub-microsecond wake precision.
+        # Busy the rest of the way, syscall-free for sub-microsecond wake precision: on these VMs
+        # a vCPU that idled ran the next cycle's work ~2x slower (README, "Real time"). With
+        # yield_gil (an emulator thread in this process), sleep(0) hands it the GIL until the
+        # last stretch: a pure spin keeps it for up to the 5 ms switch interval. (sleep(0) is a
+        # scheduling point: without another thread it only let other processes in, 5x the skips.)
+        if self.yield_gil:
+            yield_until = target - _PURE_SPIN_NS
+            while (now := time.monotonic_ns()) < yield_until:
+                time.sleep(0)
         while (now := time.monotonic_ns()) < target:
             pass
         return now - self._origin_ns

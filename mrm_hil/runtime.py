@@ -299,6 +299,7 @@ class Session:
                 target=self._emu.run, args=(self.clock.now_ns, self._emu_stop), name="emulator", daemon=True
             )
             self._emu_thread.start()
+            self.clock.yield_gil = True  # the emulator thread answers while the loop waits
 
     def _open_log(self) -> None:
         path = self.options.log_path

@@ -47,6 +47,35 @@ def test_real_time_clock_never_wakes_early_and_keeps_absolute_deadlines():
         RealTimeClock(-1)
 
 
+def test_spin_window_of_a_period_never_sleeps_and_yields_the_gil_only_when_asked(monkeypatch):
+    # A window >= the period keeps the CPU busy (no sleep with a positive time); sleep(0), a
+    # scheduling point, only with yield_gil (an in-process emulator thread needs the GIL).
+    import mrm_hil.clock as clock_module
+
+    calls = []
+    real_sleep = time.sleep
+
+    def recording_sleep(seconds):
+        calls.append(seconds)
+        real_sleep(seconds)
+
+    monkeypatch.setattr(clock_module.time, "sleep", recording_sleep)
+    busy = RealTimeClock(5 * MS)
+    start = busy.now_ns() // MS + 1
+    for k in range(start, start + 5):
+        assert busy.wait_until(k * MS) >= k * MS
+    assert calls == []
+    busy.yield_gil = True
+    for k in range(start + 5, start + 10):
+        assert busy.wait_until(k * MS) >= k * MS
+    assert calls and set(calls) == {0}
+    calls.clear()
+    sleeper = RealTimeClock(200_000)
+    t = sleeper.now_ns() + 3 * MS
+    assert sleeper.wait_until(t) >= t
+    assert any(c > 0 for c in calls)
+
+
 # ------------------------------------------------------------------------ overrun policy
 def _late(start_s: float, count: int, late_periods: int = 3):
     """Lateness callable: the wake-ups of `count` cycles from start_s come late_periods late."""
