@@ -1316,6 +1316,11 @@ def _child_main() -> None:
         _send_quietly(result, ("error", f"log {spec.path}: writer process failed: {type(e).__name__}: {e}"))
         raise
     _send_quietly(result, ("done", summary))
+    # The file is finished and closed, the summary sent: leave without the interpreter's
+    # teardown (~30 ms with protobuf loaded), which every session's close waited for.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def _writer_loop(sink: _Sink, fd: int, consumed: Any, parent_pid: int) -> LogSummary:
