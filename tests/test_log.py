@@ -403,7 +403,7 @@ def test_block_mode_writes_everything(tmp_path):
     assert summary.dropped_records == 0
     assert summary.total_written == total
     assert w._proc.returncode == 0  # the writer process left cleanly once the file was finished
-    assert open_log(path).topic_counts()["/cycle"] == 3000
+    assert open_log(path).topic_counts["/cycle"] == 3000
 
 
 # ---------------------------------------------------------------------------- crashes
