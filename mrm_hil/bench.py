@@ -506,7 +506,7 @@ def lockstep_speed(profile_name: str, controller: str, duration_s: float = 3.0, 
     from mrm_hil.runtime import Session, SessionOptions
 
     profile = load_profile(profile_name).with_overrides(bus={"channel": f"bench-{profile_name}-{controller}"})
-    speedups, per_cycle_us = [], []
+    speedups, per_cycle_us, loop_speedups = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         # one short warm-up run: numba's cache, imports, the writer process's first start
         Session(profile, SessionOptions(controller=controller, duration_s=0.2, lockstep=True, seed=1)).run()
@@ -522,6 +522,9 @@ def lockstep_speed(profile_name: str, controller: str, duration_s: float = 3.0, 
             simulated = result.cycles * profile.period_ns * 1e-9
             speedups.append(simulated / wall)
             per_cycle_us.append(wall / result.cycles * 1e6)
+            # the loop alone: without the set-up (writer process start, emulator and controller
+            # build, ~0.1 s) and the log's close, which a 3 s run does not amortize
+            loop_speedups.append(simulated / session.loop_wall_s)
     return {
         "profile": profile_name,
         "controller": controller,
@@ -529,6 +532,7 @@ def lockstep_speed(profile_name: str, controller: str, duration_s: float = 3.0, 
         "zero_copy_bus": zero_copy,
         "speedup_median": statistics.median(speedups),
         "speedup_runs": speedups,
+        "loop_speedup_median": statistics.median(loop_speedups),
         "wall_per_cycle_us_median": statistics.median(per_cycle_us),
         "python_reference_us": python_reference_us(),
     }
@@ -681,7 +685,8 @@ def render_report(report: dict) -> str:
             lines.append(f"lock-step {name}: error: {ls['error']}")
         else:
             lines.append(f"lock-step {name}: {ls['speedup_median']:.1f}x real time (runs "
-                         + ", ".join(f"{x:.1f}" for x in ls["speedup_runs"]) + f"), {ls['wall_per_cycle_us_median']:.0f} us a cycle")
+                         + ", ".join(f"{x:.1f}" for x in ls["speedup_runs"]) + f"), {ls['wall_per_cycle_us_median']:.0f} us a cycle; "
+                         f"the loop alone (no set-up or close) {ls.get('loop_speedup_median', float('nan')):.1f}x")
     if report.get("soak"):
         session_lines("soak over udp_multicast (against an emulator process):", report["soak"])
     return "\n".join(lines)

@@ -19,6 +19,9 @@ from collections import deque
 import numpy as np
 import pytest
 
+from typer.testing import CliRunner
+
+from mrm_hil.cli import app
 from mrm_hil.clock import RealTimeClock, SteppedClock
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.log import topics
@@ -323,3 +326,28 @@ def test_a_signal_ramps_to_rest_brakes_disables_and_finishes_the_log(tmp_path, s
     # the in-process emulator's truth: the brakes hold the arm at the end
     truth = f.columns(topics.TOPIC_TRUTH)
     assert all(truth["brake_engaged"][-1])
+
+
+# ------------------------------------------------------------------------------- benchmark
+def test_bench_command_prints_one_json_line_and_a_table(tmp_path):
+    # function, not timing: every part runs and reports its figures (numbers are the bench's job)
+    out = tmp_path / "bench.jsonl"
+    result = CliRunner().invoke(
+        app,
+        ["bench", "--duration", "0.5", "--buses", "virtual", "--lockstep-s", "0.3", "--wake-cycles", "60",
+         "--spin-window", "0.005", "--out", str(out)],
+    )
+    assert result.exit_code == 0, result.output
+    lines = [line for line in result.stdout.splitlines() if line.startswith("{")]
+    assert len(lines) == 1
+    report = json.loads(lines[0])
+    assert json.loads(out.read_text()) == report
+    session = report["sessions"]["virtual"]
+    assert session["result"]["exit_code"] == 0 and session["spin_window_s"] == 0.005
+    assert session["records"]["records_lost"] == 0 and session["records"]["ok"]
+    assert session["host_work"]["median_us"] > 0 and session["floor"]["median_us"] > 0
+    for name in ("mrm2", "mrm3"):
+        ls = report["lockstep"][name]
+        assert ls["speedup_median"] > 0 and ls["loop_speedup_median"] >= ls["speedup_median"]
+    assert report["wake"]["sleep_then_spin"]["median_us"] >= 0
+    assert "lock-step mrm3:" in result.stderr and "host work" in result.stderr
