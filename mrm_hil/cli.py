@@ -70,7 +70,7 @@ def run(
     rate: Optional[float] = typer.Option(None, "--rate", help="Control rate in Hz (default: the profile's control.rate_hz)."),
     spin_window: Optional[float] = typer.Option(
         None, "--spin-window", help="Seconds the loop spins before each deadline instead of sleeping (default: the "
-        "profile's control.spin_window_s; >= the period: it never sleeps, see README 'Real time').",
+        "profile's control.spin_window_s; >= the period: it never sleeps, see README 'Busy wait').",
     ),
     lockstep: bool = typer.Option(False, "--lockstep/--realtime", help="Deterministic lock-step or real time."),
     bus: Optional[str] = typer.Option(None, "--bus", help="INTERFACE[:CHANNEL], e.g. udp_multicast or socketcan:can0."),

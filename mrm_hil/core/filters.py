@@ -88,9 +88,8 @@ class LowPass1:
     __slots__ = ("dt_s", "cutoff_hz", "a", "y")
 
     def __init__(self, cutoff_hz: float | None, dt_s: float, initial: float = 0.0):
-        self.dt_s = _check_dt(dt_s)
         self.cutoff_hz = cutoff_hz
-        self.a = 1.0 - lowpass_coefficient(cutoff_hz, dt_s)
+        self.set_dt(dt_s)
         self.y = float(initial)
 
     def set_dt(self, dt_s: float) -> None:
@@ -119,7 +118,7 @@ class LowPassVector:
     def __init__(self, n: int, cutoff_hz: float | None, dt_s: float, initial: Sequence[float] | None = None):
         self.n = int(n)
         self.cutoff_hz = cutoff_hz
-        self.a = 1.0 - lowpass_coefficient(cutoff_hz, dt_s)
+        self.set_dt(dt_s)
         self.y = [0.0] * self.n
         self.reset(initial)
 

@@ -379,8 +379,7 @@ class EmulatedArm:
 
     def hold_human(self) -> None:
         """The human holds the hand where it is and waits (no host session is running)."""
-        if self.human is not None:
-            self.plant.start_human(HUMAN_WAITING_ORIGIN_S, self.plant.z[:2])
+        self.start_human(int(HUMAN_WAITING_ORIGIN_S * 1e9))
 
     # ---------------------------------------------------------------- physics
     def advance_to(self, t_ns: int) -> None:
