@@ -341,7 +341,11 @@ class Session:
         # Lock-step must lose nothing and stay reproducible, so it waits for the writer when the
         # channel is full; real time never blocks the loop: a full channel drops and counts.
         on_full = "drop" if self.clock.is_realtime else "block"
-        self._log = LogWriter(self.log_path, record_types, metadata, attachments, on_full=on_full)
+        # Lock-step does not wait for the writer process to start (~0.1 s, a third of a 3 s
+        # session's wall time): its records queue in the pipe meanwhile. Real time waits, so that
+        # the start's CPU burst is over before the loop's first deadline.
+        self._log = LogWriter(self.log_path, record_types, metadata, attachments, on_full=on_full,
+                              wait_ready=self.clock.is_realtime)
 
     def _teardown(self) -> None:
         self._emu_stop.set()

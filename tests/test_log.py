@@ -406,6 +406,30 @@ def test_block_mode_writes_everything(tmp_path):
     assert open_log(path).topic_counts["/cycle"] == 3000
 
 
+
+def test_writer_started_without_waiting_logs_everything(tmp_path):
+    # lock-step's way: construction returns before the writer process is up; the records queue
+    # in the pipe meanwhile and none is lost
+    path = tmp_path / "nowait.mcap"
+    w = LogWriter(path, TYPES, META, on_full="block", wait_ready=False)
+    assert not w._ready  # returned before the writer process could report (it takes ~0.1 s)
+    total = write_session(w, 3000)
+    summary = w.close()
+    assert summary.dropped_records == 0 and summary.total_written == total
+    assert open_log(path).topic_counts["/cycle"] == 3000
+
+
+def test_writer_that_dies_before_it_is_ready_is_a_log_error_at_close(tmp_path):
+    path = tmp_path / "dies.mcap"
+    w = LogWriter(path, TYPES, META, on_full="block", wait_ready=False)
+    os.kill(w.writer_pid, signal.SIGKILL)  # before it could report ready
+    with pytest.raises(LogError, match="writer process"):
+        write_session(w, 200)
+        w.close()
+    with pytest.raises(LogError):
+        w.close()  # still an error, not a hang
+
+
 # ---------------------------------------------------------------------------- crashes
 
 

@@ -829,7 +829,10 @@ class LogWriter:
     max_inflight_batches: bound of the channel (batches sent, not yet written).
     on_full: "drop" (default, real time: drop the batch, count it, report it) or "block" (lock-step:
         wait for room, so that a session faster than the writer still logs every record).
-    start_timeout_s: how long construction waits for the writer process to be ready (~0.1 s).
+    start_timeout_s: how long the writer process may take to be ready (~0.1 s).
+    wait_ready: construction waits until the writer process is ready (True) or returns at once
+        (False, lock-step: records queue in the pipe while it starts on the other CPU; a writer
+        that fails at start is reported by a later write() or by close()).
 
     Thread safety: write() may be called from several threads (a deque append is atomic);
     close() blocks and must not be called from a signal handler (set a flag, close from the loop).
@@ -852,6 +855,7 @@ class LogWriter:
         max_inflight_batches: int = DEFAULT_MAX_INFLIGHT_BATCHES,
         on_full: Literal["drop", "block"] = "drop",
         start_timeout_s: float = 30.0,
+        wait_ready: bool = True,
     ) -> None:
         spec = _make_spec(
             os.path.abspath(os.fspath(path)), record_types, metadata, attachments,
@@ -891,7 +895,10 @@ class LogWriter:
         self._res_fd = -1
         self._res_buf = bytearray()
         self._proc: subprocess.Popen[bytes] | None = None
-        self._start_child(spec, start_timeout_s)
+        self._ready = False
+        self._start_timeout_s = start_timeout_s
+        self._start_deadline = time.monotonic() + start_timeout_s
+        self._start_child(spec, start_timeout_s if wait_ready else None)
         capacity = _grow_pipe(self._fd)
         os.set_blocking(self._fd, False)
         # a write into a pipe can waste up to a page per write; keep that much room spare
@@ -899,7 +906,7 @@ class LogWriter:
         self._budget = capacity - (self._max_inflight + 2) * _PAGE
         _LIVE.add(self)
 
-    def _start_child(self, spec: _Spec, timeout_s: float) -> None:
+    def _start_child(self, spec: _Spec, timeout_s: float | None) -> None:
         if not sys.executable:
             raise LogError(f"log {self.path}: no Python executable to start the writer process")
         data_r, data_w = os.pipe()
@@ -933,24 +940,37 @@ class LogWriter:
         counters.close()  # the mapping stays valid
         self._fd = data_w
         self._res_fd = res_r
-        msg = self._recv_result(timeout_s)
-        if msg is None or msg[0] != "ready":
-            if msg is None:
-                try:
-                    code = self._proc.wait(1.0)
-                except subprocess.TimeoutExpired:
-                    code = None
-                why = (
-                    f"exited with code {code} at start" if code is not None else f"not ready after {timeout_s} s"
-                )
-                err = LogError(f"log {self.path}: the writer process {why}")
-            else:
-                err = LogError(msg[1])
+        self.writer_pid: int = self._proc.pid
+        if timeout_s is None:
+            return  # ready or not is checked at each hand-over and at close (_check_ready)
+        try:
+            self._check_ready(timeout_s)
+        except LogError:
             self._kill_child()
             os.close(self._fd)
             os.close(self._res_fd)
-            raise err
-        self.writer_pid: int = self._proc.pid
+            raise
+
+    def _check_ready(self, timeout_s: float) -> None:
+        """Take the writer process's start report, waiting up to timeout_s (0: only if it has
+        come). LogError if it failed at start, exited, or is not ready within start_timeout_s."""
+        if self._ready:
+            return
+        msg = self._recv_result(timeout_s)
+        if msg is not None and msg[0] == "ready":
+            self._ready = True
+            return
+        if msg is not None:
+            raise LogError(msg[1])
+        assert self._proc is not None
+        try:
+            code = self._proc.wait(1.0) if timeout_s > 0 else self._proc.poll()
+        except subprocess.TimeoutExpired:
+            code = None
+        if code is not None:
+            raise LogError(f"log {self.path}: the writer process exited with code {code} at start")
+        if timeout_s > 0 or time.monotonic() > self._start_deadline:
+            raise LogError(f"log {self.path}: the writer process not ready after {self._start_timeout_s:g} s")
 
     # ---- control thread
 
@@ -985,6 +1005,8 @@ class LogWriter:
         if not self._send_lock.acquire(blocking=False):
             return  # another thread is sending; the next hand-over takes these records
         try:
+            if not self._ready:
+                self._check_ready(0.0)
             self._drain(float("inf") if self._block else None)
         except LogError as e:
             self._failed = e
@@ -1129,8 +1151,8 @@ class LogWriter:
                     msg = pickle.loads(bytes(buf[_FRAME.size : _FRAME.size + length]))
                     del buf[: _FRAME.size + length]
                     return msg
-            left = deadline - time.monotonic()
-            if left <= 0 or not select.select([self._res_fd], [], [], left)[0]:
+            left = max(0.0, deadline - time.monotonic())  # 0: poll once
+            if not select.select([self._res_fd], [], [], left)[0]:
                 return None
             try:
                 chunk = os.read(self._res_fd, 65536)
@@ -1144,6 +1166,9 @@ class LogWriter:
         msg = None
         try:
             msg = self._recv_result(0.5)
+            if msg is not None and msg[0] == "ready":
+                self._ready = True
+                msg = self._recv_result(0.5)
         except Exception:
             pass
         if msg is not None and msg[0] == "error":
@@ -1186,6 +1211,7 @@ class LogWriter:
             payload = pickle.dumps((self._dropped, self._drop_t0, self._drop_t1, reason, final), 5)
             if not self._send_waiting(_KIND_CLOSE, payload, deadline):
                 raise LogError(f"log {self.path}: the writer process did not take the close request")
+            self._check_ready(max(0.0, deadline - time.monotonic()))
             msg = self._recv_result(max(0.0, deadline - time.monotonic()))
             if msg is None:
                 raise LogError(f"log {self.path}: the writer process did not finish ({self._child_reason()})")
