@@ -35,7 +35,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from enum import Enum
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import can
 from can.interfaces.virtual import VirtualBus
@@ -68,6 +68,28 @@ class ZeroCopyVirtualBus(VirtualBus):
                 bus_queue.put_nowait(msg)
             except queue.Full:
                 raise can.CanOperationError("virtual bus: a receiver's queue is full") from None
+
+    def send_batch(self, msgs: list[can.Message]) -> None:
+        """send() of several frames in order, with one lock and one wake-up per receiver (what
+        Queue.put does, for the whole batch; the in-process queues are unbounded)."""
+        self._check_if_open()
+        for msg in msgs:
+            msg.channel = self.channel_id
+            msg.is_rx = True
+        for bus_queue in self.channel:
+            if bus_queue is self.queue and not self.receive_own_messages:
+                continue
+            if bus_queue.maxsize > 0:  # a bounded receiver (not ours): frame by frame
+                for msg in msgs:
+                    try:
+                        bus_queue.put_nowait(msg)
+                    except queue.Full:
+                        raise can.CanOperationError("virtual bus: a receiver's queue is full") from None
+                continue
+            with bus_queue.not_empty:
+                bus_queue.queue.extend(msgs)
+                bus_queue.unfinished_tasks += len(msgs)
+                bus_queue.not_empty.notify()
 
 
 class _StampedMessage(can.Message):
@@ -196,9 +218,9 @@ def decode_error_frame(error_class: int, data: bytes) -> CanErrorInfo:
     return CanErrorInfo(error_class, controller, tec, rec, state)
 
 
-@dataclass(frozen=True, slots=True)
-class RawFrame:
-    """A frame as it crossed the bus, with the session time at which this side saw it."""
+class RawFrame(NamedTuple):
+    """A frame as it crossed the bus, with the session time at which this side saw it.
+    (A NamedTuple: several are made every cycle, and a frozen dataclass costs 3x as much.)"""
 
     timestamp_ns: int
     arbitration_id: int
@@ -379,6 +401,23 @@ class Transport:
 
     def send_all(self, frames) -> None:
         """Send (arbitration_id, data) pairs in order (a sender that keeps no record of them)."""
+        if self._zero_copy_virtual:
+            # in-process: one stamp (nothing passes between them) and one lock per receiver
+            sent_ns = self._now_ns()
+            mono_ns = time.monotonic_ns()
+            msgs = []
+            for arbitration_id, data in frames:
+                msg = _StampedMessage(arbitration_id=arbitration_id, data=data, is_extended_id=False, check=False)
+                msg.session_ns = sent_ns
+                msg.clock_key = self._clock_key
+                msg.mono_ns = mono_ns
+                msgs.append(msg)
+            try:
+                self.bus.send_batch(msgs)
+            except can.CanError as e:
+                raise BusError(f"CAN send failed on {self.interface}:{self.channel}: {_why(e)}") from e
+            self.sent_frames += len(msgs)
+            return
         put = self._put
         for arbitration_id, data in frames:
             put(arbitration_id, data)

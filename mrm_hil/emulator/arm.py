@@ -416,16 +416,17 @@ class EmulatedArm:
     def truth(self) -> tuple:
         """Ground truth for /truth, in the field order of log.topics.truth_record_type."""
         p = self.plant
+        # the plant's tuples are immutable snapshots: logged as they are, not copied
         return (
             self.t_ns,
-            list(p.q_rad),
-            list(p.qd_rad_s),
-            list(p.theta_m_rad),
-            list(p.tau_f_nm),
-            list(self._last_applied),
+            p.q_rad,
+            p.qd_rad_s,
+            p.theta_m_rad,
+            p.tau_f_nm,
+            tuple(self._last_applied),
             # task space is (x, y, phi) for 3 joints: the human applies no moment
-            [*p.f_h_n, 0.0] if self.n == 3 else list(p.f_h_n),
-            [float(v) for v in p.z],
-            [float(v) for v in p.z_hd],
-            list(p.brake_engaged),
+            (*p.f_h_n, 0.0) if self.n == 3 else p.f_h_n,
+            tuple(float(v) for v in p.z),
+            tuple(float(v) for v in p.z_hd),
+            p.brake_engaged,
         )

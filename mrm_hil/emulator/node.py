@@ -29,9 +29,12 @@ class EmulatorNode:
 
     def service(self, now_ns: int) -> None:
         """Handle every frame waiting on the bus at now_ns and send the answers (lock-step)."""
+        arm = self.arm
+        out = []
         for frame in self.transport.drain():
-            self._send_all(self.arm.handle(frame.arbitration_id, frame.data, now_ns))
-        self._send_all(self.arm.periodic(now_ns))
+            out += arm.handle(frame.arbitration_id, frame.data, now_ns)
+        out += arm.periodic(now_ns)
+        self._send_all(out)  # all at once: in lock-step they leave at the same instant
         if self.truth_sink is not None:
             self.truth_sink(now_ns, self.arm.truth())
 
