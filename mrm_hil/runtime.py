@@ -376,6 +376,13 @@ class Session:
         if self.clock.is_realtime and self.options.realtime.gc_freeze:
             gc.freeze()
             gc.disable()
+        # Lock-step keeps the collector on (a cycle made per period must not pile up) but moves
+        # the ~140k objects alive at the start (numba, numpy, protobuf, the profile) out of its
+        # reach: every full collection traversed them all, ~5-10 % of a lock-step session
+        # (measured: 145-154 vs 144-242 us a cycle, PD, mrm2). unfreeze() gives them back after.
+        freeze_lockstep = not self.clock.is_realtime
+        if freeze_lockstep:
+            gc.freeze()
         self._enter(SessionState.discovering, "session start")
         loop_t0 = perf_ns()
         try:
@@ -386,6 +393,8 @@ class Session:
                 self._cycle()
         finally:
             self.loop_wall_s = (perf_ns() - loop_t0) * 1e-9
+            if freeze_lockstep:
+                gc.unfreeze()
             if gc_was_enabled and not gc.isenabled():
                 gc.enable()
 
