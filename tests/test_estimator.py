@@ -409,6 +409,48 @@ def test_dls_transpose_closed_form_matches_the_general_solver():
         assert b == pytest.approx(a, rel=1e-9, abs=1e-9)
 
 
+def test_dls_transpose_3x3_closed_form_matches_the_general_solver():
+    import random
+
+    from mrm_hil.core.estimator import dls_transpose
+
+    rng = random.Random(5)
+    for k in range(2000):
+        q = (rng.uniform(-3, 0), rng.uniform(-0.3, 3.0), rng.uniform(-3, 3))
+        if k % 5 == 0:  # straight elbow or wrist: the damping's region, and the fallback's
+            q = (q[0], rng.choice([0.0, 1e-4, -1e-6]), rng.choice([0.0, 1e-5, q[2]]))
+        j = kinematics.jacobian(GEOM3, q)
+        t = (rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-1, 1))
+        for damping, w0 in ((0.02, 0.01), (0.02, 0.0), (0.0, 0.01)):
+            if damping == 0.0 and k % 5 == 0:
+                continue  # undamped at a singularity: ill-posed, any two solvers differ there
+            try:
+                a = kinematics.dls_solve_transpose(j, t, damping, w0)
+            except ZeroDivisionError:
+                continue
+            assert dls_transpose(j, t, damping, w0) == pytest.approx(a, rel=1e-9, abs=1e-9)
+
+
+def test_database_three_joint_path_is_the_general_path_bit_for_bit():
+    lo, hi, pts = (-1.0, 0.0, -0.5), (1.0, 2.0, 0.5), (5, 6, 4)
+    rng = np.random.default_rng(2)
+    db = TorqueDatabase(lo, hi, pts, rng.normal(size=(3, *pts)), rng.normal(size=(3, *pts)))
+    for _ in range(300):
+        q = [float(rng.uniform(a - 0.3, b + 0.3)) for a, b in zip(lo, hi)]  # edges and beyond too
+        qd = [float(v) for v in rng.normal(scale=0.05, size=3)]
+        assert db.lookup(q, qd) == db._lookup_general(q, qd)
+
+
+def test_pose_jacobian_velocity_of_three_joints_is_the_three_calls():
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        q = tuple(float(v) for v in rng.uniform(-3, 3, 3))
+        qd = tuple(float(v) for v in rng.normal(size=3))
+        jac = kinematics.jacobian(GEOM3, q)
+        expected = (kinematics.forward_kinematics(GEOM3, q), jac, tuple(sum(r[k] * qd[k] for k in range(3)) for r in jac))
+        assert kinematics.pose_jacobian_velocity(GEOM3, q, qd) == expected
+
+
 def test_stiffness_of_a_lightly_loaded_joint_is_reported_not_identified():
     ident = StiffnessIdentifier(GEOM, [DRIVE, DRIVE])
     for tau in (-0.2, -0.1, 0.0, 0.1, 0.2):  # < 25 torsion-noise steps of span

@@ -417,6 +417,12 @@ class TorqueDatabase:
             x = qd[1] * inv_blend
             x = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
             return (t0, vn + (0.5 + 0.5 * x) * (vp - vn))
+        if n == 3:
+            return self._lookup_3(q, qd)
+        return self._lookup_general(q, qd)
+
+    def _lookup_general(self, q: Sequence[float], qd: Sequence[float]) -> tuple[float, ...]:
+        n = self.n
         base = 0
         fr = []
         strides = self._strides
@@ -459,6 +465,58 @@ class TorqueDatabase:
                 vn += wt * tn[off]
             a = 0.5 + 0.5 * _sat(qd[j] * self._inv_blend)
             out.append(vn + a * (vp - vn))
+        return tuple(out)
+
+    def _lookup_3(self, q: Sequence[float], qd: Sequence[float]) -> tuple[float, ...]:
+        # the general path's arithmetic for 3 joints, written out in its order (corners by mask
+        # 0..7, weights multiplied joint 0 first): the same bits, ~3x faster
+        base = 0
+        fr = []
+        for d in range(3):
+            u = (q[d] - self.q_min[d]) * self._inv_step[d]
+            top = self._tops[d]
+            if u <= 0.0:
+                i, w = 0, 0.0
+            elif u >= top:
+                i, w = top - 1, 1.0
+            else:
+                i = int(u)
+                if i >= top:
+                    i = top - 1
+                w = u - i
+            base += i * self._strides[d]
+            fr.append(w)
+        s0, s1, s2 = self._strides
+        f0, f1, f2 = fr
+        g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
+        o0 = base
+        o1 = o0 + s2
+        o2 = o0 + s1
+        o3 = o2 + s2
+        o4 = o0 + s0
+        o5 = o4 + s2
+        o6 = o4 + s1
+        o7 = o6 + s2
+        w0 = g0 * g1 * g2
+        w1 = g0 * g1 * f2
+        w2 = g0 * f1 * g2
+        w3 = g0 * f1 * f2
+        w4 = f0 * g1 * g2
+        w5 = f0 * g1 * f2
+        w6 = f0 * f1 * g2
+        w7 = f0 * f1 * f2
+        inv_blend = self._inv_blend
+        out = []
+        for j in range(3):
+            tp = self._pos[j]
+            tn = self._neg[j]
+            vp = (0.0 + w0 * tp[o0] + w1 * tp[o1] + w2 * tp[o2] + w3 * tp[o3]
+                  + w4 * tp[o4] + w5 * tp[o5] + w6 * tp[o6] + w7 * tp[o7])
+            vn = (0.0 + w0 * tn[o0] + w1 * tn[o1] + w2 * tn[o2] + w3 * tn[o3]
+                  + w4 * tn[o4] + w5 * tn[o5] + w6 * tn[o6] + w7 * tn[o7])
+            x = qd[j] * inv_blend
+            x = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+            out.append(vn + (0.5 + 0.5 * x) * (vp - vn))
         return tuple(out)
 
     # --------------------------------------------------------------- building
@@ -780,9 +838,12 @@ def interaction_torque(
 
 
 def dls_transpose(jac, tau, damping: float, manipulability_threshold: float = 0.0) -> tuple:
-    """kinematics.dls_solve_transpose with a closed-form 2 x 2 path (the per-cycle case of the
-    2-joint arm: ~1 us instead of ~30 us); other shapes go to the general solver. Same law:
+    """kinematics.dls_solve_transpose with closed-form 2 x 2 and 3 x 3 paths (the per-cycle cases
+    of the 2- and 3-joint arms: ~1 / ~3 us instead of ~30 / ~20 us); other shapes go to the
+    general solver. Same law:
     (J J^T + lam^2 I) f = J tau, lam^2 = damping^2 (1 - (w/w0)^2) below w0, w = sqrt(det J J^T)."""
+    if len(jac) == 3 and len(tau) == 3:
+        return _dls_transpose_3(jac, tau, damping, manipulability_threshold)
     if len(jac) != 2 or len(tau) != 2:
         return kinematics.dls_solve_transpose(jac, tau, damping, manipulability_threshold)
     (a, b), (c, d) = jac
@@ -808,6 +869,51 @@ def dls_transpose(jac, tau, damping: float, manipulability_threshold: float = 0.
     h0 = a * t0 + b * t1
     h1 = c * t0 + d * t1
     return ((s * h0 - r * h1) / det, (p * h1 - r * h0) / det)
+
+
+def _dls_transpose_3(jac, tau, damping: float, manipulability_threshold: float) -> tuple:
+    # (J J^T + lam^2 I) f = J tau by the adjugate of the symmetric 3 x 3 matrix; a matrix the
+    # adjugate cannot invert reliably (det small against the product of its diagonal) goes to
+    # the general solver, whose pivoting does
+    (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = jac
+    t0, t1, t2 = tau
+    a00 = j00 * j00 + j01 * j01 + j02 * j02
+    a01 = j00 * j10 + j01 * j11 + j02 * j12
+    a02 = j00 * j20 + j01 * j21 + j02 * j22
+    a11 = j10 * j10 + j11 * j11 + j12 * j12
+    a12 = j10 * j20 + j11 * j21 + j12 * j22
+    a22 = j20 * j20 + j21 * j21 + j22 * j22
+    lam2 = damping * damping
+    if manipulability_threshold > 0.0:
+        det = (a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02)
+               + a02 * (a01 * a12 - a11 * a02))
+        w = math.sqrt(det) if det > 0.0 else 0.0
+        if w >= manipulability_threshold:
+            lam2 = 0.0
+        else:
+            ratio = w / manipulability_threshold
+            lam2 *= 1.0 - ratio * ratio
+    a00 += lam2
+    a11 += lam2
+    a22 += lam2
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    if not det > 1e-12 * a00 * a11 * a22:
+        return kinematics.dls_solve_transpose(jac, tau, damping, manipulability_threshold)
+    h0 = j00 * t0 + j01 * t1 + j02 * t2
+    h1 = j10 * t0 + j11 * t1 + j12 * t2
+    h2 = j20 * t0 + j21 * t1 + j22 * t2
+    inv = 1.0 / det
+    return (
+        (c00 * h0 + c01 * h1 + c02 * h2) * inv,
+        (c01 * h0 + c11 * h1 + c12 * h2) * inv,
+        (c02 * h0 + c12 * h1 + c22 * h2) * inv,
+    )
 
 
 def interaction_force(

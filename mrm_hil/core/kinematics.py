@@ -175,6 +175,8 @@ def pose_jacobian_velocity(geom: ArmGeometry, q, qd) -> tuple:
     every cycle and the link angles' cos/sin once. The same values as the three separately
     (for 2 joints computed here directly, otherwise by the three calls)."""
     lengths = geom.link_length_m
+    if len(lengths) == 3:
+        return _pose_jacobian_velocity_3(lengths, q, qd)
     if len(lengths) != 2:
         jac = jacobian(geom, q)
         return forward_kinematics(geom, q), jac, tuple([sum(map(_mul, row, qd)) for row in jac])
@@ -189,6 +191,31 @@ def pose_jacobian_velocity(geom: ArmGeometry, q, qd) -> tuple:
     j10 = lx1 + lx0
     j11 = lx1
     return (lx0 + lx1, ly0 + ly1), ((j00, j01), (j10, j11)), (j00 * qd[0] + j01 * qd[1], j10 * qd[0] + j11 * qd[1])
+
+
+def _pose_jacobian_velocity_3(lengths, q, qd) -> tuple:
+    # the 3-joint case written out (~1.5 us instead of ~6 us for the three calls); the sums run in
+    # the order of forward_kinematics (base outwards) and jacobian (tip inwards): the same values
+    l0, l1, l2 = lengths
+    a0 = 0.0 + q[0]
+    a1 = a0 + q[1]
+    a2 = a1 + q[2]
+    lx0, ly0 = l0 * math.cos(a0), l0 * math.sin(a0)
+    lx1, ly1 = l1 * math.cos(a1), l1 * math.sin(a1)
+    lx2, ly2 = l2 * math.cos(a2), l2 * math.sin(a2)
+    sx2, sy2 = lx2, ly2
+    sx1, sy1 = sx2 + lx1, sy2 + ly1
+    sx0, sy0 = sx1 + lx0, sy1 + ly0
+    row_x = (-sy0, -sy1, -sy2)
+    row_y = (sx0, sx1, sx2)
+    z = (0.0 + lx0 + lx1 + lx2, 0.0 + ly0 + ly1 + ly2, a2)
+    v0, v1, v2 = qd[0], qd[1], qd[2]
+    zd = (
+        0.0 + -sy0 * v0 + -sy1 * v1 + -sy2 * v2,
+        0.0 + sx0 * v0 + sx1 * v1 + sx2 * v2,
+        0.0 + v0 + v1 + v2,
+    )
+    return z, (row_x, row_y, (1.0, 1.0, 1.0)), zd
 
 
 def jacobian_dot_times_qd(geom: ArmGeometry, q, qd) -> tuple:
