@@ -30,7 +30,7 @@ from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator.faults import FaultSpec, check_faults
 from mrm_hil.errors import BusError, LogError, ModuleMissingError, MrmHilError, ProtocolError, SafetyStop
 from mrm_hil.log import topics
-from mrm_hil.log.writer import LogWriter
+from mrm_hil.log.writer import DEFAULT_BATCH_INTERVAL_NS, LogWriter
 from mrm_hil.realtime import RealtimeOptions, apply_realtime_options
 from mrm_hil.transport import RawFrame, Transport, parse_bus_spec
 
@@ -81,8 +81,9 @@ class SessionResult:
 BRAKE_SETTLE_S = 0.05
 STOP_TORQUE_RAMP_S = 0.02
 STOP_TAIL_CYCLES = 3
-PHASE_BUDGET_S = 5.0
-STOP_REST_SPEED_RAD_S = 0.01  # link-referred motor speed below which the arm counts as at rest  # set-up and stop may take this long beyond the run's duration, no more
+PHASE_BUDGET_S = 5.0  # set-up and stop may take this long beyond the run's duration, no more
+STOP_REST_SPEED_RAD_S = 0.01  # link-referred motor speed below which the arm counts as at rest
+LOCKSTEP_LOG_BATCH_NS = 50_000_000  # log time a batch of records spans in lock-step (see _open_log)
 
 
 class Session:
@@ -344,8 +345,12 @@ class Session:
         # Lock-step does not wait for the writer process to start (~0.1 s, a third of a 3 s
         # session's wall time): its records queue in the pipe meanwhile. Real time waits, so that
         # the start's CPU burst is over before the loop's first deadline.
+        # Lock-step hands batches of 50 ms of log time to the writer instead of 10 ms: each pipe
+        # write (waking the writer process) cost 30-50 us, 3-5 us a cycle; a crash of a lock-step
+        # run is not a real arm's, and 50 ms of its log time is ~10 ms of wall time.
+        batch_ns = DEFAULT_BATCH_INTERVAL_NS if self.clock.is_realtime else LOCKSTEP_LOG_BATCH_NS
         self._log = LogWriter(self.log_path, record_types, metadata, attachments, on_full=on_full,
-                              wait_ready=self.clock.is_realtime)
+                              wait_ready=self.clock.is_realtime, batch_interval_ns=batch_ns)
 
     def _teardown(self) -> None:
         self._emu_stop.set()

@@ -35,6 +35,7 @@ from __future__ import annotations
 import atexit
 import collections
 import ctypes
+import io
 import json
 import mmap
 import operator
@@ -1052,12 +1053,8 @@ class LogWriter:
         pop = buf.popleft
         may_drop = deadline is None and not self._block
         while buf:
-            records: list[tuple[int, int, Any]] = []
-            try:
-                for _ in range(self._batch_max):
-                    records.append(pop())
-            except IndexError:
-                pass
+            # other threads only append: at least len(buf) records are there to take
+            records: list[tuple[int, int, Any]] = [pop() for _ in range(min(len(buf), self._batch_max))]
             if may_drop and self._sent_batches - self._consumed[1] >= self._max_inflight:
                 self._count_dropped(records)  # no room: do not even pickle it
                 continue
@@ -1073,7 +1070,7 @@ class LogWriter:
         # pickle, not marshal: marshal is ~1 us a cycle faster but turns a numpy array into its
         # raw bytes without a word
         try:
-            return _KIND_BATCH, pickle.dumps((*head, records), 5)
+            return _KIND_BATCH, _dumps_unshared((*head, records))
         except Exception:
             # a value that cannot be pickled: send the others, and a marker the writer
             # process turns into a counted, reported bad record
@@ -1263,6 +1260,17 @@ class LogWriter:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         _close_on_exit(self, exc_type, exc)
+
+
+def _dumps_unshared(obj: Any) -> bytes:
+    """pickle.dumps (protocol 5) without the memo: ~2.4x faster on a batch of records (measured:
+    87 vs 212 us for 300 records), which are trees of small values; an object that refers to
+    itself raises (RecursionError) instead of pickling, and the caller falls back per record."""
+    out = io.BytesIO()
+    pickler = pickle.Pickler(out, 5)
+    pickler.fast = True  # documented (and deprecated) CPython switch: no memo, no PUT opcodes
+    pickler.dump(obj)
+    return out.getvalue()
 
 
 def _grow_pipe(fd: int) -> int:
