@@ -221,3 +221,20 @@ def test_a_bad_fault_in_the_profile_names_the_field(mrm2):
 
     with pytest.raises(ConfigError, match="emulator.faults"):
         mrm2.with_overrides(emulator={"faults": ["meteor:at=1"]})
+
+
+def test_fault_free_frames_are_those_of_the_fault_path(tmp_path, mrm2):
+    # Without faults the emulated modules answer a command on a path of their own (every cycle
+    # of a normal session); a fault that never becomes active sends everything through the
+    # fault path instead: the bus and the physics must not tell the two apart.
+    logs = []
+    for name, faults in (("plain", ()), ("inactive", (parse_fault("corrupt:at=1000,joint=1"),))):
+        path = tmp_path / f"{name}.mcap"
+        result = Session(mrm2, SessionOptions(controller="proposed", duration_s=0.5, lockstep=True, log_path=path,
+                                              seed=2, faults=faults)).run()
+        assert result.exit_code == 0, result.reason
+        logs.append(open_log(path))
+    for topic in (topics.TOPIC_CAN, topics.TOPIC_TRUTH):
+        a = [repr(m) for m in logs[0].messages(topic)]
+        b = [repr(m) for m in logs[1].messages(topic)]
+        assert len(a) > 500 and a == b, topic

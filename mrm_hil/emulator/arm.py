@@ -197,15 +197,17 @@ class EmulatedArm:
         return out
 
     def _on_torque_command(self, cmd, now_ns: int, t_s: float) -> list[tuple[int, bytes]]:
+        if not self.faults:
+            return self._answer_torque_command(cmd, now_ns)
+        # with faults: each frame may be dropped, corrupted, delayed, reordered or duplicated
         out = []
-        faulty = bool(self.faults)  # the fault checks below cost more than the frame itself
-        babbling = faulty and self._babbling(t_s)
+        babbling = self._babbling(t_s)
         plant = self.plant
         thetas, qs, brakes = plant.theta_m_rad, plant.q_rad, plant.brake_engaged
         for i, m in enumerate(self.modules):
             if (m.node_id - 1) // 4 != cmd.group:
                 continue
-            if faulty and (self._silent(i, t_s) or self._take(FaultKind.drop_command, i, t_s)):
+            if self._silent(i, t_s) or self._take(FaultKind.drop_command, i, t_s):
                 continue
             if m.last_cmd_counter is None or codec.counter_is_newer(cmd.counter, m.last_cmd_counter):
                 m.last_cmd_counter = cmd.counter
@@ -219,10 +221,7 @@ class EmulatedArm:
                     m.command_timeout = False
             else:
                 m.rejected_commands += 1
-            fb = self._feedback(i, m, cmd.counter, t_s, thetas[i], qs[i], brakes[i], faulty)
-            if not faulty:
-                out.append(fb)
-                continue
+            fb = self._feedback(i, m, cmd.counter, t_s, thetas[i], qs[i], brakes[i])
             if m.held_frames:  # a delayed or reordered frame from an earlier cycle goes out now
                 out.extend(m.held_frames)
                 m.held_frames = []
@@ -240,17 +239,54 @@ class EmulatedArm:
             out.append(self._ft_feedback(cmd.counter))
         return out
 
-    def _feedback(self, i, m: _Module, counter: int, t_s: float, theta_m: float, q: float, brake: bool, faulty: bool):
+    def _answer_torque_command(self, cmd, now_ns: int) -> list[tuple[int, bytes]]:
+        """_on_torque_command without faults (every cycle of a normal session): the same state
+        changes and the same frames, the feedback encoded in place (tests compare the two)."""
+        plant = self.plant
+        thetas, qs, brakes = plant.theta_m_rad, plant.q_rad, plant.brake_engaged
+        counter = cmd.counter
+        group = cmd.group
+        floor = math.floor
+        two_pi = 2 * math.pi
+        feedback_data = codec.feedback_data
+        out = []
+        for i, m in enumerate(self.modules):
+            slot = m.node_id - 1
+            if slot // 4 != group:
+                continue
+            last = m.last_cmd_counter
+            if last is None or 0 < (counter - last) % 16 < 8:  # codec.counter_is_newer
+                m.last_cmd_counter = counter
+                m.last_cmd_ns = now_ns
+                if m.state is ModuleState.ENABLED:
+                    slot %= 4
+                    requested = cmd.torques_nm[slot]
+                    limit = m.limit_nm
+                    m.torque_limited = abs(requested) > limit
+                    m.torque_nm = max(-limit, min(limit, requested))
+                    m.enable_bit = bool(cmd.enables[slot])
+                    m.command_timeout = False
+            else:
+                m.rejected_commands += 1
+            motor = floor(thetas[i] * m.counts_per_rev / two_pi) + m.counter_offset
+            link_modulus = 1 << m.link_bits
+            link = (floor(qs[i] * link_modulus / two_pi) + m.link_zero) % link_modulus
+            node = m.node_id
+            out.append((codec.FEEDBACK_BASE_ID + node, feedback_data(node, motor, link, counter, self._flags(m, brakes[i]))))
+        if self.sensor_present:
+            out.append(self._ft_feedback(counter))
+        return out
+
+    def _feedback(self, i, m: _Module, counter: int, t_s: float, theta_m: float, q: float, brake: bool):
+        """One module's FEEDBACK with the encoder faults active at t_s applied."""
         motor = (math.floor(theta_m * m.counts_per_rev / (2 * math.pi)) + m.counter_offset) % (1 << 32)
-        if faulty:
-            for _, f in self._faults_of(FaultKind.encoder_jump, i, t_s):
-                q += f.size_rad
+        for _, f in self._faults_of(FaultKind.encoder_jump, i, t_s):
+            q += f.size_rad
         link_modulus = 1 << m.link_bits
         link = (math.floor(q * link_modulus / (2 * math.pi)) + m.link_zero) % link_modulus
-        if faulty:
-            for idx, f in self._faults_of(FaultKind.stuck_encoder, i, t_s):
-                # the link encoder freezes at the value it had when the fault began
-                link = self._stuck_counts.setdefault(idx, link)
+        for idx, f in self._faults_of(FaultKind.stuck_encoder, i, t_s):
+            # the link encoder freezes at the value it had when the fault began
+            link = self._stuck_counts.setdefault(idx, link)
         frame = codec.encode_feedback(m.node_id, motor, link, counter, self._flags(m, brake))
         return frame.arbitration_id, frame.data
 
