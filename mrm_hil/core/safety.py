@@ -69,6 +69,11 @@ class Supervisor:
         # margin; a larger disagreement between the encoders is a stuck or slipped encoder.
         self.max_torsion_rad = []
         self.low_stiffness = []
+        # per joint, for the per-cycle checks: (4x the speed limit, two link-encoder counts, gear ratio)
+        self._step_bounds = tuple(
+            (4.0 * j.speed_limit_rad_s, 2 * (2 * math.pi / (1 << j.link_encoder_bits))) for j in profile.joints
+        )
+        self._gear = tuple(j.gear_ratio for j in profile.joints)
         for j in profile.joints:
             p = compliance.DriveParams(
                 j.gear_ratio, j.drive.k_f0_nm_per_rad, j.drive.c_f_per_nm, j.drive.k_w0_nm_per_rad, j.drive.c_w_per_nm
@@ -114,10 +119,10 @@ class Supervisor:
         Returns ok (and the runtime uses the sample) or a Decision; while implausible but under
         the limit the verdict is `hold`, meaning: reject the sample, keep the last value.
         """
-        j = self.profile.joints[i]
         # A step larger than 4x the speed limit allows over one period (plus two counts of
         # quantization) cannot be motion.
-        allowed = 4.0 * j.speed_limit_rad_s * period_s + 2 * (2 * math.pi / (1 << j.link_encoder_bits))
+        rate, quantization = self._step_bounds[i]
+        allowed = rate * period_s + quantization
         c = self.counters.joints[i]
         if abs(dq_rad) > allowed or abs(dtheta_link_rad) > allowed:
             c.consecutive_implausible += 1
@@ -147,12 +152,11 @@ class Supervisor:
         """The drive's torsion must carry roughly the torque the motor applies (gamma * u, within
         friction and the rotor's inertial torque). An encoder that freezes or slips while the arm
         moves breaks this at once; a gravity hold (torsion matching the holding torque) does not."""
-        j = self.profile.joints[i]
         tau_drive = self.low_stiffness[i] * torsion_rad
         # low-passed (20 ms): the command also accelerates the rotor (I_m gamma^2 q_dd, tens of N*m
         # in a fast reversal), which never shows as torsion; a frozen encoder's mismatch grows and stays
         c = self.counters.joints[i]
-        c.filtered_mismatch += MISMATCH_FILTER_GAIN * ((tau_drive - j.gear_ratio * motor_torque_nm) - c.filtered_mismatch)
+        c.filtered_mismatch += MISMATCH_FILTER_GAIN * ((tau_drive - self._gear[i] * motor_torque_nm) - c.filtered_mismatch)
         mismatch = abs(c.filtered_mismatch)
         if mismatch > self.s.torque_mismatch_limit_nm:
             c.consecutive_mismatch += 1
