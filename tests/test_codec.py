@@ -536,6 +536,18 @@ def test_unchecked_feedback_bytes_are_those_of_encode_feedback(args, big_motor_c
     assert codec.feedback_data(**args) == codec.encode_feedback(**args).data
 
 
+@given(ft_args(), st.floats(-400, 400), st.sampled_from([0.005, -0.005, 0.015, 327.675, 1e9, -1e9]))
+def test_unchecked_ft_feedback_bytes_are_those_of_encode_ft_feedback(args, fx, edge):
+    # the emulated sensor's per-cycle encoder: the same rounding (halves to even), saturation, bytes
+    assert codec.ft_feedback_data(**args) == codec.encode_ft_feedback(**args).data
+    for force in (fx, edge):
+        args["fx_n"] = force
+        assert codec.ft_feedback_data(**args) == codec.encode_ft_feedback(**args).data
+    args["fy_n"] = float("nan")
+    with pytest.raises(ProtocolError, match="force_y"):
+        codec.ft_feedback_data(**args)
+
+
 @given(ft_args())
 def test_round_trip_ft_feedback(args):
     frame = codec.encode_ft_feedback(**args)

@@ -500,6 +500,24 @@ def encode_ft_feedback(
     return _frame(arbitration_id, bits)
 
 
+def ft_feedback_data(node: int, fx_n: float, fy_n: float, mz_nm: float, counter: int, status: int) -> bytes:
+    """The 8 data bytes of encode_ft_feedback(...) (the same rounding, saturation and refusal of
+    non-finite values) without its checks of node (1..127) and status (0..15): the emulated
+    force sensor's per-cycle encoder."""
+    try:
+        fx = round(float(fx_n / FORCE_STEP_N))
+        fy = round(float(fy_n / FORCE_STEP_N))
+        mz = round(float(mz_nm / FT_TORQUE_STEP_NM))
+    except (TypeError, ValueError, OverflowError):
+        return encode_ft_feedback(node, fx_n, fy_n, mz_nm, counter, status).data  # raises, naming the value
+    fx = FT_RAW_MAX if fx > FT_RAW_MAX else (FT_RAW_MIN if fx < FT_RAW_MIN else fx)
+    fy = FT_RAW_MAX if fy > FT_RAW_MAX else (FT_RAW_MIN if fy < FT_RAW_MIN else fy)
+    mz = FT_RAW_MAX if mz > FT_RAW_MAX else (FT_RAW_MIN if mz < FT_RAW_MIN else mz)
+    bits = (fx & 0xFFFF) | (fy & 0xFFFF) << 16 | (mz & 0xFFFF) << 32 | (counter & 0xF) << 48 | status << 52
+    payload = bits.to_bytes(PAYLOAD_LENGTH, "little")
+    return payload + bytes((_crc_from_register(_DISPATCH[FT_FEEDBACK_BASE_ID + node][3], payload),))
+
+
 def encode_control_ack(node: int, command: int, result: int, value: int, counter: int) -> Frame:
     """CONTROL_ACK: echo `command` (0..255, also an unknown one) and `counter` (mod 256) of the
     CONTROL it answers; `result` a ControlResult; `value` signed 32-bit (2**31..2**32-1 sent as

@@ -13,7 +13,6 @@ FAULT with fault code 1 (category 0 with brake, independent of the host).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -21,7 +20,9 @@ from mrm_hil.config import Profile
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.errors import ProtocolError
 from mrm_hil.emulator.build import build_human, build_plant
+from mrm_hil.emulator import cycle
 from mrm_hil.emulator.faults import FaultKind, FaultSpec
+from mrm_hil.emulator.modules import Module, ModuleArrays
 
 ControlCommand = codec.ControlCommand
 ControlResult = codec.ControlResult
@@ -43,50 +44,6 @@ BUS_FRAMES_PER_S_AT_1MBIT = 7400  # worst-case 8-byte frames (135 bits) at 1 Mbi
 HUMAN_WAITING_ORIGIN_S = 1e9
 
 
-@dataclass
-class _Module:
-    node_id: int
-    timeout_ns: int
-    silence_ns: int  # command silence after which the module damps (silence_damping_after_s)
-    silence_damping: float  # motor side, N*m*s/rad of theta_m_d (link-side damping / gamma^2)
-    limit_nm: float
-    counts_per_rev: int
-    link_bits: int
-    link_zero: int
-    counter_offset: int
-    state: ModuleState = ModuleState.DISABLED
-    brake_engaged_cmd: bool = True
-    torque_nm: float = 0.0
-    enable_bit: bool = False
-    torque_limited: bool = False
-    last_cmd_ns: int | None = None
-    last_cmd_counter: int | None = None
-    homed: bool = False
-    fault_code: int = 0
-    command_timeout: bool = False
-    rejected_commands: int = 0
-    status_counter: int = 0
-    next_status_ns: int = 0
-    last_status_key: tuple = ()
-    held_frames: list = field(default_factory=list)
-
-    def applied_torque(self, theta_m_d_rad_s: float, now_ns: int) -> float:
-        if self.state is not ModuleState.ENABLED or not self.enable_bit:
-            return 0.0
-        tau = self.torque_nm
-        if self.silence_damping > 0.0 and self.last_cmd_ns is not None and now_ns - self.last_cmd_ns > self.silence_ns:
-            tau -= self.silence_damping * theta_m_d_rad_s
-            tau = max(-self.limit_nm, min(self.limit_nm, tau))
-        return tau
-
-    def fail(self, code: int) -> None:
-        self.state = ModuleState.FAULT
-        self.fault_code = code
-        self.brake_engaged_cmd = True
-        self.enable_bit = False
-        self.torque_nm = 0.0
-
-
 class EmulatedArm:
     """The emulated modules of a profile, with their plant, human and force sensor."""
 
@@ -101,21 +58,30 @@ class EmulatedArm:
         self.plant = build_plant(profile, self.human)
         self._substep_ns = int(round(profile.emulator.substep_s * 1e9))
         self.t_ns = 0
-        self.modules = [
-            _Module(
-                node_id=j.node_id,
-                timeout_ns=int(j.command_timeout_s * 1e9),
-                silence_ns=int(j.silence_damping_after_s * 1e9),
-                silence_damping=j.silence_damping_nm_s_per_rad / (j.gear_ratio * j.gear_ratio),
-                limit_nm=j.torque_limit_nm,
-                counts_per_rev=j.motor_encoder_counts_per_rev,
-                link_bits=j.link_encoder_bits,
-                link_zero=j.link_encoder_zero_count,
-                # an incremental counter powers up at an arbitrary value
-                counter_offset=int(rng.integers(0, 1 << 32)),
-            )
-            for j in profile.joints
-        ]
+        self._ma = ModuleArrays(self.n)
+        for i, j in enumerate(profile.joints):
+            ma = self._ma
+            ma.node_id[i] = j.node_id
+            ma.timeout_ns[i] = int(j.command_timeout_s * 1e9)
+            ma.silence_ns[i] = int(j.silence_damping_after_s * 1e9)
+            ma.silence_damping[i] = j.silence_damping_nm_s_per_rad / (j.gear_ratio * j.gear_ratio)
+            ma.limit_nm[i] = j.torque_limit_nm
+            ma.counts_per_rev[i] = j.motor_encoder_counts_per_rev
+            ma.link_bits[i] = j.link_encoder_bits
+            ma.link_zero[i] = j.link_encoder_zero_count
+            # an incremental counter powers up at an arbitrary value
+            ma.counter_offset[i] = int(rng.integers(0, 1 << 32))
+        self.modules = [Module(self._ma, i) for i in range(self.n)]
+        nodes = self._ma.node_id.tolist()
+        self._fb_registers = cycle.crc_registers(codec.FEEDBACK_BASE_ID, nodes)
+        self._st_registers = cycle.crc_registers(codec.STATUS_BASE_ID, nodes)
+        self._cmd_registers = {  # TORQUE_CMD id -> (group, CRC register after the id)
+            codec.TORQUE_CMD_BASE_ID + g: (g, int(cycle.crc_registers(codec.TORQUE_CMD_BASE_ID, [g])[0]))
+            for g in sorted({(node - 1) // 4 for node in nodes})
+        }
+        self._out = np.zeros((self.n, 3), dtype=np.int64)  # the compiled paths' frames: (node, payload, CRC)
+        self._x, self._aux = self.plant.state_arrays()
+        self._tau_buffer, self._brake_buffer = self.plant.input_buffers()
         self._by_node = {m.node_id: i for i, m in enumerate(self.modules)}
         fs = profile.emulator.force_sensor
         self.sensor_present = fs.present
@@ -178,6 +144,13 @@ class EmulatedArm:
     def handle(self, arbitration_id: int, data: bytes, now_ns: int) -> list[tuple[int, bytes]]:
         """Answer one received frame; returns the frames to send."""
         self.frames_in += 1
+        if not self.faults:
+            command = self._cmd_registers.get(arbitration_id)
+            if command is not None and len(data) == 8:
+                out = self._answer_torque_command(command, data, now_ns)
+                if out is not None:
+                    self.frames_out += len(out)
+                    return out
         t_s = now_ns * 1e-9
         try:
             frame = codec.decode(arbitration_id, data)
@@ -197,9 +170,7 @@ class EmulatedArm:
         return out
 
     def _on_torque_command(self, cmd, now_ns: int, t_s: float) -> list[tuple[int, bytes]]:
-        if not self.faults:
-            return self._answer_torque_command(cmd, now_ns)
-        # with faults: each frame may be dropped, corrupted, delayed, reordered or duplicated
+        # the Python path (faults; handle() answers a fault-free command in emulator/cycle.py):: each frame may be dropped, corrupted, delayed, reordered or duplicated
         out = []
         babbling = self._babbling(t_s)
         plant = self.plant
@@ -239,45 +210,23 @@ class EmulatedArm:
             out.append(self._ft_feedback(cmd.counter))
         return out
 
-    def _answer_torque_command(self, cmd, now_ns: int) -> list[tuple[int, bytes]]:
-        """_on_torque_command without faults (every cycle of a normal session): the same state
-        changes and the same frames, the feedback encoded in place (tests compare the two)."""
-        plant = self.plant
-        thetas, qs, brakes = plant.theta_m_rad, plant.q_rad, plant.brake_engaged
-        counter = cmd.counter
-        group = cmd.group
-        floor = math.floor
-        two_pi = 2 * math.pi
-        feedback_data = codec.feedback_data
-        out = []
-        for i, m in enumerate(self.modules):
-            slot = m.node_id - 1
-            if slot // 4 != group:
-                continue
-            last = m.last_cmd_counter
-            if last is None or 0 < (counter - last) % 16 < 8:  # codec.counter_is_newer
-                m.last_cmd_counter = counter
-                m.last_cmd_ns = now_ns
-                if m.state is ModuleState.ENABLED:
-                    slot %= 4
-                    requested = cmd.torques_nm[slot]
-                    limit = m.limit_nm
-                    m.torque_limited = abs(requested) > limit
-                    m.torque_nm = max(-limit, min(limit, requested))
-                    m.enable_bit = bool(cmd.enables[slot])
-                    m.command_timeout = False
-            else:
-                m.rejected_commands += 1
-            motor = floor(thetas[i] * m.counts_per_rev / two_pi) + m.counter_offset
-            link_modulus = 1 << m.link_bits
-            link = (floor(qs[i] * link_modulus / two_pi) + m.link_zero) % link_modulus
-            node = m.node_id
-            out.append((codec.FEEDBACK_BASE_ID + node, feedback_data(node, motor, link, counter, self._flags(m, brakes[i]))))
+    def _answer_torque_command(self, command: tuple[int, int], data: bytes, now_ns: int) -> list | None:
+        """A fault-free TORQUE_CMD, compiled (emulator/cycle.py; tests compare it with the Python
+        path): the FEEDBACK of every module of its group, then FT_FEEDBACK. None for a bad CRC."""
+        group, register = command
+        ma = self._ma
+        count = cycle.answer_torque_command(
+            int.from_bytes(data[:7], "little"), data[7], register, group, now_ns, ma.ints, ma.floats,
+            self._x, self._aux, self._fb_registers, cycle.CRC_TABLE, self._out,
+        )
+        if count < 0:
+            return None
+        out = _frames(codec.FEEDBACK_BASE_ID, self._out, count)
         if self.sensor_present:
-            out.append(self._ft_feedback(counter))
+            out.append(self._ft_feedback((data[6] >> 4) & 0xF))
         return out
 
-    def _feedback(self, i, m: _Module, counter: int, t_s: float, theta_m: float, q: float, brake: bool):
+    def _feedback(self, i, m: Module, counter: int, t_s: float, theta_m: float, q: float, brake: bool):
         """One module's FEEDBACK with the encoder faults active at t_s applied."""
         motor = (math.floor(theta_m * m.counts_per_rev / (2 * math.pi)) + m.counter_offset) % (1 << 32)
         for _, f in self._faults_of(FaultKind.encoder_jump, i, t_s):
@@ -290,7 +239,7 @@ class EmulatedArm:
         frame = codec.encode_feedback(m.node_id, motor, link, counter, self._flags(m, brake))
         return frame.arbitration_id, frame.data
 
-    def _flags(self, m: _Module, brake: bool) -> int:
+    def _flags(self, m: Module, brake: bool) -> int:
         flags = _BRAKE if brake else 0
         state = m.state
         if state is ModuleState.ENABLED:
@@ -326,8 +275,7 @@ class EmulatedArm:
         px, py = self._sensor_bias_phase
         fx += fs.bias_drift_n * math.sin(wt + px) + noise[0]
         fy += fs.bias_drift_n * math.sin(wt + py) + noise[1]
-        frame = codec.encode_ft_feedback(fs.node_id, fx, fy, 0.0, counter, 0)
-        return frame.arbitration_id, frame.data
+        return codec.FT_FEEDBACK_BASE_ID + fs.node_id, codec.ft_feedback_data(fs.node_id, fx, fy, 0.0, counter, 0)
 
     def _on_control(self, i: int, ctl, now_ns: int) -> list[tuple[int, bytes]]:
         m = self.modules[i]
@@ -376,12 +324,18 @@ class EmulatedArm:
         frame = codec.encode_control_ack(m.node_id, cmd, result, value, ctl.counter)
         return [(frame.arbitration_id, frame.data)]
 
-    def _fault_persists(self, m: _Module) -> bool:
+    def _fault_persists(self, m: Module) -> bool:
         i = self._by_node[m.node_id]
         return any(True for _ in self._faults_of(FaultKind.module_fault, i, self.t_ns * 1e-9))
 
     def periodic(self, now_ns: int) -> list[tuple[int, bytes]]:
         """Heartbeat/status frames due at now_ns, and a babbling node's flood."""
+        if not self.faults:  # compiled (emulator/cycle.py), the rules below
+            ma = self._ma
+            count = cycle.status_due(now_ns, STATUS_PERIOD_NS, ma.ints, self._aux, self._st_registers, cycle.CRC_TABLE,
+                                     self._out)
+            self.frames_out += count
+            return _frames(codec.STATUS_BASE_ID, self._out, count) if count else []
         t_s = now_ns * 1e-9
         out = []
         brakes = self.plant.brake_engaged
@@ -427,6 +381,15 @@ class EmulatedArm:
         self._advance_once(t_ns)
 
     def _advance_once(self, t_ns: int) -> None:
+        if not self.faults:  # compiled (emulator/cycle.py), the rules below
+            ma = self._ma
+            cycle.module_step(self.t_ns, ma.ints, ma.floats, self._x, self._tau_buffer, self._brake_buffer)
+            steps = (t_ns - self.t_ns) // self._substep_ns
+            if steps > 0:
+                self._last_applied = self._tau_buffer.tolist()
+                self.plant.advance_buffered(steps * self._substep_ns * 1e-9)
+                self.t_ns += steps * self._substep_ns
+            return
         t_s = self.t_ns * 1e-9
         for i, m in enumerate(self.modules):
             for _, f in self._faults_of(FaultKind.module_fault, i, t_s) if self.faults else ():
@@ -466,3 +429,8 @@ class EmulatedArm:
             tuple(float(v) for v in p.z_hd),
             p.brake_engaged,
         )
+
+
+def _frames(base_id: int, rows: np.ndarray, count: int) -> list[tuple[int, bytes]]:
+    """(id, data) of the compiled paths' first `count` frames, rows (node, payload, CRC)."""
+    return [(base_id + node, (payload | crc << 56).to_bytes(8, "little")) for node, payload, crc in rows[:count].tolist()]

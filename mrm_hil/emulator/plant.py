@@ -793,6 +793,23 @@ class Plant:
                  self._out, self._fh, self._mm, self._am, self._bv, self._wk, self._stages, self._htab)
         self._snapshot()
 
+    def input_buffers(self) -> tuple[np.ndarray, np.ndarray]:
+        """(motor torques N*m, brake commands 1.0/0.0): the arrays advance_buffered integrates
+        with, for a caller that fills them in place (the compiled module step)."""
+        return self._tau_m, self._brake
+
+    def state_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """The live state x (q, q_d, theta_m, theta_m_d, z_hyst: n each) and aux (per joint: the
+        brake's actual state in column _A_BACT, ...), for the compiled module cycle; read-only by
+        contract."""
+        return self._x, self._aux
+
+    def advance_buffered(self, duration_s: float) -> None:
+        """advance() with the torques and brake commands already in input_buffers()."""
+        _advance(float(duration_s), self._tau_m, self._brake, self._x, self._t, self._jp, self._gp, self._hp,
+                 self._aux, self._out, self._fh, self._mm, self._am, self._bv, self._wk, self._stages, self._htab)
+        self._snapshot()
+
     def start_human(self, t_origin_s: float, z0=None) -> None:
         """Restart the human's trajectory at plant time t_origin_s, from hand position z0 = (x, y)
         (default: where it started): before that time the intention rests at z0."""

@@ -1,0 +1,180 @@
+"""The emulated modules' per-cycle work without faults, compiled (numba): answering a torque
+command, the periodic STATUS frames, and the module side of a physics step (command timeouts,
+applied torques). The same rules, in the same arithmetic, as the Python paths of EmulatedArm,
+which handle everything else (control frames, faults); tests compare the two frame for frame.
+
+Frames travel as their 56-bit payload (data bytes 0..6, little-endian) and their CRC byte
+(byte 7; drivers/mrmcan), apart: a 64-bit word would not fit numba's int64 with the CRC's top
+bit set. Module state is ModuleArrays.ints / .floats (emulator/modules.py: its rows), the plant's
+state its arrays x and aux (emulator/plant.py): few arguments, as each costs numba's dispatch
+~0.1-0.2 us.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from mrm_hil.drivers.mrmcan import codec
+from mrm_hil.emulator import plant
+from mrm_hil.emulator.modules import NO_TIME_NS, ROW
+
+_DISABLED = int(codec.ModuleState.DISABLED)
+_ENABLED = int(codec.ModuleState.ENABLED)
+_FAULT = int(codec.ModuleState.FAULT)
+_F_ENABLED = int(codec.StatusFlag.ENABLED)
+_F_BRAKE = int(codec.StatusFlag.BRAKE_ENGAGED)
+_F_FAULT = int(codec.StatusFlag.FAULT)
+_F_HOMED = int(codec.StatusFlag.HOMED)
+_F_TIMEOUT = int(codec.StatusFlag.COMMAND_TIMEOUT)
+_F_LIMITED = int(codec.StatusFlag.TORQUE_LIMITED)
+_TIMEOUT_CODE = int(codec.FaultCode.COMMAND_TIMEOUT)
+_TORQUE_STEP = codec.TORQUE_STEP_NM
+_TWO_PI = 2 * math.pi
+_MASK24 = (1 << 24) - 1
+
+CRC_TABLE = np.array(codec._CRC_TABLE, dtype=np.int64)
+
+
+def crc_registers(base_id: int, nodes) -> np.ndarray:
+    """The CRC register after the id bytes of base_id + node, per node (codec's per-id start)."""
+    return np.array([codec._crc_register_after_id(base_id + int(n)) for n in nodes], dtype=np.int64)
+
+
+@njit(cache=True)
+def _crc(register, payload56, table):
+    crc = register
+    for k in range(7):
+        crc = table[crc ^ ((payload56 >> (8 * k)) & 0xFF)]
+    return crc ^ 0xFF
+
+
+# rows of ModuleArrays.ints / .floats, and the plant's layout
+_NODE, _TIMEOUT, _SILENCE_NS, _CPR, _LINK_BITS, _LINK_ZERO, _OFFSET = (ROW[k] for k in (
+    "node_id", "timeout_ns", "silence_ns", "counts_per_rev", "link_bits", "link_zero", "counter_offset"))
+_STATE, _BRAKE_CMD, _ENABLE, _LIMITED, _LAST_NS, _LAST_COUNTER, _HOMED, _FAULT_CODE = (ROW[k] for k in (
+    "state", "brake_engaged_cmd", "enable_bit", "torque_limited", "last_cmd_ns", "last_cmd_counter", "homed",
+    "fault_code"))
+_TIMED_OUT, _REJECTED, _STATUS_COUNTER, _NEXT_STATUS, _KEY_STATE, _KEY_FAULT, _KEY_FLAGS = (ROW[k] for k in (
+    "command_timeout", "rejected_commands", "status_counter", "next_status_ns", "status_key_state",
+    "status_key_fault", "status_key_flags"))
+_DAMPING, _LIMIT, _TORQUE = ROW["silence_damping"], ROW["limit_nm"], ROW["torque_nm"]
+_BRAKE_ACTUAL = plant._A_BACT
+
+
+@njit(cache=True)
+def _flags(ints, i, brake_actual):
+    flags = _F_BRAKE if brake_actual > 0.5 else 0
+    state = ints[_STATE, i]
+    if state == _ENABLED:
+        flags |= _F_ENABLED
+    elif state == _FAULT:
+        flags |= _F_FAULT
+    if ints[_HOMED, i]:
+        flags |= _F_HOMED
+    if ints[_TIMED_OUT, i]:
+        flags |= _F_TIMEOUT
+    if ints[_LIMITED, i]:
+        flags |= _F_LIMITED
+    return flags
+
+
+@njit(cache=True)
+def answer_torque_command(payload, crc, register, group, now_ns, ints, floats, x, aux, fb_registers, table, out):
+    """TORQUE_CMD (payload, CRC, its id's CRC register, its group) at now_ns: the modules' state
+    changes and their FEEDBACK frames as out[k] = (node, payload, CRC); returns how many, or -1
+    for a bad CRC (nothing changed: the Python path rejects and counts it)."""
+    if _crc(register, payload, table) != crc:
+        return -1
+    n = ints.shape[1]
+    counter = (payload >> 52) & 0xF
+    count = 0
+    for i in range(n):
+        slot = ints[_NODE, i] - 1
+        if slot // 4 != group:
+            continue
+        last = ints[_LAST_COUNTER, i]
+        if last < 0 or 0 < (counter - last) % 16 < 8:  # codec.counter_is_newer
+            ints[_LAST_COUNTER, i] = counter
+            ints[_LAST_NS, i] = now_ns
+            if ints[_STATE, i] == _ENABLED:
+                s = slot % 4
+                raw = (payload >> (12 * s)) & 0xFFF
+                if raw >> 11:
+                    raw -= 1 << 12
+                requested = raw * _TORQUE_STEP
+                lim = floats[_LIMIT, i]
+                ints[_LIMITED, i] = 1 if abs(requested) > lim else 0
+                floats[_TORQUE, i] = max(-lim, min(lim, requested))
+                ints[_ENABLE, i] = (payload >> (48 + s)) & 1
+                ints[_TIMED_OUT, i] = 0
+        else:
+            ints[_REJECTED, i] += 1
+        motor = np.int64(math.floor(x[2 * n + i] * ints[_CPR, i] / _TWO_PI)) + ints[_OFFSET, i]
+        modulus = np.int64(1) << ints[_LINK_BITS, i]
+        link = (np.int64(math.floor(x[i] * modulus / _TWO_PI)) + ints[_LINK_ZERO, i]) % modulus
+        if link < 0:
+            link += modulus
+        flags = _flags(ints, i, aux[i, _BRAKE_ACTUAL])
+        bits = (motor & _MASK24) | (link << 24) | (counter << 44) | (flags << 48)
+        out[count, 0] = ints[_NODE, i]
+        out[count, 1] = bits
+        out[count, 2] = _crc(fb_registers[i], bits, table)
+        count += 1
+    return count
+
+
+@njit(cache=True)
+def status_due(now_ns, period_ns, ints, aux, st_registers, table, out):
+    """The STATUS frames due at now_ns (period_ns since the last, or state, fault code or flags
+    changed) as out[k] = (node, payload, CRC); returns how many."""
+    count = 0
+    uptime = (now_ns // 1_000_000) & _MASK24
+    for i in range(ints.shape[1]):
+        flags = _flags(ints, i, aux[i, _BRAKE_ACTUAL])
+        state = ints[_STATE, i]
+        fault = ints[_FAULT_CODE, i]
+        if (now_ns >= ints[_NEXT_STATUS, i] or ints[_KEY_STATE, i] != state or ints[_KEY_FAULT, i] != fault
+                or ints[_KEY_FLAGS, i] != flags):
+            ints[_KEY_STATE, i] = state
+            ints[_KEY_FAULT, i] = fault
+            ints[_KEY_FLAGS, i] = flags
+            ints[_NEXT_STATUS, i] = now_ns + period_ns
+            c = (ints[_STATUS_COUNTER, i] + 1) % 256
+            ints[_STATUS_COUNTER, i] = c
+            bits = state | (fault << 8) | (flags << 16) | (uptime << 24) | (c << 48)
+            out[count, 0] = ints[_NODE, i]
+            out[count, 1] = bits
+            out[count, 2] = _crc(st_registers[i], bits, table)
+            count += 1
+    return count
+
+
+@njit(cache=True)
+def module_step(t_ns, ints, floats, x, tau_out, brake_out):
+    """At t_ns, before a physics step: command timeouts (fault, brake, torque off), then each
+    motor's applied torque and brake command for the step (EmulatedArm._advance_once)."""
+    n = ints.shape[1]
+    for i in range(n):
+        last = ints[_LAST_NS, i]
+        if ints[_STATE, i] == _ENABLED and last != NO_TIME_NS and t_ns - last > ints[_TIMEOUT, i]:
+            ints[_STATE, i] = _FAULT
+            ints[_FAULT_CODE, i] = _TIMEOUT_CODE
+            ints[_BRAKE_CMD, i] = 1
+            ints[_ENABLE, i] = 0
+            floats[_TORQUE, i] = 0.0
+            ints[_TIMED_OUT, i] = 1
+    for i in range(n):
+        tau = 0.0
+        if ints[_STATE, i] == _ENABLED and ints[_ENABLE, i]:
+            tau = floats[_TORQUE, i]
+            last = ints[_LAST_NS, i]
+            damping = floats[_DAMPING, i]
+            if damping > 0.0 and last != NO_TIME_NS and t_ns - last > ints[_SILENCE_NS, i]:
+                tau -= damping * x[3 * n + i]
+                lim = floats[_LIMIT, i]
+                tau = max(-lim, min(lim, tau))
+        tau_out[i] = tau
+        brake_out[i] = 1.0 if ints[_BRAKE_CMD, i] else 0.0

@@ -1,0 +1,141 @@
+"""The emulated joint modules' state: one numpy array per field, one index per module.
+
+The compiled cycle (emulator/cycle.py) reads and writes these arrays directly; the Python paths
+of EmulatedArm (control frames, faults, the start-up phases) see one module through a Module,
+whose attributes are views of its index. One store, so the two paths never disagree.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mrm_hil.drivers.mrmcan import codec
+
+ModuleState = codec.ModuleState
+_STATES = tuple(ModuleState(v) for v in range(max(ModuleState) + 1))
+
+NO_TIME_NS = np.iinfo(np.int64).min  # last_cmd_ns before the first command (None in Python)
+NO_COUNTER = -1  # last_cmd_counter before the first command (None in Python)
+
+# field -> kind: how an element reads in Python ("none_ns"/"none_count": the sentinel above
+# reads as None, None writes it). Integer and boolean fields are rows of ModuleArrays.ints,
+# float fields rows of ModuleArrays.floats, in this order (the compiled cycle's row indices).
+INT_FIELDS = {
+    "node_id": "int",
+    "timeout_ns": "int",
+    "silence_ns": "int",  # command silence after which the module damps
+    "counts_per_rev": "int",
+    "link_bits": "int",
+    "link_zero": "int",
+    "counter_offset": "int",
+    "state": "state",
+    "brake_engaged_cmd": "bool",
+    "enable_bit": "bool",
+    "torque_limited": "bool",
+    "last_cmd_ns": "none_ns",
+    "last_cmd_counter": "none_count",
+    "homed": "bool",
+    "fault_code": "int",
+    "command_timeout": "bool",
+    "rejected_commands": "int",
+    "status_counter": "int",
+    "next_status_ns": "int",
+    # the (state, fault_code, flags) of the last STATUS frame, -1 before the first
+    "status_key_state": "int",
+    "status_key_fault": "int",
+    "status_key_flags": "int",
+}
+FLOAT_FIELDS = {
+    "silence_damping": "float",  # motor side, N*m*s/rad of theta_m_d
+    "limit_nm": "float",
+    "torque_nm": "float",
+}
+ROW = {name: k for k, name in enumerate(INT_FIELDS)} | {name: k for k, name in enumerate(FLOAT_FIELDS)}
+
+
+class ModuleArrays:
+    """Every module's state: ints[row, i] and floats[row, i] (rows: INT_FIELDS, FLOAT_FIELDS),
+    each field also an attribute (a view of its row)."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self.ints = np.zeros((len(INT_FIELDS), n), np.int64)
+        self.floats = np.zeros((len(FLOAT_FIELDS), n), np.float64)
+        for k, name in enumerate(INT_FIELDS):
+            setattr(self, name, self.ints[k])
+        for k, name in enumerate(FLOAT_FIELDS):
+            setattr(self, name, self.floats[k])
+        self.state[:] = int(ModuleState.DISABLED)
+        self.brake_engaged_cmd[:] = 1
+        self.last_cmd_ns[:] = NO_TIME_NS
+        self.last_cmd_counter[:] = NO_COUNTER
+        self.status_key_state[:] = -1
+        self.status_key_fault[:] = -1
+        self.status_key_flags[:] = -1
+
+
+def _view(name: str, kind: str) -> property:
+    def get(self):
+        v = getattr(self._a, name)[self._i]
+        if kind == "float":
+            return float(v)
+        if kind == "bool":
+            return bool(v)
+        if kind == "state":
+            return _STATES[v]
+        if kind == "none_ns":
+            return None if v == NO_TIME_NS else int(v)
+        if kind == "none_count":
+            return None if v == NO_COUNTER else int(v)
+        return int(v)
+
+    def put(self, value) -> None:
+        if value is None:
+            value = NO_TIME_NS if kind == "none_ns" else NO_COUNTER
+        getattr(self._a, name)[self._i] = value
+
+    return property(get, put)
+
+
+class Module:
+    """One module of a ModuleArrays, attribute by attribute (the Python paths' view)."""
+
+    __slots__ = ("_a", "_i", "held_frames")
+
+    def __init__(self, arrays: ModuleArrays, i: int):
+        self._a = arrays
+        self._i = i
+        self.held_frames: list = []  # frames a delay/reorder fault holds back (Python paths only)
+
+    @property
+    def last_status_key(self) -> tuple:
+        a, i = self._a, self._i
+        state = int(a.status_key_state[i])
+        return () if state < 0 else (_STATES[state], int(a.status_key_fault[i]), int(a.status_key_flags[i]))
+
+    @last_status_key.setter
+    def last_status_key(self, key: tuple) -> None:
+        a, i = self._a, self._i
+        a.status_key_state[i], a.status_key_fault[i], a.status_key_flags[i] = (int(v) for v in key) if key else (-1, -1, -1)
+
+    def applied_torque(self, theta_m_d_rad_s: float, now_ns: int) -> float:
+        if self.state is not ModuleState.ENABLED or not self.enable_bit:
+            return 0.0
+        tau = self.torque_nm
+        last = self.last_cmd_ns
+        if self.silence_damping > 0.0 and last is not None and now_ns - last > self.silence_ns:
+            tau -= self.silence_damping * theta_m_d_rad_s
+            tau = max(-self.limit_nm, min(self.limit_nm, tau))
+        return tau
+
+    def fail(self, code: int) -> None:
+        self.state = ModuleState.FAULT
+        self.fault_code = code
+        self.brake_engaged_cmd = True
+        self.enable_bit = False
+        self.torque_nm = 0.0
+
+
+for _name, _kind in (INT_FIELDS | FLOAT_FIELDS).items():
+    if not _name.startswith("status_key_"):
+        setattr(Module, _name, _view(_name, _kind))
