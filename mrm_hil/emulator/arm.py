@@ -82,6 +82,7 @@ class EmulatedArm:
         self._out = np.zeros((self.n, 3), dtype=np.int64)  # the compiled paths' frames: (node, payload, CRC)
         self._x, self._aux = self.plant.state_arrays()
         self._tau_buffer, self._brake_buffer = self.plant.input_buffers()
+        self._warm_up()
         self._by_node = {m.node_id: i for i, m in enumerate(self.modules)}
         fs = profile.emulator.force_sensor
         self.sensor_present = fs.present
@@ -99,6 +100,18 @@ class EmulatedArm:
         self._last_applied = [0.0] * self.n
         self.frames_in = 0
         self.frames_out = 0
+
+    def _warm_up(self) -> None:
+        """Load the compiled cycle and the integrator before any session time runs (their first
+        calls cost ~10 ms from numba's cache): on copies, nothing here changes."""
+        ints, floats, x, aux = self._ma.ints.copy(), self._ma.floats.copy(), self._x.copy(), self._aux.copy()
+        out = self._out.copy()
+        table = cycle.CRC_TABLE
+        register = next(iter(self._cmd_registers.values()), (0, 0))[1]
+        cycle.answer_torque_command(0, 0, register, 0, 0, ints, floats, x, aux, self._fb_registers, table, out)
+        cycle.status_due(0, STATUS_PERIOD_NS, ints, aux, self._st_registers, table, out)
+        cycle.module_step(0, ints, floats, x, self._tau_buffer.copy(), self._brake_buffer.copy())
+        self.plant.warm_up()
 
     # ----------------------------------------------------------------- faults
     def set_faults(self, faults: tuple[FaultSpec, ...]) -> None:

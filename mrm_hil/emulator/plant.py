@@ -810,6 +810,15 @@ class Plant:
                  self._aux, self._out, self._fh, self._mm, self._am, self._bv, self._wk, self._stages, self._htab)
         self._snapshot()
 
+    def warm_up(self) -> None:
+        """Load (or compile) the integrator now, on copies of the state: its first call costs
+        ~10 ms from numba's cache (seconds without one), which a real-time session must not
+        spend inside its loop."""
+        arrays = [a.copy() for a in (self._tau_m, self._brake, self._x, self._t, self._jp, self._gp, self._hp,
+                                     self._aux, self._out, self._fh, self._mm, self._am, self._bv, self._wk,
+                                     self._stages, self._htab)]
+        _advance(1e-6, *arrays)
+
     def start_human(self, t_origin_s: float, z0=None) -> None:
         """Restart the human's trajectory at plant time t_origin_s, from hand position z0 = (x, y)
         (default: where it started): before that time the intention rests at z0."""
