@@ -421,27 +421,31 @@ class TorqueDatabase:
             return self._lookup_3(q, qd)
         return self._lookup_general(q, qd)
 
-    def _lookup_general(self, q: Sequence[float], qd: Sequence[float]) -> tuple[float, ...]:
-        n = self.n
+    def _grid_cell(self, q: Sequence[float]) -> tuple[int, list[float]]:
+        """The flat index of q's cell's lower corner and q's fraction across it, per joint (q
+        outside the grid: clamped to the edge cell)."""
         base = 0
         fr = []
-        strides = self._strides
-        for d in range(n):
+        for d in range(self.n):
             u = (q[d] - self.q_min[d]) * self._inv_step[d]
-            top = self.n_points[d] - 1
+            top = self._tops[d]
             if u <= 0.0:
-                i = 0
-                w = 0.0
+                i, w = 0, 0.0
             elif u >= top:
-                i = top - 1
-                w = 1.0
+                i, w = top - 1, 1.0
             else:
                 i = int(u)
                 if i >= top:
                     i = top - 1
                 w = u - i
-            base += i * strides[d]
+            base += i * self._strides[d]
             fr.append(w)
+        return base, fr
+
+    def _lookup_general(self, q: Sequence[float], qd: Sequence[float]) -> tuple[float, ...]:
+        n = self.n
+        strides = self._strides
+        base, fr = self._grid_cell(q)
         # generic 1..3 joints: 2^n corners
         corners = []
         for mask in range(1 << n):
@@ -470,22 +474,7 @@ class TorqueDatabase:
     def _lookup_3(self, q: Sequence[float], qd: Sequence[float]) -> tuple[float, ...]:
         # the general path's arithmetic for 3 joints, written out in its order (corners by mask
         # 0..7, weights multiplied joint 0 first): the same bits, ~3x faster
-        base = 0
-        fr = []
-        for d in range(3):
-            u = (q[d] - self.q_min[d]) * self._inv_step[d]
-            top = self._tops[d]
-            if u <= 0.0:
-                i, w = 0, 0.0
-            elif u >= top:
-                i, w = top - 1, 1.0
-            else:
-                i = int(u)
-                if i >= top:
-                    i = top - 1
-                w = u - i
-            base += i * self._strides[d]
-            fr.append(w)
+        base, fr = self._grid_cell(q)
         s0, s1, s2 = self._strides
         f0, f1, f2 = fr
         g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
@@ -855,12 +844,7 @@ def dls_transpose(jac, tau, damping: float, manipulability_threshold: float = 0.
     det = p * s - r * r
     lam2 = damping * damping
     if manipulability_threshold > 0.0:
-        w = math.sqrt(det) if det > 0.0 else 0.0
-        if w >= manipulability_threshold:
-            lam2 = 0.0
-        else:
-            ratio = w / manipulability_threshold
-            lam2 *= 1.0 - ratio * ratio
+        lam2 = kinematics.dls_damping_sq(det, damping, manipulability_threshold)
     p += lam2
     s += lam2
     det = p * s - r * r
@@ -887,12 +871,7 @@ def _dls_transpose_3(jac, tau, damping: float, manipulability_threshold: float) 
     if manipulability_threshold > 0.0:
         det = (a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02)
                + a02 * (a01 * a12 - a11 * a02))
-        w = math.sqrt(det) if det > 0.0 else 0.0
-        if w >= manipulability_threshold:
-            lam2 = 0.0
-        else:
-            ratio = w / manipulability_threshold
-            lam2 *= 1.0 - ratio * ratio
+        lam2 = kinematics.dls_damping_sq(det, damping, manipulability_threshold)
     a00 += lam2
     a11 += lam2
     a22 += lam2

@@ -380,17 +380,21 @@ def dls_solve_transpose(jac, tau, damping: float, manipulability_threshold: floa
     jjt = [[sum(jac[r][k] * jac[c][k] for k in range(n)) for c in range(mrows)] for r in range(mrows)]
     lam2 = damping * damping
     if manipulability_threshold > 0.0:
-        det = _det_small(jjt)
-        w = math.sqrt(det) if det > 0.0 else 0.0
-        if w >= manipulability_threshold:
-            lam2 = 0.0
-        else:
-            ratio = w / manipulability_threshold
-            lam2 *= 1.0 - ratio * ratio
+        lam2 = dls_damping_sq(_det_small(jjt), damping, manipulability_threshold)
     for r in range(mrows):
         jjt[r][r] += lam2
     rhs = [sum(jac[r][k] * tau[k] for k in range(n)) for r in range(mrows)]
     return solve_small(jjt, rhs)
+
+
+def dls_damping_sq(det_jjt: float, damping: float, manipulability_threshold: float) -> float:
+    """lam^2 of dls_solve_transpose at det(J J^T) = det_jjt: damping^2 (1 - (w/w0)^2) below the
+    manipulability w0 (w = sqrt(det_jjt)), 0 at or above it."""
+    w = math.sqrt(det_jjt) if det_jjt > 0.0 else 0.0
+    if w >= manipulability_threshold:
+        return 0.0
+    ratio = w / manipulability_threshold
+    return damping * damping * (1.0 - ratio * ratio)
 
 
 def _det_small(a) -> float:

@@ -65,6 +65,13 @@ _BRAKE_ACTUAL = plant._A_BACT
 
 
 @njit(cache=True)
+def _put_frame(out, k, node, payload, register, table):
+    out[k, 0] = node
+    out[k, 1] = payload
+    out[k, 2] = _crc(register, payload, table)
+
+
+@njit(cache=True)
 def _flags(ints, i, brake_actual):
     flags = _F_BRAKE if brake_actual > 0.5 else 0
     state = ints[_STATE, i]
@@ -119,9 +126,7 @@ def answer_torque_command(payload, crc, register, group, now_ns, ints, floats, x
             link += modulus
         flags = _flags(ints, i, aux[i, _BRAKE_ACTUAL])
         bits = (motor & _MASK24) | (link << 24) | (counter << 44) | (flags << 48)
-        out[count, 0] = ints[_NODE, i]
-        out[count, 1] = bits
-        out[count, 2] = _crc(fb_registers[i], bits, table)
+        _put_frame(out, count, ints[_NODE, i], bits, fb_registers[i], table)
         count += 1
     return count
 
@@ -145,9 +150,7 @@ def status_due(now_ns, period_ns, ints, aux, st_registers, table, out):
             c = (ints[_STATUS_COUNTER, i] + 1) % 256
             ints[_STATUS_COUNTER, i] = c
             bits = state | (fault << 8) | (flags << 16) | (uptime << 24) | (c << 48)
-            out[count, 0] = ints[_NODE, i]
-            out[count, 1] = bits
-            out[count, 2] = _crc(st_registers[i], bits, table)
+            _put_frame(out, count, ints[_NODE, i], bits, st_registers[i], table)
             count += 1
     return count
 
