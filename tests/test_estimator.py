@@ -132,6 +132,16 @@ def test_inverse_dynamics_matches_mass_matrix_and_coriolis(geom):
         assert inv(q, qd, qdd) == pytest.approx(ref, abs=1e-12)
 
 
+@pytest.mark.parametrize("geom", [GEOM3, ArmGeometry((0.30, 0.25, 0.10), (2.0, 0.0, 0.5), (0.0, 0.2, 0.0))])
+def test_inverse_dynamics_three_link_path_is_the_general_pass_bit_for_bit(geom):
+    rng = np.random.default_rng(4)
+    inv = InverseDynamics(geom)
+    for _ in range(300):
+        q, qd = (tuple(float(v) for v in rng.uniform(-3, 3, 3)) for _ in range(2))
+        qdd = tuple(float(v) for v in rng.uniform(-30, 30, 3))
+        assert inv(q, qd, qdd) == inv._general(q, qd, qdd)
+
+
 # ----------------------------------------------------------------------------- f_ext
 
 

@@ -98,6 +98,12 @@ class InverseDynamics:
         n = self.n
         if n == 2:
             return self._two_links(q, qd, qdd)
+        if n == 3:
+            return self._three_links(q, qd, qdd)
+        return self._general(q, qd, qdd)
+
+    def _general(self, q: Sequence[float], qd: Sequence[float], qdd: Sequence[float]) -> tuple[float, ...]:
+        n = self.n
         cos = math.cos
         sin = math.sin
         a = 0.0
@@ -143,6 +149,57 @@ class InverseDynamics:
                 t += rot[i]
             out[j] = t
         return tuple(out)
+
+    def _three_links(self, q, qd, qdd) -> tuple[float, float, float]:
+        """The general pass written out for 3 links (the per-cycle case of mrm3, ~2x faster), the
+        same operations in the same order; a point of zero mass adds an exact 0.0 here."""
+        (l0, m0, h0, i0, tip0), (l1, m1, h1, i1, tip1), (l2, m2, h2, i2, tip2) = self._links
+        cos = math.cos
+        sin = math.sin
+        # link 0 (joint 0 at the origin, at rest): rod point r0, its tip = joint 1 at p1
+        a = 0.0 + q[0]
+        w = 0.0 + qd[0]
+        al = 0.0 + qdd[0]
+        c = cos(a)
+        s = sin(a)
+        ex = -al * s - w * w * c
+        ey = al * c - w * w * s
+        r0x, r0y, r0ax, r0ay = 0.0 + h0 * c, 0.0 + h0 * s, 0.0 + h0 * ex, 0.0 + h0 * ey
+        rot0 = i0 * al
+        p1x, p1y, a1x, a1y = 0.0 + l0 * c, 0.0 + l0 * s, 0.0 + l0 * ex, 0.0 + l0 * ey
+        # link 1
+        a += q[1]
+        w += qd[1]
+        al += qdd[1]
+        c = cos(a)
+        s = sin(a)
+        ex = -al * s - w * w * c
+        ey = al * c - w * w * s
+        r1x, r1y, r1ax, r1ay = p1x + h1 * c, p1y + h1 * s, a1x + h1 * ex, a1y + h1 * ey
+        rot1 = i1 * al
+        p2x, p2y, a2x, a2y = p1x + l1 * c, p1y + l1 * s, a1x + l1 * ex, a1y + l1 * ey
+        # link 2
+        a += q[2]
+        w += qd[2]
+        al += qdd[2]
+        c = cos(a)
+        s = sin(a)
+        ex = -al * s - w * w * c
+        ey = al * c - w * w * s
+        r2x, r2y, r2ax, r2ay = p2x + h2 * c, p2y + h2 * s, a2x + h2 * ex, a2y + h2 * ey
+        rot2 = i2 * al
+        p3x, p3y, a3x, a3y = p2x + l2 * c, p2y + l2 * s, a2x + l2 * ex, a2y + l2 * ey
+        # tau_j: the points of links >= j about joint j (in the order rod, tip per link), then I*alpha
+        t0 = (0.0 + m0 * ((r0x - 0.0) * r0ay - (r0y - 0.0) * r0ax) + tip0 * ((p1x - 0.0) * a1y - (p1y - 0.0) * a1x)
+              + m1 * ((r1x - 0.0) * r1ay - (r1y - 0.0) * r1ax) + tip1 * ((p2x - 0.0) * a2y - (p2y - 0.0) * a2x)
+              + m2 * ((r2x - 0.0) * r2ay - (r2y - 0.0) * r2ax) + tip2 * ((p3x - 0.0) * a3y - (p3y - 0.0) * a3x)
+              + rot0 + rot1 + rot2)
+        t1 = (0.0 + m1 * ((r1x - p1x) * r1ay - (r1y - p1y) * r1ax) + tip1 * ((p2x - p1x) * a2y - (p2y - p1y) * a2x)
+              + m2 * ((r2x - p1x) * r2ay - (r2y - p1y) * r2ax) + tip2 * ((p3x - p1x) * a3y - (p3y - p1y) * a3x)
+              + rot1 + rot2)
+        t2 = (0.0 + m2 * ((r2x - p2x) * r2ay - (r2y - p2y) * r2ax) + tip2 * ((p3x - p2x) * a3y - (p3y - p2y) * a3x)
+              + rot2)
+        return (t0, t1, t2)
 
     def _two_links(self, q, qd, qdd) -> tuple[float, float]:
         """The general pass above written out for 2 links (the per-cycle case, ~2x faster), with
