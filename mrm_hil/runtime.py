@@ -118,6 +118,7 @@ class Session:
             self.interface, self.channel = interface, channel or profile.bus.channel
         else:
             self.interface, self.channel = profile.bus.interface, profile.bus.channel
+        self._log_channel = f"{self.interface}:{self.channel}"  # /can's channel field
         self.emulate = options.emulate if options.emulate is not None else self.interface == "virtual"
         from mrm_hil.emulator.faults import parse_fault
 
@@ -937,8 +938,8 @@ class Session:
             q_rad=tuple(self.q),
             qd_rad_s=tuple(self.qd),
             theta_m_rad=tuple(self.theta_m),
-            theta_m_d_rad_s=tuple(self.md[i] * self.gammas[i] for i in range(self.n)),
-            torsion_rad=tuple(self.theta_m[i] / self.gammas[i] - self.q[i] for i in range(self.n)),
+            theta_m_d_rad_s=tuple([v * g for v, g in zip(self.md, self.gammas)]),
+            torsion_rad=tuple([t / g - q for t, g, q in zip(self.theta_m, self.gammas, self.q)]),
             f_sensor_n=self.f_sensor,
             last_torque_cmd_nm=tuple(self.u_sent),
         )
@@ -1007,7 +1008,7 @@ class Session:
         log = self._log
         if log is None:
             return
-        channel = f"{self.interface}:{self.channel}"
+        channel = self._log_channel
         # in the order of the cycle (read, then write): replay groups frames into cycles by it
         for raw in received:
             t = raw.timestamp_ns
@@ -1027,7 +1028,7 @@ class Session:
             list(self.q),
             list(self.qd),
             list(self.theta_m),
-            [self.theta_m[i] / self.gammas[i] - self.q[i] for i in range(self.n)],
+            [t / g - q for t, g, q in zip(self.theta_m, self.gammas, self.q)],
             list(self.u_sent),
             list(self.feedback_ok),
         ) + terms
