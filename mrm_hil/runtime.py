@@ -385,8 +385,9 @@ class Session:
         # Lock-step keeps the collector on (a cycle made per period must not pile up) but moves
         # the ~140k objects alive at the start (numba, numpy, protobuf, the profile) out of its
         # reach: every full collection traversed them all, ~5-10 % of a lock-step session
-        # (measured: 145-154 vs 144-242 us a cycle, PD, mrm2). unfreeze() gives them back after.
-        freeze_lockstep = not self.clock.is_realtime
+        # (measured: 145-154 vs 144-242 us a cycle, PD, mrm2). unfreeze() gives them back after;
+        # a process that froze objects of its own keeps its arrangement (unfreeze would undo it).
+        freeze_lockstep = not self.clock.is_realtime and gc.get_freeze_count() == 0
         if freeze_lockstep:
             gc.freeze()
         self._enter(SessionState.discovering, "session start")

@@ -160,3 +160,30 @@ def test_a_feedback_blackout_holds_the_command_instead_of_winding_the_controller
     running = np.asarray(cyc["state"]) == SessionState.running.value
     err = np.asarray(cyc["q_rad"])[running] - np.asarray(cyc["q_hat_rad"])[running]
     assert float(np.nanmax(np.abs(err))) < 0.01
+
+
+def test_lockstep_freezes_the_collector_only_for_its_loop(mrm2, channel):
+    import gc
+
+    profile = mrm2.with_overrides(bus={"channel": channel})
+    frozen = []
+    session = Session(profile, SessionOptions(controller="pd", duration_s=0.05, lockstep=True))
+    cycle = session._cycle
+
+    def watched_cycle():
+        frozen.append(gc.get_freeze_count())
+        cycle()
+
+    session._cycle = watched_cycle
+    assert gc.get_freeze_count() == 0
+    assert session.run().exit_code == 0
+    assert min(frozen) > 10_000  # the objects alive at the start were out of the collector's reach
+    assert gc.get_freeze_count() == 0  # and were given back
+    # a process that froze objects of its own keeps them frozen
+    gc.freeze()
+    try:
+        mine = gc.get_freeze_count()
+        assert Session(profile, SessionOptions(controller="pd", duration_s=0.05, lockstep=True)).run().exit_code == 0
+        assert gc.get_freeze_count() > mine // 2  # not unfrozen (frozen objects may still die)
+    finally:
+        gc.unfreeze()
