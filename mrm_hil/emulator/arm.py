@@ -8,6 +8,11 @@ Each module: BOOT -> DISABLED at power-up (brake engaged, torque off); ENABLE ->
 torque is applied only while ENABLED with its enable bit set. A module that gets no valid torque
 command for its command timeout while ENABLED engages its brake, turns its torque off and goes to
 FAULT with fault code 1 (category 0 with brake, independent of the host).
+
+Two paths, one state (emulator/modules.py): without faults, a torque command, the STATUS frames
+and the module side of a physics step run compiled (emulator/cycle.py); control frames, the
+start-up phases and every frame while faults are injected run in the Python below, the rules
+the compiled path mirrors (tests/test_faults.py compares the two frame for frame).
 """
 
 from __future__ import annotations
@@ -18,11 +23,11 @@ import numpy as np
 
 from mrm_hil.config import Profile
 from mrm_hil.drivers.mrmcan import codec
-from mrm_hil.errors import ProtocolError
-from mrm_hil.emulator.build import build_human, build_plant
 from mrm_hil.emulator import cycle
+from mrm_hil.emulator.build import build_human, build_plant
 from mrm_hil.emulator.faults import FaultKind, FaultSpec
 from mrm_hil.emulator.modules import Module, ModuleArrays
+from mrm_hil.errors import ProtocolError
 
 ControlCommand = codec.ControlCommand
 ControlResult = codec.ControlResult
