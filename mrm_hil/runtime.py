@@ -390,9 +390,9 @@ class Session:
         freeze_lockstep = not self.clock.is_realtime and gc.get_freeze_count() == 0
         if freeze_lockstep:
             gc.freeze()
-        self._enter(SessionState.discovering, "session start")
         loop_t0 = perf_ns()
         try:
+            self._enter(SessionState.discovering, "session start")
             limit_k = int((self.duration_s + PHASE_BUDGET_S) / self.dt_s)
             while self.state not in (SessionState.stopped, SessionState.faulted):
                 if self.k > limit_k and self.state is not SessionState.stopping:

@@ -528,14 +528,6 @@ def test_round_trip_feedback(args):
     )
 
 
-@given(feedback_args(), st.integers(0, (1 << 40) - 1))
-def test_unchecked_feedback_bytes_are_those_of_encode_feedback(args, big_motor_count):
-    # the emulated modules' per-cycle encoder: the same bytes as the checked one, any motor count
-    assert codec.feedback_data(**args) == codec.encode_feedback(**args).data
-    args["motor_count"] = big_motor_count
-    assert codec.feedback_data(**args) == codec.encode_feedback(**args).data
-
-
 @given(ft_args(), st.floats(-400, 400), st.sampled_from([0.005, -0.005, 0.015, 327.675, 1e9, -1e9]))
 def test_unchecked_ft_feedback_bytes_are_those_of_encode_ft_feedback(args, fx, edge):
     # the emulated sensor's per-cycle encoder: the same rounding (halves to even), saturation, bytes

@@ -457,8 +457,10 @@ def test_pose_jacobian_velocity_of_three_joints_is_the_three_calls():
         q = tuple(float(v) for v in rng.uniform(-3, 3, 3))
         qd = tuple(float(v) for v in rng.normal(size=3))
         jac = kinematics.jacobian(GEOM3, q)
-        expected = (kinematics.forward_kinematics(GEOM3, q), jac, tuple(sum(r[k] * qd[k] for k in range(3)) for r in jac))
-        assert kinematics.pose_jacobian_velocity(GEOM3, q, qd) == expected
+        z, j, zd = kinematics.pose_jacobian_velocity(GEOM3, q, qd)
+        assert (z, j) == (kinematics.forward_kinematics(GEOM3, q), jac)
+        # J q_d: sum() compensates its rounding from Python 3.12 on; the plain sum is left to right
+        assert zd == pytest.approx([sum(r[k] * qd[k] for k in range(3)) for r in jac], rel=1e-12, abs=1e-15)
 
 
 def test_stiffness_of_a_lightly_loaded_joint_is_reported_not_identified():

@@ -430,6 +430,36 @@ def test_writer_that_dies_before_it_is_ready_is_a_log_error_at_close(tmp_path):
         w.close()  # still an error, not a hang
 
 
+
+def test_batches_larger_than_an_unenlarged_pipe_are_split(tmp_path, monkeypatch):
+    # where F_SETPIPE_SZ is refused the pipe stays at 64 KiB; a lock-step batch of 50 ms of log
+    # time pickles to more than that
+    import mrm_hil.log.writer as writer_module
+
+    monkeypatch.setattr(writer_module, "_grow_pipe", lambda fd: 64 * 1024)
+    path = tmp_path / "small_pipe.mcap"
+    w = LogWriter(path, TYPES, META, on_full="block", batch_interval_ns=1_000_000_000, batch_max_records=512)
+    total = write_session(w, 2000)
+    summary = w.close()
+    assert summary.dropped_records == 0 and summary.total_written == total
+    assert open_log(path).topic_counts["/cycle"] == 2000
+
+
+def test_writer_that_never_gets_ready_is_a_log_error_not_a_hang(tmp_path, monkeypatch):
+    import mrm_hil.log.writer as writer_module
+
+    monkeypatch.setattr(writer_module, "_CHILD_CODE", "import time; time.sleep(60)")
+    w = LogWriter(tmp_path / "hang.mcap", TYPES, META, on_full="block", wait_ready=False, start_timeout_s=1.0,
+                  max_inflight_batches=2)
+    t0 = time.monotonic()
+    with pytest.raises(LogError, match="not ready after 1 s"):
+        for _ in range(100_000):  # the channel fills; the blocked write gives up at the start timeout
+            write_session(w, 50)
+    assert time.monotonic() - t0 < 20
+    with pytest.raises(LogError):
+        w.close()
+
+
 # ---------------------------------------------------------------------------- crashes
 
 

@@ -468,16 +468,6 @@ def encode_feedback(
     return _frame(arbitration_id, bits)
 
 
-def feedback_data(node: int, motor_count: int, link_count: int, counter: int, status_flags: int) -> bytes:
-    """The 8 data bytes of encode_feedback(node, ...) for arguments already in range (node
-    1..127, link_count 0..2**20-1, status_flags 0..0x3F; motor_count and counter are cut to their
-    fields as there): no checks, for the emulated modules' own counts every cycle. Anything
-    else uses encode_feedback."""
-    bits = (motor_count & _MASK24) | link_count << 24 | (counter & 0xF) << 44 | status_flags << 48
-    payload = bits.to_bytes(PAYLOAD_LENGTH, "little")
-    return payload + bytes((_crc_from_register(_DISPATCH[FEEDBACK_BASE_ID + node][3], payload),))
-
-
 def encode_ft_feedback(
     node: int, fx_n: float, fy_n: float, mz_nm: float, counter: int, status: int
 ) -> Frame:

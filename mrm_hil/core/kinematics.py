@@ -196,6 +196,7 @@ def pose_jacobian_velocity(geom: ArmGeometry, q, qd) -> tuple:
 def _pose_jacobian_velocity_3(lengths, q, qd) -> tuple:
     # the 3-joint case written out (~1.5 us instead of ~6 us for the three calls); the sums run in
     # the order of forward_kinematics (base outwards) and jacobian (tip inwards): the same values
+    # (J q_d to the last bit on Python 3.11; from 3.12 on, sum() compensates and may differ there)
     l0, l1, l2 = lengths
     a0 = 0.0 + q[0]
     a1 = a0 + q[1]

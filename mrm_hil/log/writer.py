@@ -1055,15 +1055,24 @@ class LogWriter:
         while buf:
             # other threads only append: at least len(buf) records are there to take
             records: list[tuple[int, int, Any]] = [pop() for _ in range(min(len(buf), self._batch_max))]
-            if may_drop and self._sent_batches - self._consumed[1] >= self._max_inflight:
-                self._count_dropped(records)  # no room: do not even pickle it
-                continue
-            kind, payload = self._encode_records(records)
-            if self._try_send(kind, payload):
-                continue
-            if deadline is not None and self._send_waiting(kind, payload, deadline):
-                continue
-            self._count_dropped(records)
+            self._send_batch(records, deadline, may_drop)
+
+    def _send_batch(self, records: list[tuple[int, int, Any]], deadline: float | None, may_drop: bool) -> None:
+        if may_drop and self._sent_batches - self._consumed[1] >= self._max_inflight:
+            self._count_dropped(records)  # no room: do not even pickle it
+            return
+        kind, payload = self._encode_records(records)
+        if _FRAME.size + len(payload) > self._budget and len(records) > 1:
+            # more than the channel can ever hold (a pipe that could not be enlarged): in halves
+            half = len(records) // 2
+            self._send_batch(records[:half], deadline, may_drop)
+            self._send_batch(records[half:], deadline, may_drop)
+            return
+        if self._try_send(kind, payload):
+            return
+        if deadline is not None and self._send_waiting(kind, payload, deadline):
+            return
+        self._count_dropped(records)
 
     def _encode_records(self, records: list[tuple[int, int, Any]]) -> tuple[int, bytes]:
         head = (self._dropped, self._drop_t0, self._drop_t1)
@@ -1132,6 +1141,8 @@ class LogWriter:
         while True:
             if self._try_send(kind, payload):
                 return True
+            if not self._ready:
+                self._check_ready(0.0)  # a writer process that never gets ready must not hang us
             if time.monotonic() >= deadline or self._proc is None or self._proc.poll() is not None:
                 return False
             time.sleep(0.0002)
