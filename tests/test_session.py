@@ -175,6 +175,7 @@ def test_lockstep_freezes_the_collector_only_for_its_loop(mrm2, channel):
         cycle()
 
     session._cycle = watched_cycle
+    gc.unfreeze()  # a real-time session earlier in this process (gc_freeze) leaves its objects frozen
     assert gc.get_freeze_count() == 0
     assert session.run().exit_code == 0
     assert min(frozen) > 10_000  # the objects alive at the start were out of the collector's reach
