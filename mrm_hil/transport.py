@@ -58,16 +58,7 @@ class ZeroCopyVirtualBus(VirtualBus):
     """
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._check_if_open()
-        msg.channel = self.channel_id
-        msg.is_rx = True
-        for bus_queue in self.channel:
-            if bus_queue is self.queue and not self.receive_own_messages:
-                continue
-            try:
-                bus_queue.put_nowait(msg)
-            except queue.Full:
-                raise can.CanOperationError("virtual bus: a receiver's queue is full") from None
+        self.send_batch([msg])
 
     def send_batch(self, msgs: list[can.Message]) -> None:
         """send() of several frames in order, with one lock and one wake-up per receiver (what
@@ -405,13 +396,7 @@ class Transport:
             # in-process: one stamp (nothing passes between them) and one lock per receiver
             sent_ns = self._now_ns()
             mono_ns = time.monotonic_ns()
-            msgs = []
-            for arbitration_id, data in frames:
-                msg = _StampedMessage(arbitration_id=arbitration_id, data=data, is_extended_id=False, check=False)
-                msg.session_ns = sent_ns
-                msg.clock_key = self._clock_key
-                msg.mono_ns = mono_ns
-                msgs.append(msg)
+            msgs = [self._stamped(arbitration_id, data, sent_ns, mono_ns) for arbitration_id, data in frames]
             try:
                 self.bus.send_batch(msgs)
             except can.CanError as e:
@@ -426,10 +411,7 @@ class Transport:
         # stamped before it leaves: nothing can answer it earlier than this (the runtime relies on it)
         sent_ns = self._now_ns()
         if self._stamp_sends:
-            msg = _StampedMessage(arbitration_id=arbitration_id, data=data, is_extended_id=False, check=False)
-            msg.session_ns = sent_ns
-            msg.clock_key = self._clock_key
-            msg.mono_ns = time.monotonic_ns()
+            msg = self._stamped(arbitration_id, data, sent_ns, time.monotonic_ns())
         else:
             msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, check=False)
         retry_until: int | None = None
@@ -460,6 +442,13 @@ class Transport:
             now = time.monotonic_ns()
             self._echo.append((arbitration_id, bytes(data), now + _ECHO_TTL_NS))
         return sent_ns
+
+    def _stamped(self, arbitration_id: int, data: bytes, sent_ns: int, mono_ns: int) -> _StampedMessage:
+        msg = _StampedMessage(arbitration_id=arbitration_id, data=data, is_extended_id=False, check=False)
+        msg.session_ns = sent_ns
+        msg.clock_key = self._clock_key
+        msg.mono_ns = mono_ns
+        return msg
 
     # ---------------------------------------------------------------------------- receive
     def receive(self, timeout_s: float, poll: bool | None = None) -> RawFrame | None:

@@ -63,9 +63,8 @@ class EmulatedArm:
         self.plant = build_plant(profile, self.human)
         self._substep_ns = int(round(profile.emulator.substep_s * 1e9))
         self.t_ns = 0
-        self._ma = ModuleArrays(self.n)
+        self._ma = ma = ModuleArrays(self.n)
         for i, j in enumerate(profile.joints):
-            ma = self._ma
             ma.node_id[i] = j.node_id
             ma.timeout_ns[i] = int(j.command_timeout_s * 1e9)
             ma.silence_ns[i] = int(j.silence_damping_after_s * 1e9)
@@ -188,7 +187,8 @@ class EmulatedArm:
         return out
 
     def _on_torque_command(self, cmd, now_ns: int, t_s: float) -> list[tuple[int, bytes]]:
-        # the Python path (faults; handle() answers a fault-free command in emulator/cycle.py):: each frame may be dropped, corrupted, delayed, reordered or duplicated
+        # the Python path, taken while faults are injected (handle() answers a fault-free command
+        # in emulator/cycle.py): each frame may be dropped, corrupted, delayed, reordered or duplicated
         out = []
         babbling = self._babbling(t_s)
         plant = self.plant

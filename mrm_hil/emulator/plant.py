@@ -789,9 +789,7 @@ class Plant:
         for i in range(self.n):
             tau[i] = motor_torque_nm[i]
             brk[i] = 1.0 if brake_engage[i] else 0.0
-        _advance(float(duration_s), tau, brk, self._x, self._t, self._jp, self._gp, self._hp, self._aux,
-                 self._out, self._fh, self._mm, self._am, self._bv, self._wk, self._stages, self._htab)
-        self._snapshot()
+        self.advance_buffered(duration_s)
 
     def input_buffers(self) -> tuple[np.ndarray, np.ndarray]:
         """(motor torques N*m, brake commands 1.0/0.0): the arrays advance_buffered integrates
