@@ -17,13 +17,16 @@ from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
 
+import numpy as np
+
 from mrm_hil import __version__
 from mrm_hil.clock import RealTimeClock, SteppedClock, perf_ns, wall_time_ns
 from mrm_hil.config import Profile
 from mrm_hil.control import HoldController, make_controller, nominal_drive, nominal_geometry
-from mrm_hil.core import compliance, kinematics
+from mrm_hil.core import compliance, feedback_cycle, kinematics
 from mrm_hil.core.controllers import ControlInput
 from mrm_hil.core.filters import DifferentiatorVector
+from mrm_hil.core.joint_state import NO_INT, JointState
 from mrm_hil.core.measurement import EncoderSpec, JointTracker, home_count, signed32
 from mrm_hil.core.safety import OK, Decision, Supervisor, Verdict
 from mrm_hil.drivers.mrmcan import codec
@@ -138,26 +141,33 @@ class Session:
         self.reason = ""
         self.exit_code = 0
         self._stop_requested: str | None = None
-        self.supervisor = Supervisor(profile)
+        # The measurement state of every joint (trackers, supervisor counters, velocity filters,
+        # the last accepted sample): one store, shared by the compiled steady-state step and
+        # the Python path (core/joint_state.py).
+        self.joint_state = js = JointState(self.n)
+        self.supervisor = Supervisor(profile, js)
         self.specs = [
             EncoderSpec(j.motor_encoder_counts_per_rev, j.link_encoder_bits, j.link_encoder_zero_count, j.gear_ratio)
             for j in profile.joints
         ]
-        self.trackers = [JointTracker(s) for s in self.specs]
+        self.trackers = [JointTracker(s, js, i) for i, s in enumerate(self.specs)]
         self.gammas = [j.gear_ratio for j in profile.joints]
         self.limits_nm = [j.torque_limit_nm for j in profile.joints]
         self.node_index = {j.node_id: i for i, j in enumerate(profile.joints)}
         self.geometry = nominal_geometry(profile)
         self.sensor_node = profile.emulator.force_sensor.node_id if profile.emulator.force_sensor.present else None
         # Host state of the measurements
-        self.q = list(profile.arm.start_pose_rad)
-        self.theta_m = [0.0] * self.n
-        self.feedback_seen = [False] * self.n
-        self.status_flags = [0] * self.n
+        # q and theta_m: copies of the JointState's rows, refreshed each cycle (what the
+        # controller, the log and the phases read); the rows below are the store itself.
+        js.q_rad[:] = profile.arm.start_pose_rad
+        self.q = js.q_rad.tolist()
+        self.theta_m = js.theta_m_rad.tolist()
+        self.feedback_seen = js.feedback_seen
+        self.status_flags = js.status_flags
         self.fault_codes = [0] * self.n
         self.f_sensor: tuple[float, float] | None = None
-        self.q_vel = DifferentiatorVector(self.n, 50.0, self.dt_s)
-        self.m_vel = DifferentiatorVector(self.n, 200.0, self.dt_s)
+        self.q_vel = DifferentiatorVector(self.n, 50.0, self.dt_s, rows=(js.q_vel_x_prev, js.q_vel_v))
+        self.m_vel = DifferentiatorVector(self.n, 200.0, self.dt_s, rows=(js.m_vel_x_prev, js.m_vel_v))
         self.qd = (0.0,) * self.n
         self.md = (0.0,) * self.n
         self.u_next = [0.0] * self.n
@@ -169,18 +179,19 @@ class Session:
         self._acks: dict[tuple[int, int], codec.ControlAck] = {}
         self._pending_controls: list[tuple[int, int, int, int]] = []
         self.feedback_ok = [False] * self.n
-        self._fresh_home = [False] * self.n
-        self._last_ok_k = [0] * self.n
+        self._fresh_home = js.fresh_home
+        self._last_ok_k = js.last_ok_k
         self._t_cmd_ns = 0
         self._sample_t_ns = 0
-        self._fresh_t_ns: int | None = None  # arrival of the last set of new samples of every joint
-        self._blackout_ns = 0  # time since the set before it (a period: nothing lost), 0 if none now
+        # glob[G_FRESH_T]: arrival of the last set of new samples of every joint (NO_INT: none);
+        # glob[G_BLACKOUT]: the time since the set before it (a period: nothing lost), 0 if none now
+        self._glob = np.array([NO_INT, 0, 0], np.int64)
+        self._sensor_out = np.zeros(2)
+        self._frame_rows = np.zeros((feedback_cycle.FRAME_ROWS, 4), np.int64)
+        self._feedback_constants = feedback_cycle.FeedbackConstants(profile, self.q_vel, self.m_vel, self.supervisor, self.dt_s)
+        self.compiled_feedback = True  # False: every cycle on the Python path (tests compare the two)
         self._resync_ns = int(profile.control.resync_gap_s * 1e9) if profile.control.resync_gap_s > 0 else None
         self._resync_max_gap = max(1, round(profile.control.resync_gap_s / self.dt_s))
-        self._sample_t: list[int | None] = [None] * self.n  # arrival of each joint's last accepted sample
-        self._vel_t: list[int | None] = [None] * self.n  # ... and of the one the velocity filters last saw
-        self._vel_last: list[tuple[float, float] | None] = [None] * self.n
-        self.u_acting = [0.0] * self.n
         self.error_frames = 0
         self._prev_k = -1  # the period index of the cycle executed before this one
         self._bus_fault_reason: str | None = None
@@ -285,6 +296,7 @@ class Session:
             )
             sink = self._write_truth if self._log else None
             self._emu = EmulatorNode(arm, emu_transport, sink)
+        self._steady_step([])  # loads the compiled step now, not in a real-time loop (no frames: changes nothing)
         if busload_warning:
             self._event("warning", "bus", f"{busload_warning} (TARGETS.md keeps worst-case load <= 70 %)")
         if self.clock.is_realtime:
@@ -441,7 +453,7 @@ class Session:
             frame, _ = codec.encode_torque_command(torques, enables, self._cmd_counter, group)
             self._send(frame)
         self._t_cmd_ns = self._frames_tx[0].timestamp_ns  # no answer to it can have arrived earlier
-        self.u_acting = self.u_sent  # what drove the plant up to the sample the answers will carry
+        self.joint_state.u_acting_nm[:] = self.u_sent  # what drove the plant up to the sample the answers will carry
         self.u_sent = list(self.u_next)
         self._send_pending_controls()
         if k % 100 == 0:
@@ -525,6 +537,49 @@ class Session:
 
     # ============================================================ measurements
     def _process(self, frames: list[RawFrame]) -> Decision:
+        if self.compiled_feedback and self.state in (SessionState.running, SessionState.holding) and self._steady_step(frames):
+            return OK
+        return self._process_python(frames)
+
+    def _steady_step(self, frames: list[RawFrame]) -> bool:
+        """The compiled step (core/feedback_cycle.py) on an ordinary cycle; False, with nothing
+        changed, for any other (the Python path then handles it)."""
+        rows = self._frame_rows
+        if len(frames) > feedback_cycle.FRAME_ROWS:
+            return False
+        for r, raw in enumerate(frames):
+            data = raw.data
+            if raw.is_error_frame or len(data) != 8:
+                return False
+            rows[r] = (raw.arbitration_id, int.from_bytes(data[:7], "little"), data[7], raw.timestamp_ns)
+        c = self._feedback_constants
+        js = self.joint_state
+        result = feedback_cycle.steady_feedback(
+            rows, len(frames), self.k, self._prev_k, self._cmd_counter, self._t_cmd_ns, self.period_ns, js.ints,
+            js.floats, self._glob, self._sensor_out, c.ints, c.floats, c.scalars, c.joint_of_id, c.sensor, c.crc_table,
+        )
+        if result != feedback_cycle.DONE:
+            return False
+        self.feedback_ok = [True] * self.n
+        self.f_sensor_fresh = fresh = bool(self._glob[feedback_cycle.G_SENSOR_FRESH])
+        if fresh:
+            fx, fy = self._sensor_out.tolist()
+            self.f_sensor = (fx, fy)
+        self._refresh_measurements()
+        return True
+
+    def _refresh_measurements(self) -> None:
+        js = self.joint_state
+        self.q = js.q_rad.tolist()
+        self.theta_m = js.theta_m_rad.tolist()
+        self.qd = self.q_vel.value
+        self.md = self.m_vel.value
+
+    @property
+    def _blackout_ns(self) -> int:
+        return int(self._glob[feedback_cycle.G_BLACKOUT])
+
+    def _process_python(self, frames: list[RawFrame]) -> Decision:
         worst: Decision = OK
         got = [False] * self.n
         corrupt = [False] * self.n
@@ -552,7 +607,7 @@ class Session:
                 got[i] = True
                 worst = _worse(worst, self._accept_feedback(i, msg, raw.timestamp_ns))
                 if self._last_ok_k[i] == self.k:
-                    self._sample_t[i] = raw.timestamp_ns  # its arrival: the time of the sample
+                    self.joint_state.sample_t_ns[i] = raw.timestamp_ns  # its arrival: the time of the sample
             elif isinstance(msg, codec.FtFeedback):
                 if msg.node == self.sensor_node and msg.counter == self._cmd_counter and raw.timestamp_ns >= self._t_cmd_ns:
                     self.f_sensor = (msg.fx_n, msg.fy_n)
@@ -582,14 +637,17 @@ class Session:
         self.feedback_ok = got
         # A new sample of every joint ends a blackout: the time between such samples on the arm
         # (arrival stamps; after a host stall the first answers read are old, the next ones new).
-        sample_t = self._sample_t
-        if all(self._last_ok_k[i] == self.k and sample_t[i] is not None for i in range(self.n)):
+        sample_t = self.joint_state.sample_t_ns.tolist()
+        glob = self._glob
+        if all(self._last_ok_k[i] == self.k and sample_t[i] != NO_INT for i in range(self.n)):
             t = min(sample_t)
-            self._blackout_ns = t - self._fresh_t_ns if self._fresh_t_ns is not None else 0
-            self._fresh_t_ns = t
+            fresh_t = int(glob[feedback_cycle.G_FRESH_T])
+            glob[feedback_cycle.G_BLACKOUT] = t - fresh_t if fresh_t != NO_INT else 0
+            glob[feedback_cycle.G_FRESH_T] = t
         else:
-            self._blackout_ns = 0
+            glob[feedback_cycle.G_BLACKOUT] = 0
         self._update_velocities()
+        self._refresh_measurements()
         if self.state in (SessionState.running, SessionState.holding):
             worst = _worse(worst, self.supervisor.limits(self.q, self.qd))
         return worst
@@ -616,52 +674,52 @@ class Session:
         last one (skipped periods, lost frames, a stall inside a cycle) by linear interpolation,
         instead of being differentiated over one period (a 79 ms stall at 0.28 rad/s read 4 rad/s)."""
         period = self.period_ns
+        js = self.joint_state
         for i in range(self.n):
-            t = self._sample_t[i]
-            if t is None or t == self._vel_t[i]:
+            t = int(js.sample_t_ns[i])
+            vel_t = int(js.vel_t_ns[i])
+            if t == NO_INT or t == vel_t:
                 continue
-            xq, xm = self.q[i], self.theta_m[i] / self.gammas[i]
-            last = self._vel_last[i]
-            if last is not None and self._vel_t[i] is not None:
-                gap = max(1, round((t - self._vel_t[i]) / period))
-                pq, pm = last
+            xq, xm = float(js.q_rad[i]), float(js.theta_m_rad[i]) / self.gammas[i]
+            pq, pm = float(js.vel_last_q_rad[i]), float(js.vel_last_m_rad[i])
+            if pq == pq and vel_t != NO_INT:  # NaN: no sample seen yet
+                gap = max(1, round((t - vel_t) / period))
                 for j in range(1, min(gap, 1000)):
                     a = j / gap
                     self.q_vel.update_channel(i, pq + (xq - pq) * a)
                     self.m_vel.update_channel(i, pm + (xm - pm) * a)
             self.q_vel.update_channel(i, xq)
             self.m_vel.update_channel(i, xm)
-            self._vel_t[i] = t
-            self._vel_last[i] = (xq, xm)
-        self.qd = self.q_vel.value
-        self.md = self.m_vel.value
+            js.vel_t_ns[i] = t
+            js.vel_last_q_rad[i], js.vel_last_m_rad[i] = xq, xm
 
     def _module_must_be_healthy(self) -> bool:
         return self.state not in (SessionState.discovering, SessionState.stopping)
 
     def _accept_feedback(self, i: int, msg, arrival_ns: int) -> Decision:
         tracker = self.trackers[i]
+        js = self.joint_state
         flags = int(msg.status_flags)
         self.status_flags[i] = flags
         decision = OK
         theta_m, q = tracker.peek(msg.motor_count24, msg.link_count)
+        q_last, theta_m_last = float(js.q_rad[i]), float(js.theta_m_rad[i])
         if self._fresh_home[i]:
             self._fresh_home[i] = False
         elif self.feedback_seen[i] and tracker.homed:
             # the bound scales with the time since the last accepted sample (lost frames, skips),
             # counted in periods and in arrival times: after a host stall the first answer read is
             # old and the next one new, a period apart here but the stall apart on the arm
-            elapsed_s = (self.k - self._last_ok_k[i]) * self.dt_s
-            if self._sample_t[i] is not None:
-                elapsed_s = max(elapsed_s, (arrival_ns - self._sample_t[i]) * 1e-9)
-            step = self.supervisor.encoder_step(
-                i, q - self.q[i], (theta_m - self.theta_m[i]) / self.gammas[i], elapsed_s
-            )
+            elapsed_s = (self.k - int(self._last_ok_k[i])) * self.dt_s
+            sample_t = int(js.sample_t_ns[i])
+            if sample_t != NO_INT:
+                elapsed_s = max(elapsed_s, (arrival_ns - sample_t) * 1e-9)
+            step = self.supervisor.encoder_step(i, q - q_last, (theta_m - theta_m_last) / self.gammas[i], elapsed_s)
             if step.verdict is not Verdict.ok:
                 return _worse(decision, step)  # implausible: keep the last value
         tracker.commit()
-        self.theta_m[i], self.q[i] = theta_m, q
-        previous_ok_k = self._last_ok_k[i]
+        js.theta_m_rad[i], js.q_rad[i] = theta_m, q
+        previous_ok_k = int(self._last_ok_k[i])
         self._last_ok_k[i] = self.k
         self.feedback_seen[i] = True
         if tracker.homed:
@@ -669,7 +727,7 @@ class Session:
             decision = _worse(decision, self.supervisor.torsion(i, torsion))
             back_to_back = previous_ok_k == self.k - 1 and self._prev_k == self.k - 1
             if self.state in (SessionState.running, SessionState.holding) and not flags & _BRAKE_FLAG and back_to_back:
-                decision = _worse(decision, self.supervisor.torque_consistency(i, torsion, self.u_acting[i]))
+                decision = _worse(decision, self.supervisor.torque_consistency(i, torsion, float(js.u_acting_nm[i])))
         return decision
 
     # ================================================================ reaction
@@ -819,7 +877,8 @@ class Session:
                 self.theta_m_at_home = list(self.theta_m)
                 self._event("info", "runtime", "homed: torsion " + ", ".join(f"{self.theta_m[i] / self.gammas[i] - self.q[i]:+.3e}" for i in range(self.n)) + " rad")
                 self.m_vel.reset([self.theta_m[i] / self.gammas[i] for i in range(self.n)])
-                self._vel_last = [(self.q[i], self.theta_m[i] / self.gammas[i]) for i in range(self.n)]
+                self.joint_state.vel_last_q_rad[:] = self.q
+                self.joint_state.vel_last_m_rad[:] = [self.theta_m[i] / self.gammas[i] for i in range(self.n)]
                 self._enter(SessionState.enabling, "motor-to-link offsets set")
             return
         if self._elapsed_s() > 2 * BRAKE_SETTLE_S + 2 * self._ack_timeout_s:

@@ -31,6 +31,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
+
 __all__ = [
     "DEFAULT_MOTOR_VELOCITY_CUTOFF_HZ",
     "DEFAULT_LINK_VELOCITY_CUTOFF_HZ",
@@ -279,25 +281,48 @@ class FilteredDifferentiator:
 
 
 class DifferentiatorVector:
-    """n channels of :class:`FilteredDifferentiator`; tuples in and out."""
+    """n channels of :class:`FilteredDifferentiator` (the same arithmetic); tuples in and out.
 
-    __slots__ = ("n", "_f")
+    The state is two rows, the previous samples (NaN: none yet) and the velocities: its own, or
+    rows given by the caller (the runtime's JointState, shared with the compiled feedback step).
+    """
 
-    def __init__(self, n: int, cutoff_hz: float | None, dt_s: float, wrap_rad: float | None = None):
+    __slots__ = ("n", "dt_s", "cutoff_hz", "b", "_gain", "wrap_rad", "_x_prev", "_v")
+
+    def __init__(self, n: int, cutoff_hz: float | None, dt_s: float, wrap_rad: float | None = None,
+                 rows: tuple[np.ndarray, np.ndarray] | None = None):
         self.n = int(n)
-        self._f = [FilteredDifferentiator(cutoff_hz, dt_s, wrap_rad) for _ in range(self.n)]
+        self.dt_s = _check_dt(dt_s)
+        self.cutoff_hz = cutoff_hz
+        self.b = lowpass_coefficient(cutoff_hz, dt_s)
+        self._gain = (1.0 - self.b) / self.dt_s
+        self.wrap_rad = None if wrap_rad is None else float(wrap_rad)
+        if rows is None:
+            rows = (np.full(self.n, np.nan), np.zeros(self.n))
+        self._x_prev, self._v = rows
+        self.reset()
 
     def reset(self, x: Sequence[float] | None = None, velocity: Sequence[float] | None = None) -> None:
-        for i, f in enumerate(self._f):
-            f.reset(None if x is None else x[i], 0.0 if velocity is None else velocity[i])
+        self._x_prev[:] = np.nan if x is None else [float(v) for v in x]
+        self._v[:] = 0.0 if velocity is None else [float(v) for v in velocity]
 
     def update(self, x: Sequence[float]) -> tuple[float, ...]:
-        return tuple(f.update(x[i]) for i, f in enumerate(self._f))
+        return tuple(self.update_channel(i, x[i]) for i in range(self.n))
 
     def update_channel(self, i: int, x: float) -> float:
         """One channel only (a joint whose sample arrived while another's did not)."""
-        return self._f[i].update(x)
+        xp = float(self._x_prev[i])
+        self._x_prev[i] = x
+        if xp != xp:  # no previous sample
+            return float(self._v[i])
+        dx = x - xp
+        w = self.wrap_rad
+        if w is not None:
+            dx = (dx + 0.5 * w) % w - 0.5 * w
+        v = self.b * float(self._v[i]) + self._gain * dx
+        self._v[i] = v
+        return v
 
     @property
     def value(self) -> tuple[float, ...]:
-        return tuple(f.v for f in self._f)
+        return tuple(self._v.tolist())

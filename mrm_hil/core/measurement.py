@@ -12,6 +12,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from mrm_hil.core.joint_state import JointState, float_or_none, int_or_none
+
 TWO_PI = 2.0 * math.pi
 MOTOR_FIELD_BITS = 24
 MOTOR_COUNTER_BITS = 32
@@ -66,20 +68,37 @@ def signed32(value: int) -> int:
 
 
 class JointTracker:
-    """Continuous q and theta_m of one joint from successive feedback frames."""
+    """Continuous q and theta_m of one joint from successive feedback frames.
 
-    def __init__(self, spec: EncoderSpec):
+    Its state is column `index` of a JointState (the runtime's, shared with the compiled
+    feedback step), or of one of its own."""
+
+    def __init__(self, spec: EncoderSpec, state: JointState | None = None, index: int = 0):
         self.spec = spec
-        self._motor_full: int | None = None
-        self._link_turns = 0
-        self._link_last: float | None = None
+        self._state = state if state is not None else JointState(1)
+        self._i = index
         self._pending: tuple[int, float, int] = (0, 0.0, 0)
-        self.homed = False
+
+    @property
+    def _motor_full(self) -> int | None:
+        return int_or_none(self._state.motor_full[self._i])
+
+    @property
+    def _link_last(self) -> float | None:
+        return float_or_none(self._state.link_last_rad[self._i])
+
+    @property
+    def _link_turns(self) -> int:
+        return int(self._state.link_turns[self._i])
+
+    @property
+    def homed(self) -> bool:
+        return bool(self._state.tracker_homed[self._i])
 
     def set_home(self, home_counter_value: int) -> None:
         """After SET_HOME: the counter's full value at this instant is home_counter_value."""
-        self._motor_full = signed32(home_counter_value)
-        self.homed = True
+        self._state.motor_full[self._i] = signed32(home_counter_value)
+        self._state.tracker_homed[self._i] = True
 
     def peek(self, raw_motor24: int, raw_link_count: int) -> tuple[float, float]:
         """(theta_m_rad, q_rad) of a new frame, without accepting it yet (plausibility checks):
@@ -98,7 +117,8 @@ class JointTracker:
 
     def commit(self) -> None:
         """Accept the frame of the last peek()."""
-        self._motor_full, self._link_last, self._link_turns = self._pending
+        st, i = self._state, self._i
+        st.motor_full[i], st.link_last_rad[i], st.link_turns[i] = self._pending
 
     def update(self, raw_motor24: int, raw_link_count: int) -> tuple[float, float]:
         """(theta_m_rad, q_rad) for a new frame, accepted; both continuous across wraps."""

@@ -14,6 +14,7 @@ from enum import Enum
 
 from mrm_hil.config import ForceReaction, Profile
 from mrm_hil.core import compliance
+from mrm_hil.core.joint_state import JointState
 
 
 class Verdict(Enum):
@@ -33,17 +34,39 @@ OK = Decision(Verdict.ok)
 MISMATCH_FILTER_GAIN = 0.05  # first-order low-pass per back-to-back sample: ~20 ms at 1 kHz
 
 
-@dataclass
 class JointCounters:
-    consecutive_lost: int = 0
-    lost_total: int = 0
-    rejected_total: int = 0  # duplicated, stale, reordered answers
-    crc_errors: int = 0
-    consecutive_implausible: int = 0
-    implausible_total: int = 0
-    saturated_total: int = 0
-    consecutive_mismatch: int = 0
-    filtered_mismatch: float = 0.0
+    """One joint's counters: column `index` of a JointState's rows (the compiled feedback step
+    keeps the consecutive ones and the filtered mismatch in the steady state)."""
+
+    __slots__ = ("_state", "_i")
+
+    def __init__(self, state: JointState, index: int):
+        self._state = state
+        self._i = index
+
+
+def _counter(row: str, kind: type) -> property:
+    def get(self):
+        return kind(getattr(self._state, row)[self._i])
+
+    def put(self, value) -> None:
+        getattr(self._state, row)[self._i] = value
+
+    return property(get, put)
+
+
+for _name in (
+    "consecutive_lost",
+    "lost_total",
+    "rejected_total",  # duplicated, stale, reordered answers
+    "crc_errors",
+    "consecutive_implausible",
+    "implausible_total",
+    "saturated_total",
+    "consecutive_mismatch",
+):
+    setattr(JointCounters, _name, _counter(_name, int))
+JointCounters.filtered_mismatch = _counter("filtered_mismatch_nm", float)
 
 
 @dataclass
@@ -59,12 +82,14 @@ class SupervisorCounters:
 class Supervisor:
     """Per-cycle checks of TARGETS.md's fault table; the runtime acts on the returned Decision."""
 
-    def __init__(self, profile: Profile):
+    def __init__(self, profile: Profile, state: JointState | None = None):
+        """state: where the per-joint counters live (the runtime's JointState; default: its own)."""
         self.profile = profile
         self.s = profile.safety
         self.n = profile.n_joints
         self.names = [f"joint {i + 1} ({j.name}, node {j.node_id})" for i, j in enumerate(profile.joints)]
-        self.counters = SupervisorCounters(joints=[JointCounters() for _ in range(self.n)])
+        self.joint_state = state if state is not None else JointState(self.n)
+        self.counters = SupervisorCounters(joints=[JointCounters(self.joint_state, i) for i in range(self.n)])
         # The most the drive can twist: the torsion at the torque the motor can deliver, with a
         # margin; a larger disagreement between the encoders is a stuck or slipped encoder.
         self.max_torsion_rad = []

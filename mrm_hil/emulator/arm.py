@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 
+from mrm_hil.compiled_crc import CRC_TABLE, crc_registers
 from mrm_hil.config import Profile
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator import cycle
@@ -77,10 +78,10 @@ class EmulatedArm:
             ma.counter_offset[i] = int(rng.integers(0, 1 << 32))
         self.modules = [Module(self._ma, i) for i in range(self.n)]
         nodes = self._ma.node_id.tolist()
-        self._fb_registers = cycle.crc_registers(codec.FEEDBACK_BASE_ID, nodes)
-        self._st_registers = cycle.crc_registers(codec.STATUS_BASE_ID, nodes)
+        self._fb_registers = crc_registers(codec.FEEDBACK_BASE_ID, nodes)
+        self._st_registers = crc_registers(codec.STATUS_BASE_ID, nodes)
         self._cmd_registers = {  # TORQUE_CMD id -> (group, CRC register after the id)
-            codec.TORQUE_CMD_BASE_ID + g: (g, int(cycle.crc_registers(codec.TORQUE_CMD_BASE_ID, [g])[0]))
+            codec.TORQUE_CMD_BASE_ID + g: (g, int(crc_registers(codec.TORQUE_CMD_BASE_ID, [g])[0]))
             for g in sorted({(node - 1) // 4 for node in nodes})
         }
         self._out = np.zeros((self.n, 3), dtype=np.int64)  # the compiled paths' frames: (node, payload, CRC)
@@ -110,7 +111,7 @@ class EmulatedArm:
         calls cost ~10 ms from numba's cache): on copies, nothing here changes."""
         ints, floats, x, aux = self._ma.ints.copy(), self._ma.floats.copy(), self._x.copy(), self._aux.copy()
         out = self._out.copy()
-        table = cycle.CRC_TABLE
+        table = CRC_TABLE
         register = next(iter(self._cmd_registers.values()), (0, 0))[1]
         cycle.answer_torque_command(0, 0, register, 0, 0, ints, floats, x, aux, self._fb_registers, table, out)
         cycle.status_due(0, STATUS_PERIOD_NS, ints, aux, self._st_registers, table, out)
@@ -235,7 +236,7 @@ class EmulatedArm:
         ma = self._ma
         count = cycle.answer_torque_command(
             int.from_bytes(data[:7], "little"), data[7], register, group, now_ns, ma.ints, ma.floats,
-            self._x, self._aux, self._fb_registers, cycle.CRC_TABLE, self._out,
+            self._x, self._aux, self._fb_registers, CRC_TABLE, self._out,
         )
         if count < 0:
             return None
@@ -350,7 +351,7 @@ class EmulatedArm:
         """Heartbeat/status frames due at now_ns, and a babbling node's flood."""
         if not self.faults:  # compiled (emulator/cycle.py), the rules below
             ma = self._ma
-            count = cycle.status_due(now_ns, STATUS_PERIOD_NS, ma.ints, self._aux, self._st_registers, cycle.CRC_TABLE,
+            count = cycle.status_due(now_ns, STATUS_PERIOD_NS, ma.ints, self._aux, self._st_registers, CRC_TABLE,
                                      self._out)
             self.frames_out += count
             return _frames(codec.STATUS_BASE_ID, self._out, count) if count else []

@@ -3,11 +3,9 @@ command, the periodic STATUS frames, and the module side of a physics step (comm
 applied torques). The same rules, in the same arithmetic, as the Python paths of EmulatedArm,
 which handle everything else (control frames, faults); tests compare the two frame for frame.
 
-Frames travel as their 56-bit payload (data bytes 0..6, little-endian) and their CRC byte
-(byte 7; drivers/mrmcan), apart: a 64-bit word would not fit numba's int64 with the CRC's top
-bit set. Module state is ModuleArrays.ints / .floats (emulator/modules.py: its rows), the plant's
-state its arrays x and aux (emulator/plant.py): few arguments, as each costs numba's dispatch
-~0.1-0.2 us.
+Frames travel as (node, 56-bit payload, CRC byte): mrm_hil/compiled_crc.py. Module state is
+ModuleArrays.ints / .floats (emulator/modules.py: its rows), the plant's state its arrays x and
+aux (emulator/plant.py): few arguments, as each costs numba's dispatch ~0.1-0.2 us.
 """
 
 from __future__ import annotations
@@ -17,6 +15,7 @@ import math
 import numpy as np
 from numba import njit
 
+from mrm_hil.compiled_crc import crc as _crc
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator import plant
 from mrm_hil.emulator.modules import NO_TIME_NS, ROW
@@ -34,22 +33,6 @@ _TIMEOUT_CODE = int(codec.FaultCode.COMMAND_TIMEOUT)
 _TORQUE_STEP = codec.TORQUE_STEP_NM
 _TWO_PI = 2 * math.pi
 _MASK24 = (1 << 24) - 1
-
-CRC_TABLE = np.array(codec._CRC_TABLE, dtype=np.int64)
-
-
-def crc_registers(base_id: int, nodes) -> np.ndarray:
-    """The CRC register after the id bytes of base_id + node, per node (codec's per-id start)."""
-    return np.array([codec._crc_register_after_id(base_id + int(n)) for n in nodes], dtype=np.int64)
-
-
-@njit(cache=True)
-def _crc(register, payload56, table):
-    crc = register
-    for k in range(7):
-        crc = table[crc ^ ((payload56 >> (8 * k)) & 0xFF)]
-    return crc ^ 0xFF
-
 
 # rows of ModuleArrays.ints / .floats, and the plant's layout
 _NODE, _TIMEOUT, _SILENCE_NS, _CPR, _LINK_BITS, _LINK_ZERO, _OFFSET = (ROW[k] for k in (

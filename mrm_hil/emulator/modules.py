@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from mrm_hil.drivers.mrmcan import codec
+from mrm_hil.field_rows import FieldRows
 
 ModuleState = codec.ModuleState
 _STATES = tuple(ModuleState(v) for v in range(max(ModuleState) + 1))
@@ -53,18 +54,12 @@ FLOAT_FIELDS = {
 ROW = {name: k for k, name in enumerate(INT_FIELDS)} | {name: k for k, name in enumerate(FLOAT_FIELDS)}
 
 
-class ModuleArrays:
+class ModuleArrays(FieldRows):
     """Every module's state: ints[row, i] and floats[row, i] (rows: INT_FIELDS, FLOAT_FIELDS),
     each field also an attribute (a view of its row)."""
 
     def __init__(self, n: int):
-        self.n = n
-        self.ints = np.zeros((len(INT_FIELDS), n), np.int64)
-        self.floats = np.zeros((len(FLOAT_FIELDS), n), np.float64)
-        for k, name in enumerate(INT_FIELDS):
-            setattr(self, name, self.ints[k])
-        for k, name in enumerate(FLOAT_FIELDS):
-            setattr(self, name, self.floats[k])
+        super().__init__(n, INT_FIELDS, FLOAT_FIELDS)
         self.state[:] = int(ModuleState.DISABLED)
         self.brake_engaged_cmd[:] = 1
         self.last_cmd_ns[:] = NO_TIME_NS
