@@ -7,6 +7,7 @@ import struct
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from mrm_hil.core import compliance, kinematics
 from mrm_hil.core.compliance import DriveParams
@@ -410,3 +411,16 @@ def test_friction_direction_uses_the_reference_only_near_rest():
     assert _friction_direction(0.0, -0.01, inv, 1.0) == pytest.approx(-1.0 / 3.0)
     assert _friction_direction(0.05, -0.5, inv, 1.0) == 1.0  # moving: the measured velocity rules
     assert _friction_direction(-0.2, 0.5, inv, 1.0) == -1.0
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(st.floats(-7.0, 7.0), min_size=2, max_size=2),
+    st.lists(st.floats(0.05, 1.5), min_size=2, max_size=2),
+    st.lists(st.sampled_from([0.0, 0.7, 3.1]), min_size=4, max_size=4),
+    st.sampled_from([(0.0, -9.81), (1.3, -9.7), (-2.0, 0.5)]),
+)
+def test_two_link_gravity_is_the_general_pass_bit_for_bit(q, lengths, masses, gravity):
+    # zero masses included: the general pass skips a body without mass, and so must the closed form
+    geom = kinematics.ArmGeometry(tuple(lengths), tuple(masses[:2]), tuple(masses[2:]), gravity)
+    assert kinematics.gravity_torque(geom, q) == kinematics._gravity_general(geom, q, *geom.gravity_mps2)

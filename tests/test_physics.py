@@ -15,9 +15,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.special import ellipk
 
+from mrm_hil.config import load_profile
 from mrm_hil.core import compliance, kinematics
 from mrm_hil.core.compliance import DriveParams
 from mrm_hil.core.kinematics import ArmGeometry
+from mrm_hil.drivers.mrmcan import codec
+from mrm_hil.emulator.arm import EmulatedArm
 from mrm_hil.emulator.human import HumanParams, human_force, intention, make_human
 from mrm_hil.emulator.plant import DEFAULT_DRIVE, Plant, PlantParams, default_plant_params
 
@@ -561,3 +564,23 @@ def test_plant_with_human_is_reproducible():
     assert np.array_equal(runs[0][0], runs[1][0])
     assert runs[0][1] == runs[1][1] and runs[0][2] == runs[1][2]
     assert abs(runs[0][1][1]) > 0.1  # the human pushes
+
+
+@pytest.mark.parametrize("delay", [0, 1, 3])
+def test_force_sensor_reports_the_hand_force_of_delay_cycles_ago_rounded_and_saturated(delay):
+    # noise and bias drift off: the frame is the hand force `delay` frames back (the oldest one
+    # while fewer exist), rounded to 0.01 N, saturating at the int16 range (327.67 N)
+    profile = load_profile("mrm2").with_overrides(
+        emulator={"force_sensor": {"noise_n": 0.0, "bias_drift_n": 0.0, "delay_cycles": delay}}
+    )
+    arm = EmulatedArm(profile, 1)
+    force = arm.plant.force_array()
+    sent = [(1.234, -5.678), (2.0, 0.004), (-0.006, 3.3351), (400.0, -400.0), (-400.0, 400.0), (7.0, 8.0), (-1.0, 0.0)]
+    for k, f in enumerate(sent):
+        force[:] = f
+        arbitration_id, data = arm._ft_feedback(k % 16)
+        msg = codec.decode(arbitration_id, data)
+        fx, fy = sent[max(0, k - delay)]
+        expect = tuple(max(-327.68, min(327.67, round(v / 0.01) * 0.01)) for v in (fx, fy))
+        assert msg.counter == k % 16
+        assert (msg.fx_n, msg.fy_n) == pytest.approx(expect, abs=1e-9), k

@@ -305,6 +305,43 @@ def gravity_torque(geom: ArmGeometry, q) -> tuple:
     gx, gy = geom.gravity_mps2
     if gx == 0.0 and gy == 0.0:
         return (0.0,) * n
+    if n == 2:
+        return _gravity_two_links(geom, q, gx, gy)
+    return _gravity_general(geom, q, gx, gy)
+
+
+def _gravity_two_links(geom: ArmGeometry, q, gx: float, gy: float) -> tuple:
+    # the general pass's arithmetic for 2 links, written out in its order (bodies: rod 1, tip 1,
+    # rod 2, tip 2; joint 1 then joint 2): the same bits, without its lists (~3x faster; the PD
+    # and hold laws call it every cycle)
+    l0, l1 = geom.link_length_m
+    m0, m1 = geom.link_mass_kg
+    t0, t1 = geom.tip_mass_kg
+    a0 = 0.0 + q[0]
+    a1 = a0 + q[1]
+    c0, s0, c1, s1 = math.cos(a0), math.sin(a0), math.cos(a1), math.sin(a1)
+    x1 = 0.0 + l0 * c0  # joint 2
+    y1 = 0.0 + l0 * s0
+    g0 = 0.0
+    g1 = 0.0
+    if m0 > 0.0:
+        bx, by = 0.0 + 0.5 * l0 * c0, 0.0 + 0.5 * l0 * s0
+        g0 -= m0 * (-(by - 0.0) * gx + (bx - 0.0) * gy)
+    if t0 > 0.0:
+        g0 -= t0 * (-(y1 - 0.0) * gx + (x1 - 0.0) * gy)
+    if m1 > 0.0:
+        bx, by = x1 + 0.5 * l1 * c1, y1 + 0.5 * l1 * s1
+        g0 -= m1 * (-(by - 0.0) * gx + (bx - 0.0) * gy)
+        g1 -= m1 * (-(by - y1) * gx + (bx - x1) * gy)
+    if t1 > 0.0:
+        bx, by = x1 + l1 * c1, y1 + l1 * s1
+        g0 -= t1 * (-(by - 0.0) * gx + (bx - 0.0) * gy)
+        g1 -= t1 * (-(by - y1) * gx + (bx - x1) * gy)
+    return (g0, g1)
+
+
+def _gravity_general(geom: ArmGeometry, q, gx: float, gy: float) -> tuple:
+    n = geom.n
     bodies, jx, jy, _, _ = _bodies(geom, q)
     out = [0.0] * n
     for (i, px, py, mass, _inertia) in bodies:

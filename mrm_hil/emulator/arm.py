@@ -87,18 +87,23 @@ class EmulatedArm:
         self._out = np.zeros((self.n, 3), dtype=np.int64)  # the compiled paths' frames: (node, payload, CRC)
         self._x, self._aux = self.plant.state_arrays()
         self._tau_buffer, self._brake_buffer = self.plant.input_buffers()
-        self._warm_up()
         self._by_node = {m.node_id: i for i, m in enumerate(self.modules)}
         fs = profile.emulator.force_sensor
         self.sensor_present = fs.present
         self.sensor_node = fs.node_id
         self._sensor_rng = np.random.default_rng([seed, 0xF5])
-        self._sensor_bias_phase = tuple(float(v) for v in self._sensor_rng.uniform(0, 2 * math.pi, 2))  # floats: numpy scalars are slow
+        phase_x, phase_y = self._sensor_rng.uniform(0, 2 * math.pi, 2)
         self._fs = fs
-        self._bias_w = 2 * math.pi / fs.bias_period_s
-        self._sensor_history: list[tuple[float, float]] = []
-        self._noise_block: list = []
-        self._noise_index = 0
+        # cycle.ft_feedback's state: the hand force of the last delay + 1 cycles (rows used, the
+        # oldest row, the next noise draw) and the bias drift
+        self._sensor_history = np.zeros((fs.delay_cycles + 1, 2))
+        self._sensor_ints = np.array([0, 0, 0], np.int64)
+        self._noise_block = np.zeros((0, 2))
+        self._sensor_bias = np.array([fs.bias_drift_n, 2 * math.pi / fs.bias_period_s, phase_x, phase_y,
+                                      1.0 if fs.noise_n > 0 else 0.0])
+        self._ft_register = int(crc_registers(codec.FT_FEEDBACK_BASE_ID, [fs.node_id])[0])
+        self._hand_force = self.plant.force_array()
+        self._warm_up()
         self._fault_state: dict[int, int] = {}  # per fault index: frames affected so far
         self._stuck_counts: dict[int, int] = {}
         self._jumped: set[int] = set()
@@ -116,6 +121,8 @@ class EmulatedArm:
         cycle.answer_torque_command(0, 0, register, 0, 0, ints, floats, x, aux, self._fb_registers, table, out)
         cycle.status_due(0, STATUS_PERIOD_NS, ints, aux, self._st_registers, table, out)
         cycle.module_step(0, ints, floats, x, self._tau_buffer.copy(), self._brake_buffer.copy())
+        cycle.ft_feedback(0, 0.0, np.zeros(2), self._sensor_history.copy(), self._sensor_ints.copy(), np.zeros((1, 2)),
+                          self._sensor_bias.copy(), self._ft_register, table)
         self.plant.warm_up()
 
     # ----------------------------------------------------------------- faults
@@ -273,28 +280,19 @@ class EmulatedArm:
             flags |= _LIMITED
         return flags
 
-    def _next_noise(self) -> tuple[float, float]:
-        # numpy's per-call overhead (~3 us) is larger than the draw: draw in blocks, same stream
-        if self._noise_index >= len(self._noise_block):
-            fs = self.profile.emulator.force_sensor
-            self._noise_block = self._sensor_rng.normal(0.0, fs.noise_n, (1024, 2)).tolist()
-            self._noise_index = 0
-        value = self._noise_block[self._noise_index]
-        self._noise_index += 1
-        return value[0], value[1]
-
     def _ft_feedback(self, counter: int) -> tuple[int, bytes]:
         fs = self._fs
-        self._sensor_history.append(self.plant.f_h_n)
-        if len(self._sensor_history) > fs.delay_cycles + 1:
-            self._sensor_history.pop(0)
-        fx, fy = self._sensor_history[0]
-        wt = self._bias_w * (self.t_ns * 1e-9)
-        noise = self._next_noise() if fs.noise_n > 0 else (0.0, 0.0)
-        px, py = self._sensor_bias_phase
-        fx += fs.bias_drift_n * math.sin(wt + px) + noise[0]
-        fy += fs.bias_drift_n * math.sin(wt + py) + noise[1]
-        return codec.FT_FEEDBACK_BASE_ID + fs.node_id, codec.ft_feedback_data(fs.node_id, fx, fy, 0.0, counter, 0)
+        if fs.noise_n > 0 and self._sensor_ints[2] >= len(self._noise_block):
+            # numpy's per-call overhead (~3 us) is larger than the draw: draw in blocks, same stream
+            self._noise_block = self._sensor_rng.normal(0.0, fs.noise_n, (1024, 2))
+            self._sensor_ints[2] = 0
+        payload, crc = cycle.ft_feedback(counter, self.t_ns * 1e-9, self._hand_force, self._sensor_history,
+                                         self._sensor_ints, self._noise_block, self._sensor_bias, self._ft_register,
+                                         CRC_TABLE)
+        if payload < 0:
+            fx, fy = self._sensor_history[self._sensor_ints[1]]
+            codec.encode_ft_feedback(fs.node_id, fx, fy, 0.0, counter, 0)  # raises, naming the value
+        return codec.FT_FEEDBACK_BASE_ID + fs.node_id, (payload | crc << 56).to_bytes(8, "little")
 
     def _on_control(self, i: int, ctl, now_ns: int) -> list[tuple[int, bytes]]:
         m = self.modules[i]
@@ -444,8 +442,8 @@ class EmulatedArm:
             tuple(self._last_applied),
             # task space is (x, y, phi) for 3 joints: the human applies no moment
             (*p.f_h_n, 0.0) if self.n == 3 else p.f_h_n,
-            tuple(float(v) for v in p.z),
-            tuple(float(v) for v in p.z_hd),
+            p.z,  # tuples of floats already
+            p.z_hd,
             p.brake_engaged,
         )
 

@@ -1,6 +1,6 @@
 """The emulated modules' per-cycle work without faults, compiled (numba): answering a torque
 command, the periodic STATUS frames, and the module side of a physics step (command timeouts,
-applied torques). The same rules, in the same arithmetic, as the Python paths of EmulatedArm,
+applied torques); and the force sensor's frame (both paths). The same rules, in the same arithmetic, as the Python paths of EmulatedArm,
 which handle everything else (control frames, faults); tests compare the two frame for frame.
 
 Frames travel as (node, 56-bit payload, CRC byte): mrm_hil/compiled_crc.py. Module state is
@@ -31,6 +31,8 @@ _F_TIMEOUT = int(codec.StatusFlag.COMMAND_TIMEOUT)
 _F_LIMITED = int(codec.StatusFlag.TORQUE_LIMITED)
 _TIMEOUT_CODE = int(codec.FaultCode.COMMAND_TIMEOUT)
 _TORQUE_STEP = codec.TORQUE_STEP_NM
+_FORCE_STEP = codec.FORCE_STEP_N
+_FT_MIN, _FT_MAX = codec.FT_RAW_MIN, codec.FT_RAW_MAX
 _TWO_PI = 2 * math.pi
 _MASK24 = (1 << 24) - 1
 
@@ -164,3 +166,41 @@ def module_step(t_ns, ints, floats, x, tau_out, brake_out):
                 tau = max(-lim, min(lim, tau))
         tau_out[i] = tau
         brake_out[i] = 1.0 if ints[_BRAKE_CMD, i] else 0.0
+
+
+@njit(cache=True)
+def ft_feedback(counter, t_s, f_h, history, ints, noise, bias, register, table):
+    """The force sensor's FT_FEEDBACK payload and CRC for the TORQUE_CMD counter at t_s: the
+    hand force of `delay` cycles ago (history: a ring of delay + 1 rows, ints[0] rows used,
+    ints[1] the oldest), plus bias drift and noise (noise[ints[2]], a block the caller refills).
+    bias = (drift N, angular rate rad/s, phase x, phase y, noise on). The only implementation
+    (both paths of EmulatedArm): codec.ft_feedback_data's rounding and saturation."""
+    depth = history.shape[0]
+    used = ints[0]
+    oldest = ints[1]
+    if used < depth:
+        history[(oldest + used) % depth, 0] = f_h[0]
+        history[(oldest + used) % depth, 1] = f_h[1]
+        ints[0] = used + 1
+    else:
+        history[oldest, 0] = f_h[0]
+        history[oldest, 1] = f_h[1]
+        oldest = (oldest + 1) % depth
+        ints[1] = oldest
+    fx = history[oldest, 0]
+    fy = history[oldest, 1]
+    wt = bias[1] * t_s
+    nx = 0.0
+    ny = 0.0
+    if bias[4] > 0.0:
+        nx = noise[ints[2], 0]
+        ny = noise[ints[2], 1]
+        ints[2] += 1
+    fx += bias[0] * math.sin(wt + bias[2]) + nx
+    fy += bias[0] * math.sin(wt + bias[3]) + ny
+    if not (math.isfinite(fx) and math.isfinite(fy)):
+        return -1, 0  # the caller's codec raises, naming the value
+    raw_x = min(_FT_MAX, max(_FT_MIN, round(fx / _FORCE_STEP)))
+    raw_y = min(_FT_MAX, max(_FT_MIN, round(fy / _FORCE_STEP)))
+    payload = (raw_x & 0xFFFF) | ((raw_y & 0xFFFF) << 16) | ((counter & 0xF) << 48)
+    return payload, _crc(register, payload, table)

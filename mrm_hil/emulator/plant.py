@@ -802,6 +802,11 @@ class Plant:
         contract."""
         return self._x, self._aux
 
+    def force_array(self) -> np.ndarray:
+        """The live hand force (fx, fy) N that f_h_n reads, for the compiled force sensor;
+        read-only by contract."""
+        return self._fh
+
     def advance_buffered(self, duration_s: float) -> None:
         """advance() with the torques and brake commands already in input_buffers()."""
         _advance(float(duration_s), self._tau_m, self._brake, self._x, self._t, self._jp, self._gp, self._hp,
