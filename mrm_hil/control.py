@@ -80,7 +80,8 @@ class JointPdController:
             q_ref, qd_ref = self.trajectory(t)
             h.q_hold = tuple(q_ref)
         base = h.update(inp).torque_nm
-        torque = tuple(base[i] + h.kd * qd_ref[i] / h.gammas[i] for i in range(self.n))
+        kd = h.kd
+        torque = tuple([b + kd * v / g for b, v, g in zip(base, qd_ref, h.gammas)])
         return PdOutput(torque, h.q_hold)
 
 

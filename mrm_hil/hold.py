@@ -44,11 +44,12 @@ class HoldController:
         pass
 
     def update(self, inp) -> HoldOutput:
-        q_m = [inp.theta_m_rad[i] / gamma for i, gamma in enumerate(self.gammas)]
+        gammas = self.gammas
+        q_m = [theta / gamma for theta, gamma in zip(inp.theta_m_rad, gammas)]
         g = kinematics.gravity_torque(self.geometry, q_m)
-        out = []
-        for i, gamma in enumerate(self.gammas):
-            v_motor = inp.theta_m_d_rad_s[i] / gamma
-            tau_link = g[i] + self.kp * (self.q_hold[i] - q_m[i]) - self.kd * v_motor
-            out.append(tau_link / gamma)
-        return HoldOutput(tuple(out))
+        kp, kd = self.kp, self.kd
+        # per joint: (g + K_p (q_hold - q_m) - K_d v_motor) / gamma, v_motor = theta_m_d / gamma
+        return HoldOutput(tuple([
+            (g_i + kp * (hold - q) - kd * (theta_d / gamma)) / gamma
+            for g_i, hold, q, theta_d, gamma in zip(g, self.q_hold, q_m, inp.theta_m_d_rad_s, gammas)
+        ]))
