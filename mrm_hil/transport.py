@@ -77,7 +77,7 @@ class ZeroCopyVirtualBus(VirtualBus):
                     except queue.Full:
                         raise can.CanOperationError("virtual bus: a receiver's queue is full") from None
                 continue
-            with bus_queue.not_empty:
+            with bus_queue.mutex:  # not_empty's lock (its Python-level __enter__ costs ~0.2 us)
                 bus_queue.queue.extend(msgs)
                 bus_queue.unfinished_tasks += len(msgs)
                 bus_queue.not_empty.notify()
@@ -92,6 +92,26 @@ class _StampedMessage(can.Message):
     receiver then uses its read time."""
 
     __slots__ = ("session_ns", "clock_key", "mono_ns")
+
+    def __init__(self, arbitration_id: int, data: bytes, session_ns: int, clock_key: object, mono_ns: int):
+        # what can.Message.__init__ sets for a classic standard-id data frame, positionally
+        # (0.4 vs 0.66 us a frame; tests/test_transport.py compares every slot with python-can's
+        # own construction, so a python-can that adds one fails there, not on a bus)
+        self.timestamp = 0.0
+        self.arbitration_id = arbitration_id
+        self.is_extended_id = False
+        self.is_remote_frame = False
+        self.is_error_frame = False
+        self.channel = None
+        self.is_fd = False
+        self.is_rx = True
+        self.bitrate_switch = False
+        self.error_state_indicator = False
+        self.data = bytearray(data)
+        self.dlc = len(self.data)
+        self.session_ns = session_ns
+        self.clock_key = clock_key
+        self.mono_ns = mono_ns
 
 
 # ------------------------------------------------------------------------------ error frames
@@ -444,11 +464,7 @@ class Transport:
         return sent_ns
 
     def _stamped(self, arbitration_id: int, data: bytes, sent_ns: int, mono_ns: int) -> _StampedMessage:
-        msg = _StampedMessage(arbitration_id=arbitration_id, data=data, is_extended_id=False, check=False)
-        msg.session_ns = sent_ns
-        msg.clock_key = self._clock_key
-        msg.mono_ns = mono_ns
-        return msg
+        return _StampedMessage(arbitration_id, data, sent_ns, self._clock_key, mono_ns)
 
     # ---------------------------------------------------------------------------- receive
     def receive(self, timeout_s: float, poll: bool | None = None) -> RawFrame | None:

@@ -256,3 +256,27 @@ def test_frames_keep_their_arrival_time_when_read_late(channel):
     finally:
         a.close()
         b.close()
+
+
+def test_stamped_message_is_the_message_python_can_builds(channel):
+    # _StampedMessage sets can.Message's slots itself (faster): every slot python-can defines must
+    # hold what python-can's own constructor puts there, and a plain virtual bus on the channel
+    # must receive the frame as any other
+    from mrm_hil.transport import _StampedMessage
+
+    data = bytes(range(8))
+    ours = _StampedMessage(0x123, data, 5, "clock", 6)
+    theirs = can.Message(arbitration_id=0x123, data=data, is_extended_id=False, check=True)
+    slots = [slot for cls in type(theirs).__mro__ for slot in getattr(cls, "__slots__", ()) if slot != "__weakref__"]
+    assert len(slots) >= 12
+    for slot in slots:
+        assert getattr(ours, slot) == getattr(theirs, slot), slot
+    assert ours.equals(theirs, timestamp_delta=None)
+    listener = can.Bus(interface="virtual", channel=channel)
+    try:
+        with Transport("virtual", channel, 1_000_000, lambda: 42) as t:
+            t.send(0x123, data)
+        got = listener.recv(1.0)
+        assert got is not None and got.arbitration_id == 0x123 and bytes(got.data) == data and not got.is_extended_id
+    finally:
+        listener.shutdown()
