@@ -170,6 +170,7 @@ class Session:
         self.m_vel = DifferentiatorVector(self.n, 200.0, self.dt_s, rows=(js.m_vel_x_prev, js.m_vel_v))
         self.qd = (0.0,) * self.n
         self.md = (0.0,) * self.n
+        self.torsion_rad = tuple([t / g - q for t, g, q in zip(self.theta_m, self.gammas, self.q)])
         self.u_next = [0.0] * self.n
         self.enable_next = [False] * self.n
         self.u_sent = [0.0] * self.n
@@ -569,11 +570,14 @@ class Session:
         return True
 
     def _refresh_measurements(self) -> None:
+        # fresh objects every cycle, never changed after: the controller input and the log
+        # take them as they are
         js = self.joint_state
-        self.q = js.q_rad.tolist()
-        self.theta_m = js.theta_m_rad.tolist()
+        self.q = q = js.q_rad.tolist()
+        self.theta_m = theta_m = js.theta_m_rad.tolist()
         self.qd = self.q_vel.value
         self.md = self.m_vel.value
+        self.torsion_rad = tuple([t / g - qi for t, g, qi in zip(theta_m, self.gammas, q)])
 
     @property
     def _blackout_ns(self) -> int:
@@ -999,7 +1003,7 @@ class Session:
             qd_rad_s=tuple(self.qd),
             theta_m_rad=tuple(self.theta_m),
             theta_m_d_rad_s=tuple([v * g for v, g in zip(self.md, self.gammas)]),
-            torsion_rad=tuple([t / g - q for t, g, q in zip(self.theta_m, self.gammas, self.q)]),
+            torsion_rad=self.torsion_rad,
             f_sensor_n=self.f_sensor,
             last_torque_cmd_nm=tuple(self.u_sent),
         )
@@ -1085,12 +1089,12 @@ class Session:
             compute_ns,
             self.skipped,
             self.state.value,
-            list(self.q),
-            list(self.qd),
-            list(self.theta_m),
-            [t / g - q for t, g, q in zip(self.theta_m, self.gammas, self.q)],
-            list(self.u_sent),
-            list(self.feedback_ok),
+            self.q,  # each of these is a fresh object every cycle (_refresh_measurements, _cycle)
+            self.qd,
+            self.theta_m,
+            self.torsion_rad,
+            self.u_sent,
+            self.feedback_ok,
         ) + terms
         log.write(topics.TOPIC_CYCLE, deadline, record)
 
