@@ -290,8 +290,8 @@ class EmulatedArm:
                                          self._sensor_ints, self._noise_block, self._sensor_bias, self._ft_register,
                                          CRC_TABLE)
         if payload < 0:
-            fx, fy = self._sensor_history[self._sensor_ints[1]]
-            codec.encode_ft_feedback(fs.node_id, fx, fy, 0.0, counter, 0)  # raises, naming the value
+            fx, fy = self._sensor_history[self._sensor_ints[1]].tolist()
+            raise ProtocolError(f"FT_FEEDBACK: force not finite (hand force {fx}, {fy} N with the sensor's bias and noise)")
         return codec.FT_FEEDBACK_BASE_ID + fs.node_id, (payload | crc << 56).to_bytes(8, "little")
 
     def _on_control(self, i: int, ctl, now_ns: int) -> list[tuple[int, bytes]]:

@@ -199,8 +199,9 @@ def ft_feedback(counter, t_s, f_h, history, ints, noise, bias, register, table):
     fx += bias[0] * math.sin(wt + bias[2]) + nx
     fy += bias[0] * math.sin(wt + bias[3]) + ny
     if not (math.isfinite(fx) and math.isfinite(fy)):
-        return -1, 0  # the caller's codec raises, naming the value
-    raw_x = min(_FT_MAX, max(_FT_MIN, round(fx / _FORCE_STEP)))
-    raw_y = min(_FT_MAX, max(_FT_MIN, round(fy / _FORCE_STEP)))
+        return -1, 0  # the caller raises
+    # saturated before rounding (the same result; a huge force never leaves int64)
+    raw_x = round(min(float(_FT_MAX), max(float(_FT_MIN), fx / _FORCE_STEP)))
+    raw_y = round(min(float(_FT_MAX), max(float(_FT_MIN), fy / _FORCE_STEP)))
     payload = (raw_x & 0xFFFF) | ((raw_y & 0xFFFF) << 16) | ((counter & 0xF) << 48)
     return payload, _crc(register, payload, table)
