@@ -19,7 +19,7 @@ import math
 import numpy as np
 from numba import njit
 
-from mrm_hil.compiled_crc import CRC_TABLE, crc
+from mrm_hil.compiled_crc import CRC_TABLE, crc, crc_registers
 from mrm_hil.core.joint_state import FLOAT_ROW, INT_ROW, NO_INT
 from mrm_hil.core.safety import MISMATCH_FILTER_GAIN
 from mrm_hil.drivers.mrmcan import codec
@@ -70,15 +70,15 @@ class FeedbackConstants:
         n = len(joints)
         self.ints = np.zeros((len(C_I_ROWS), n), np.int64)
         self.floats = np.zeros((len(C_F_ROWS), n), np.float64)
+        registers = crc_registers(_FEEDBACK_BASE, [j.node_id for j in joints])
         for i, j in enumerate(joints):
-            rate, quantization = supervisor._step_bounds[i]
-            self.ints[:, i] = (1 << j.link_encoder_bits, j.link_encoder_zero_count,
-                               codec._crc_register_after_id(_FEEDBACK_BASE + j.node_id))
+            rate, quantization = supervisor.step_bounds[i]
+            self.ints[:, i] = (1 << j.link_encoder_bits, j.link_encoder_zero_count, registers[i])
             self.floats[:, i] = (_TWO_PI / j.motor_encoder_counts_per_rev, _TWO_PI / (1 << j.link_encoder_bits),
                                  j.gear_ratio, rate, quantization, supervisor.max_torsion_rad[i],
                                  supervisor.low_stiffness[i], j.position_min_rad, j.position_max_rad,
                                  j.speed_limit_rad_s)
-        self.scalars = np.array([dt_s, q_vel.b, q_vel._gain, m_vel.b, m_vel._gain,
+        self.scalars = np.array([dt_s, q_vel.b, q_vel.gain, m_vel.b, m_vel.gain,
                                  profile.safety.torque_mismatch_limit_nm], np.float64)
         # FEEDBACK id -> joint index (-1: not a joint of this profile); the force sensor's id, or -1
         self.joint_of_id = np.full(0x800, -1, np.int64)
@@ -86,7 +86,7 @@ class FeedbackConstants:
             self.joint_of_id[_FEEDBACK_BASE + j.node_id] = i
         fs = profile.emulator.force_sensor
         sensor_id = codec.FT_FEEDBACK_BASE_ID + fs.node_id if fs.present else -1
-        self.sensor = np.array([sensor_id, codec._crc_register_after_id(sensor_id) if fs.present else 0], np.int64)
+        self.sensor = np.array([sensor_id, crc_registers(codec.FT_FEEDBACK_BASE_ID, [fs.node_id])[0] if fs.present else 0], np.int64)
         self.crc_table = CRC_TABLE
 
 

@@ -287,7 +287,7 @@ class DifferentiatorVector:
     rows given by the caller (the runtime's JointState, shared with the compiled feedback step).
     """
 
-    __slots__ = ("n", "dt_s", "cutoff_hz", "b", "_gain", "wrap_rad", "_x_prev", "_v")
+    __slots__ = ("n", "dt_s", "cutoff_hz", "b", "gain", "wrap_rad", "_x_prev", "_v")
 
     def __init__(self, n: int, cutoff_hz: float | None, dt_s: float, wrap_rad: float | None = None,
                  rows: tuple[np.ndarray, np.ndarray] | None = None):
@@ -295,7 +295,7 @@ class DifferentiatorVector:
         self.dt_s = _check_dt(dt_s)
         self.cutoff_hz = cutoff_hz
         self.b = lowpass_coefficient(cutoff_hz, dt_s)
-        self._gain = (1.0 - self.b) / self.dt_s
+        self.gain = (1.0 - self.b) / self.dt_s
         self.wrap_rad = None if wrap_rad is None else float(wrap_rad)
         if rows is None:
             rows = (np.full(self.n, np.nan), np.zeros(self.n))
@@ -319,7 +319,7 @@ class DifferentiatorVector:
         w = self.wrap_rad
         if w is not None:
             dx = (dx + 0.5 * w) % w - 0.5 * w
-        v = self.b * float(self._v[i]) + self._gain * dx
+        v = self.b * float(self._v[i]) + self.gain * dx
         self._v[i] = v
         return v
 

@@ -94,8 +94,8 @@ class Supervisor:
         # margin; a larger disagreement between the encoders is a stuck or slipped encoder.
         self.max_torsion_rad = []
         self.low_stiffness = []
-        # per joint, for the per-cycle checks: (4x the speed limit, two link-encoder counts, gear ratio)
-        self._step_bounds = tuple(
+        # per joint, for the per-cycle checks (and the compiled step): (4x the speed limit, two link-encoder counts)
+        self.step_bounds = tuple(
             (4.0 * j.speed_limit_rad_s, 2 * (2 * math.pi / (1 << j.link_encoder_bits))) for j in profile.joints
         )
         self._gear = tuple(j.gear_ratio for j in profile.joints)
@@ -146,7 +146,7 @@ class Supervisor:
         """
         # A step larger than 4x the speed limit allows over one period (plus two counts of
         # quantization) cannot be motion.
-        rate, quantization = self._step_bounds[i]
+        rate, quantization = self.step_bounds[i]
         allowed = rate * period_s + quantization
         c = self.counters.joints[i]
         if abs(dq_rad) > allowed or abs(dtheta_link_rad) > allowed:
