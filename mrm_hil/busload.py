@@ -13,7 +13,8 @@ REFUSE_FRACTION = 1.00
 def busload_of(profile: Profile):
     protocol = load_protocol(profile.bus.protocol)
     return protocol.busload(
-        profile.n_joints, profile.emulator.force_sensor.present, profile.control.rate_hz, profile.bus.bitrate_bps
+        profile.n_joints, profile.emulator.force_sensor.present, profile.control.rate_hz, profile.bus.bitrate_bps,
+        node_ids=[j.node_id for j in profile.joints],
     )
 
 

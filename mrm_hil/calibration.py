@@ -93,6 +93,14 @@ class CalibrationError(MrmHilError):
         self.exit_code = int(exit_code)
 
 
+class CalibrationStopped(CalibrationError):
+    """The calibration session ended on a stop request (SIGINT/SIGTERM) before its trajectory was
+    done: the arm was brought to rest, nothing was fitted or written. Exit 0, as every requested stop."""
+
+    def __init__(self, message: str):
+        super().__init__(message, exit_code=0)
+
+
 # ============================================================================ paths and files
 
 
@@ -550,6 +558,8 @@ def run_calibration(
     )
     result = Session(profile, options, controller=rec).run()
     wall = time.perf_counter() - t_wall
+    if result.exit_code == 0 and result.reason.startswith("stop requested") and not rec.done():
+        raise CalibrationStopped(f"calibration of {profile.name}: {result.reason}; the arm is at rest, no table written")
     if result.exit_code != 0:
         raise CalibrationError(f"calibration of {profile.name}: the session stopped: {result.reason}", result.exit_code)
     if not rec.done():

@@ -37,7 +37,7 @@ def register(app: typer.Typer) -> None:
         """Calibrate without a human: static holds identify each drive's stiffness (against the
         gravity torque), a slow sweep of the handshake workspace records the torque table
         tau_db(q, sgn q_d). Lock-step over the same protocol, homing and emulator as every session."""
-        from mrm_hil.calibration import calibration_path, run_calibration, save_calibration
+        from mrm_hil.calibration import CalibrationStopped, calibration_path, run_calibration, save_calibration
         from mrm_hil.config import load_profile
         from mrm_hil.errors import ConfigError
 
@@ -50,6 +50,9 @@ def register(app: typer.Typer) -> None:
         progress = (lambda m: typer.echo(f"mrm-hil: {m}", err=True)) if json_out else (lambda m: typer.echo(m))
         try:
             result = run_calibration(prof, progress=progress, log_path=log, bus=bus)
+        except CalibrationStopped as e:  # a requested stop: exit 0, one line, nothing written
+            typer.echo(f"mrm-hil: {e}", err=True)
+            return
         except ValueError as e:  # the fit's own checks
             raise ConfigError(f"calibration of {prof.name}: {e}") from e
         save_calibration(result.database, path)

@@ -31,6 +31,8 @@ class _Model(BaseModel):
 
 class BusConfig(_Model):
     interface: str = Field("virtual", description="python-can interface: virtual, udp_multicast, socketcan, pcan, ...")
+    # udp_multicast: GROUP[:PORT], a symbolic name meaning the default group; kept on this machine
+    # (loopback) unless it ends in "@lan", which opens the bus to every host on the LAN
     channel: str = "mrm-hil"
     bitrate_bps: Annotated[int, Field(ge=10_000, le=1_000_000)] = 1_000_000
     protocol: str = "mrmcan"
@@ -40,6 +42,15 @@ class BusConfig(_Model):
     # (feedback lost in 17 % of cycles instead of 2.5 %, 15 s PD sessions): off unless asked for.
     busy_poll: bool = Field(False, description="wait for frames by polling (no sleep in the kernel) on buses "
                             "shared with other processes (a dedicated core); never on the in-process virtual bus")
+
+    @field_validator("channel")
+    @classmethod
+    def _udp_scope_known(cls, channel: str, info) -> str:
+        if info.data.get("interface") == "udp_multicast" and "@" in channel:
+            scope = channel.rpartition("@")[2].strip().lower()
+            if scope not in ("loopback", "lan"):  # transport.UDP_SCOPES
+                raise ValueError(f"udp_multicast scope {scope!r} is neither loopback nor lan")
+        return channel
 
 
 class ControlConfig(_Model):
@@ -117,7 +128,16 @@ class JointConfig(_Model):
     position_min_rad: float = -math.pi
     position_max_rad: float = math.pi
     speed_limit_rad_s: PositiveFloat = 3.0
+    # module firmware, link side: a drive's own speed limit, above the host's speed_limit_rad_s so
+    # that the host's supervision (a controlled stop) acts first; the module's is the backstop
+    # when the host does not (category 0: brake, torque off, fault OVERSPEED)
+    module_speed_limit_rad_s: PositiveFloat = 4.5
     command_timeout_s: Annotated[float, Field(gt=0, le=1.0)] = 0.02
+    # module firmware: ENABLE needs a HOST_HEARTBEAT (100 ms period) at most this old, and an
+    # ENABLED module faults (HOST_LOST) when the last one gets older. At least 2 periods, so that
+    # one lost heartbeat frame is no fault; at most 1 s, as long as a third party could keep an
+    # enabled module going with torque commands after its host is gone. 0.3 s = 3 periods.
+    heartbeat_timeout_s: Annotated[float, Field(ge=0.2, le=1.0)] = 0.3
     # module firmware: after this long without a command (lost frames, a stalled host) the module
     # adds link-side viscous damping to the last torque until commands return or the timeout trips,
     # so that a torque meant for a moving arm does not keep accelerating it (0: no damping)
@@ -132,6 +152,9 @@ class JointConfig(_Model):
             raise ValueError("position_min_rad must be below position_max_rad")
         if self.link_encoder_zero_count >= 1 << self.link_encoder_bits:
             raise ValueError(f"link_encoder_zero_count must be below 2**link_encoder_bits = {1 << self.link_encoder_bits}")
+        if self.module_speed_limit_rad_s < self.speed_limit_rad_s:
+            raise ValueError(f"module_speed_limit_rad_s ({self.module_speed_limit_rad_s}) must be at least "
+                             f"speed_limit_rad_s ({self.speed_limit_rad_s}): the host's supervision acts first")
         return self
 
 
@@ -230,6 +253,13 @@ class Profile(_Model):
         for j, q0 in zip(self.joints, self.arm.start_pose_rad):
             if not j.position_min_rad <= q0 <= j.position_max_rad:
                 raise ValueError(f"arm.start_pose_rad: {q0} is outside joint {j.name}'s position limits")
+        # a module expects a command every period: a timeout shorter than two periods trips
+        # between two ordinary commands (10 Hz and the 20 ms of a 1 kHz drive: every cycle)
+        period_s = 1.0 / self.control.rate_hz
+        for j in self.joints:
+            if j.command_timeout_s < 2 * period_s:
+                raise ValueError(f"joints: {j.name}.command_timeout_s = {j.command_timeout_s} s is shorter than two "
+                                 f"control periods ({2 * period_s:g} s at {self.control.rate_hz:g} Hz)")
         return self
 
     @property
@@ -258,7 +288,8 @@ class Profile(_Model):
         part = {k: data[k] for k in ("arm", "emulator")}
         # supervision settings of a joint (timeouts, limits) do not change what a calibration measured
         supervision = ("command_timeout_s", "position_min_rad", "position_max_rad", "speed_limit_rad_s",
-                       "silence_damping_after_s", "silence_damping_nm_s_per_rad")
+                       "silence_damping_after_s", "silence_damping_nm_s_per_rad", "module_speed_limit_rad_s",
+                       "heartbeat_timeout_s")
         part["joints"] = [{k: v for k, v in j.items() if k not in supervision} for j in data["joints"]]
         part["emulator"] = {k: v for k, v in data["emulator"].items() if k != "faults"}
         return hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()[:16]

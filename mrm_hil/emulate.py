@@ -339,6 +339,10 @@ class Emulator:
                 receive_ids=module_receive_ids(self.profile), zero_copy=opts.zero_copy_bus,
                 busy_poll=self.profile.bus.busy_poll and self.interface != "virtual",
             )
+        # the bus's own warnings (udp_multicast open to the LAN); an injected test double may have none
+        for warning in getattr(self.transport, "warnings", ()):
+            self._warnings.append(warning)
+            self._say(f"warning: {warning}")
         for warning in apply_realtime_options(opts.realtime):
             self._warnings.append(warning)
             self._say(f"warning: {warning}")

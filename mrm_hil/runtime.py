@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import gc
 import json
+import math
 import sys
 import threading
 from dataclasses import dataclass, field
@@ -28,7 +29,7 @@ from mrm_hil.core.controllers import ControlInput
 from mrm_hil.core.filters import DifferentiatorVector
 from mrm_hil.core.joint_state import NO_INT, JointState
 from mrm_hil.core.measurement import EncoderSpec, JointTracker, home_count, signed32
-from mrm_hil.core.safety import OK, Decision, Supervisor, Verdict
+from mrm_hil.core.safety import OK, Decision, StopBounds, Supervisor, Verdict
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator.faults import FaultSpec, check_faults
 from mrm_hil.errors import BusError, LogError, ModuleMissingError, MrmHilError, ProtocolError, SafetyStop
@@ -84,8 +85,11 @@ class SessionResult:
 BRAKE_SETTLE_S = 0.05
 STOP_TORQUE_RAMP_S = 0.02
 STOP_TAIL_CYCLES = 3
+LINK_VELOCITY_CORNER_HZ = 50.0  # the link-side velocity filter (q_d)
+MOTOR_VELOCITY_CORNER_HZ = 200.0  # the motor-side velocity filter (theta_m_d / gamma)
 PHASE_BUDGET_S = 5.0  # set-up and stop may take this long beyond the run's duration, no more
 STOP_REST_SPEED_RAD_S = 0.01  # link-referred motor speed below which the arm counts as at rest
+HOST_HEARTBEAT_PERIOD_NS = 100_000_000  # PROTOCOL.md: HOST_HEARTBEAT every 100 ms
 LOCKSTEP_LOG_BATCH_NS = 50_000_000  # log time a batch of records spans in lock-step (see _open_log)
 
 
@@ -154,6 +158,14 @@ class Session:
         self.gammas = [j.gear_ratio for j in profile.joints]
         self.limits_nm = [j.torque_limit_nm for j in profile.joints]
         self.node_index = {j.node_id: i for i, j in enumerate(profile.joints)}
+        # TORQUE_CMD groups and, in each, (slot, joint index) of its nodes: node 4g + s + 1
+        slots_of_group: dict[int, list[tuple[int, int]]] = {}
+        for i, j in enumerate(profile.joints):
+            group, slot = divmod(j.node_id - 1, 4)
+            slots_of_group.setdefault(group, []).append((slot, i))
+        self._command_groups = tuple((g, tuple(sorted(v))) for g, v in sorted(slots_of_group.items()))
+        self._next_heartbeat_ns = 0
+        self._heartbeat_counter = 0
         self.geometry = nominal_geometry(profile)
         self.sensor_node = profile.emulator.force_sensor.node_id if profile.emulator.force_sensor.present else None
         # Host state of the measurements
@@ -166,10 +178,14 @@ class Session:
         self.status_flags = js.status_flags
         self.fault_codes = [0] * self.n
         self.f_sensor: tuple[float, float] | None = None
-        self.q_vel = DifferentiatorVector(self.n, 50.0, self.dt_s, rows=(js.q_vel_x_prev, js.q_vel_v))
-        self.m_vel = DifferentiatorVector(self.n, 200.0, self.dt_s, rows=(js.m_vel_x_prev, js.m_vel_v))
+        self.q_vel = DifferentiatorVector(self.n, LINK_VELOCITY_CORNER_HZ, self.dt_s, rows=(js.q_vel_x_prev, js.q_vel_v))
+        self.m_vel = DifferentiatorVector(self.n, MOTOR_VELOCITY_CORNER_HZ, self.dt_s, rows=(js.m_vel_x_prev, js.m_vel_v))
+        # a stop's first command acts one period later and shows in the link velocity after the
+        # filter settles (three time constants): before that, its measured speed still rises
+        self._stop_reaction_cycles = 1 + math.ceil(3 / (2 * math.pi * LINK_VELOCITY_CORNER_HZ) / self.dt_s)
         self.qd = (0.0,) * self.n
         self.md = (0.0,) * self.n
+        self._md_prev, self._md_prev_k, self._md_k = self.md, 0, 0  # the motor velocity one refresh ago, and when
         self.torsion_rad = tuple([t / g - q for t, g, q in zip(self.theta_m, self.gammas, self.q)])
         self.u_next = [0.0] * self.n
         self.enable_next = [False] * self.n
@@ -178,6 +194,7 @@ class Session:
         self._phase_k0 = 0
         self._control_counter = 0
         self._acks: dict[tuple[int, int], codec.ControlAck] = {}
+        self._sent_controls: dict[tuple[int, int], int] = {}  # (joint, counter) -> command this host sent
         self._pending_controls: list[tuple[int, int, int, int]] = []
         self.feedback_ok = [False] * self.n
         self._fresh_home = js.fresh_home
@@ -208,11 +225,18 @@ class Session:
         self._hold: HoldController | None = None
         self._stop_k0 = 0
         self._stop_target_state = SessionState.stopped
+        self._stop_bounds = None  # (speed limits, position bounds) a controlled stop must stay inside
+        self._stop_cause: tuple = ()  # the Decision.cause that began the stop
+        self._category0 = False  # brakes engaged and torque off at once (no hold, no ramp)
+        self._brake_release_sent = False  # from then on the arm may be free: a stop needs the hold law
+        self._log_failure: str | None = None  # the log cannot be written any more (the loop goes on)
+        self._emu_failure: str | None = None  # the lock-step emulator raised: it is not serviced any more
+        self._abandoned = False  # nothing can be sent any more: the modules' own timeout is the last line
         self.controller = None
         self.cycles = 0
         self.skipped = 0
         self.k = 0
-        self._cmd_counter = 0
+        self._cmd_counter = 15  # the first command carries 0
         self._log: LogWriter | None = None
         self.log_path: Path | None = None
         self._emu = None
@@ -299,7 +323,9 @@ class Session:
             self._emu = EmulatorNode(arm, emu_transport, sink)
         self._steady_step([])  # loads the compiled step now, not in a real-time loop (no frames: changes nothing)
         if busload_warning:
-            self._event("warning", "bus", f"{busload_warning} (TARGETS.md keeps worst-case load <= 70 %)")
+            self._event("warning", "bus", f"{busload_warning} (keep the worst-case load at or below 70 %)")
+        for warning in getattr(self._transport, "warnings", ()):  # e.g. udp_multicast opened to the LAN
+            self._event("warning", "bus", warning)
         if self.clock.is_realtime:
             for warning in apply_realtime_options(self.options.realtime):
                 self._event("warning", "runtime", warning)
@@ -432,36 +458,48 @@ class Session:
         self._frames_tx = []
         # 1. Read: the answers to the last command (real time waits for late ones up to the window).
         self._sample_t_ns = self._t_cmd_ns  # the modules sampled when that command arrived
-        received = self._receive(deadline)
-        # 2. Measurements, supervision, phase logic, controller.
+        try:
+            received = self._receive(deadline)
+        except BusError as e:
+            received = []
+            self._fault_in_cycle(e, measured=False)
+        # 2. Measurements, supervision, phase logic, controller. Whatever raises here (a codec, the
+        # estimator, a controller, a phase's refusal) ends in the safest stop still possible: an
+        # exception while measuring leaves nothing to control with (brakes, torque off at once);
+        # one in the phase logic or the controller leaves the measurements for a controlled stop.
         try:
             decision = self._process(received)
             if decision.verdict is not Verdict.ok:
                 self._react(decision)
-            self._phase_logic()
-        except MrmHilError:
-            # the cycle that ends the session (module missing, bus failure) is logged too
+        except Exception as e:  # noqa: BLE001 - every failure must end in a stop, never abandon the arm
+            self._fault_in_cycle(e, measured=False)
+        if self.state not in (SessionState.stopped, SessionState.faulted):
+            try:
+                self._phase_logic()
+            except Exception as e:  # noqa: BLE001 - as above
+                self._fault_in_cycle(e, measured=True)
+        if self.state is SessionState.faulted and self._abandoned:
+            # nothing can be sent: the cycle that ends the session is logged, and that is all
             self.cycles += 1
             self._write_cycle(k, deadline, lateness, perf_ns() - t_start, received)
-            raise
+            self.k = k + 1
+            return
         # 3. Write: the command (it doubles as SYNC: the modules sample when it arrives), then
         # the control requests and the heartbeat.
-        self._cmd_counter = k % 16
-        for group_start in range(0, self.n, 4):
-            group = group_start // 4
-            torques = self.u_next[group_start : group_start + 4]
-            enables = self.enable_next[group_start : group_start + 4]
-            frame, _ = codec.encode_torque_command(torques, enables, self._cmd_counter, group)
-            self._send(frame)
-        self._t_cmd_ns = self._frames_tx[0].timestamp_ns  # no answer to it can have arrived earlier
-        self.joint_state.u_acting_nm[:] = self.u_sent  # what drove the plant up to the sample the answers will carry
-        self.u_sent = list(self.u_next)
-        self._send_pending_controls()
-        if k % 100 == 0:
-            self._send(codec.encode_host_heartbeat(1, (k // 100) % 256))
+        try:
+            self._write_commands(k, deadline)
+        except BusError as e:
+            self._abandon(3, f"{e}")
+            self.cycles += 1
+            self._write_cycle(k, deadline, lateness, perf_ns() - t_start, received)
+            self.k = k + 1
+            return
         # lock-step: the modules answer now (sampled at t_k), read at the next cycle's start
-        if self._emu is not None and not self.clock.is_realtime:
-            self._emu.service(deadline)
+        if self._emu is not None and not self.clock.is_realtime and self._emu_failure is None:
+            try:
+                self._emu.service(deadline)
+            except Exception as e:  # noqa: BLE001 - the emulated hardware failed: stop what can be stopped
+                self._emulator_failed(e)
         # 4. Log this cycle; lock-step advances the plant one period with the command sent.
         self.cycles += 1
         compute_ns = perf_ns() - t_start
@@ -478,8 +516,11 @@ class Session:
             now = self.clock.now_ns()
             if now > next_k * self.period_ns:
                 next_k = now // self.period_ns + 1
-        if self._emu is not None and not self.clock.is_realtime:
-            self._emu.advance_to(next_k * self.period_ns)
+        if self._emu is not None and not self.clock.is_realtime and self._emu_failure is None:
+            try:
+                self._emu.advance_to(next_k * self.period_ns)
+            except Exception as e:  # noqa: BLE001 - as above
+                self._emulator_failed(e)
         skipped = next_k - (k + 1)
         self.skipped += skipped
         timing = self.supervisor.cycle_timing(skipped)
@@ -491,6 +532,31 @@ class Session:
         if self._status_sink is not None and self.cycles % self._status_every == 0:
             self._status_sink(self._live_status(lateness, compute_ns))
             self._lateness_max_ns = self._compute_max_ns = 0
+
+    def _write_commands(self, k: int, deadline: int) -> None:
+        """The command (it doubles as SYNC: the modules sample when it arrives), then the control
+        requests and the heartbeat."""
+        # one count per command sent, not per period: after skipped periods the next command is
+        # 1 ahead, never 8..15, which a module reads as a second sender (PROTOCOL.md, Counters)
+        self._cmd_counter = (self._cmd_counter + 1) % 16
+        u_next, enable_next = self.u_next, self.enable_next
+        for group, slots in self._command_groups:
+            # slot s of group g is node 4g + s + 1 (PROTOCOL.md): placed by node id, never by joint index
+            torques, enables = [0.0] * 4, [False] * 4
+            for slot, i in slots:
+                torques[slot], enables[slot] = u_next[i], enable_next[i]
+            frame, _ = codec.encode_torque_command(torques, enables, self._cmd_counter, group)
+            self._send(frame)
+        self._t_cmd_ns = self._frames_tx[0].timestamp_ns  # no answer to it can have arrived earlier
+        self.joint_state.u_acting_nm[:] = self.u_sent  # what drove the plant up to the sample the answers will carry
+        self.u_sent = list(self.u_next)
+        self._send_pending_controls()
+        if deadline >= self._next_heartbeat_ns:
+            # by session time, not by period index: skipped periods or a low rate must not starve
+            # the modules' heartbeat consumer (they refuse ENABLE, or fault, without it)
+            self._send(codec.encode_host_heartbeat(1, self._heartbeat_counter))
+            self._heartbeat_counter = (self._heartbeat_counter + 1) % 256
+            self._next_heartbeat_ns = deadline + HOST_HEARTBEAT_PERIOD_NS
 
     def _live_status(self, lateness_ns: int, compute_ns: int) -> dict:
         return {
@@ -569,9 +635,16 @@ class Session:
         self._refresh_measurements()
         return True
 
+    def _motor_accel(self) -> list[float]:
+        """Link-referred motor acceleration over the last refresh (rad/s^2): for the motor-side
+        balance that judges an encoder before a force verdict (not on the hot path)."""
+        dt = max(1, self._md_k - self._md_prev_k) * self.dt_s
+        return [(a - b) / dt for a, b in zip(self.md, self._md_prev)]
+
     def _refresh_measurements(self) -> None:
         # fresh objects every cycle, never changed after: the controller input and the log
         # take them as they are
+        self._md_prev, self._md_prev_k, self._md_k = self.md, self._md_k, self.k
         js = self.joint_state
         self.q = q = js.q_rad.tolist()
         self.theta_m = theta_m = js.theta_m_rad.tolist()
@@ -586,6 +659,7 @@ class Session:
     def _process_python(self, frames: list[RawFrame]) -> Decision:
         worst: Decision = OK
         got = [False] * self.n
+        first_data: list[bytes | None] = [None] * self.n  # the accepted answer of each joint this cycle
         corrupt = [False] * self.n
         self.f_sensor_fresh = False
         for raw in frames:
@@ -605,10 +679,20 @@ class Session:
                 i = self.node_index.get(msg.node)
                 if i is None:
                     continue
-                if msg.counter != self._cmd_counter or got[i] or raw.timestamp_ns < self._t_cmd_ns:
-                    self.supervisor.frame_rejected(i)  # stale, reordered or duplicated
+                if msg.counter != self._cmd_counter or raw.timestamp_ns < self._t_cmd_ns:
+                    self.supervisor.frame_rejected(i)  # stale or reordered
+                    continue
+                if got[i]:
+                    if raw.data == first_data[i]:
+                        self.supervisor.frame_rejected(i)  # the same frame twice: duplicated
+                    else:
+                        # One module sends one answer per command: a second, different answer with
+                        # the right counter and CRC is a second sender for this node (a spoofer).
+                        worst = _worse(worst, self.supervisor.foreign_frame(
+                            f"two different FEEDBACK frames of {self.supervisor.names[i]} answer one command"))
                     continue
                 got[i] = True
+                first_data[i] = raw.data
                 worst = _worse(worst, self._accept_feedback(i, msg, raw.timestamp_ns))
                 if self._last_ok_k[i] == self.k:
                     self.joint_state.sample_t_ns[i] = raw.timestamp_ns  # its arrival: the time of the sample
@@ -619,6 +703,12 @@ class Session:
             elif isinstance(msg, codec.ControlAck):
                 i = self.node_index.get(msg.node)
                 if i is not None:
+                    if self._sent_controls.get((i, msg.counter)) != int(msg.command):
+                        # the module answers a CONTROL this host never sent (e.g. a foreign DISABLE)
+                        worst = _worse(worst, self.supervisor.foreign_frame(
+                            f"{self.supervisor.names[i]} acknowledged CONTROL {_command_name(msg.command)} "
+                            f"(counter {msg.counter}) that this host did not send"))
+                        continue
                     self._acks[(i, msg.counter)] = msg
             elif isinstance(msg, codec.Status):
                 i = self.node_index.get(msg.node)
@@ -626,11 +716,26 @@ class Session:
                     self.fault_codes[i] = int(msg.fault_code)
                     if msg.state == codec.ModuleState.FAULT and self._module_must_be_healthy():
                         self.status_flags[i] |= _FAULT_FLAG
+                    elif self._run_flags_required() and msg.state != codec.ModuleState.ENABLED:
+                        worst = _worse(worst, self.supervisor.module_state(
+                            i, int(msg.flags), _RUN_FLAGS, _RUN_FLAGS_MASK, f"{self.state.value} (STATUS says {msg.state.name})"))
+            elif isinstance(msg, (codec.TorqueCommand, codec.Control, codec.HostHeartbeat)):
+                # Only this host sends these, and a CAN node does not receive its own frames: one
+                # that arrives here comes from another sender (a second host, a replay, a spoofer).
+                worst = _worse(worst, self.supervisor.foreign_frame(
+                    f"{_frame_name(msg, raw.arbitration_id)} that this host did not send"))
         for i in range(self.n):
             if self.status_flags[i] & _FAULT_FLAG and self._module_must_be_healthy():
                 code = self.fault_codes[i]
                 name = codec.FaultCode(code).name if code in _FAULT_NAMES else "unknown"
                 worst = _worse(worst, self.supervisor.module_fault(i, code, name))
+        if self._run_flags_required():
+            # running or holding: every module enabled, homed, its brake released, no fault or
+            # timeout; a module that leaves that state without being asked is stopped for
+            for i in range(self.n):
+                if got[i] and not self.status_flags[i] & _FAULT_FLAG:
+                    worst = _worse(worst, self.supervisor.module_state(
+                        i, int(self.status_flags[i]), _RUN_FLAGS, _RUN_FLAGS_MASK, self.state.value))
         for i in range(self.n):
             if got[i]:
                 self.supervisor.feedback_ok(i)
@@ -654,7 +759,14 @@ class Session:
         self._refresh_measurements()
         if self.state in (SessionState.running, SessionState.holding):
             worst = _worse(worst, self.supervisor.limits(self.q, self.qd))
+        elif self.state is SessionState.stopping and self._stop_bounds is not None:
+            # the stop is supervised too: it must not move the arm faster or further than it was
+            bounds = self._stop_bounds.update(self.k - self._phase_k0, self.q, self.qd)
+            worst = _worse(worst, self.supervisor.limits(self.q, self.qd, *bounds))
         return worst
+
+    def _run_flags_required(self) -> bool:
+        return self.state in (SessionState.running, SessionState.holding)
 
     def _error_frame(self, raw: RawFrame) -> Decision:
         """Bus-off: the bus is gone, exit 3 at once. Error-passive: a controlled stop while the bus
@@ -730,7 +842,9 @@ class Session:
             torsion = theta_m / self.gammas[i] - q
             decision = _worse(decision, self.supervisor.torsion(i, torsion))
             back_to_back = previous_ok_k == self.k - 1 and self._prev_k == self.k - 1
-            if self.state in (SessionState.running, SessionState.holding) and not flags & _BRAKE_FLAG and back_to_back:
+            supervised = self.state in (SessionState.running, SessionState.holding) or (
+                self.state is SessionState.stopping and self._phase_step == 0)  # the stop's hold, brakes still open
+            if supervised and not flags & _BRAKE_FLAG and back_to_back:
                 decision = _worse(decision, self.supervisor.torque_consistency(i, torsion, float(js.u_acting_nm[i])))
         return decision
 
@@ -746,14 +860,149 @@ class Session:
                 self._hold = HoldController(self.profile, self._motor_positions())
                 self._enter(SessionState.holding, decision.reason)
             return
-        if self.state in (SessionState.stopping, SessionState.stopped, SessionState.faulted):
+        if self.state is SessionState.stopping:
+            self._escalate(decision)
             return
-        if self.state in (SessionState.discovering, SessionState.homing, SessionState.enabling):
-            # nothing is moving yet: refuse, brake and leave
-            self._begin_stop(SessionState.faulted, 4, decision.reason)
+        if self.state in (SessionState.stopped, SessionState.faulted):
             return
         code = 3 if decision.reason == self._bus_fault_reason else 4
-        self._begin_stop(SessionState.faulted, code, decision.reason)
+        if self.state in _SETUP_STATES:
+            self._stop_from_setup(SessionState.faulted, code, decision.reason, decision.cause)
+            return
+        self._begin_stop(SessionState.faulted, code, decision.reason, decision.cause)
+
+    def _escalate(self, decision: Decision) -> None:
+        """A stop verdict during a controlled stop: the stop itself went wrong (it sped the arm up,
+        a module was lost, the torques disagree with the encoders), so nothing is held any more:
+        brakes and torque off at once. The cause that began the stop does not count again, except
+        a speed or position limit, whose bounds are those at the stop's start."""
+        if self._category0 or decision.verdict is not Verdict.stop:
+            return
+        if decision.cause and decision.cause == self._stop_cause and decision.cause[0] not in ("speed", "position"):
+            return
+        self._category0_stop(decision.reason)
+
+    def _category0_stop(self, reason: str) -> None:
+        self._category0 = True
+        if self.exit_code == 0:
+            self.exit_code = 4
+        self.reason = f"{self.reason}; then {reason}: brakes engaged and torque off at once (category 0)"
+        self._stop_target_state = SessionState.faulted
+        self._event("fault", "safety", f"{reason}: category 0 stop (brakes engaged and torque off at once)")
+        self._cut_torque()
+
+    def _cut_torque(self) -> None:
+        """Zero torque and no enable bit from this cycle's command on; BRAKE_ENGAGE and DISABLE to
+        every module; the stop then waits for the brakes (phase step 5)."""
+        self.u_next, self.enable_next = [0.0] * self.n, [False] * self.n
+        self._awaiting = {}
+        for i in range(self.n):
+            self._control(i, codec.ControlCommand.BRAKE_ENGAGE)
+            self._control(i, codec.ControlCommand.DISABLE)
+        self._phase_step, self._step_k = 5, self.k
+
+    def _stop_from_setup(self, final: SessionState, exit_code: int, reason: str, cause: tuple = ()) -> None:
+        """End the session from discovery, homing or enabling. Until BRAKE_RELEASE went out the
+        brakes hold the arm: torque off, BRAKE_ENGAGE and DISABLE, and leave (the brakes are
+        never released). After it the arm may be free: a controlled stop like a running one."""
+        if self._brake_release_sent:
+            self._begin_stop(final, exit_code, reason, cause)
+            return
+        self._stop_now(exit_code, reason, final)
+
+    def _stop_now(self, exit_code: int, reason: str, final: SessionState = SessionState.faulted) -> None:
+        """Brakes and torque off at once, from any state but stopping: nothing is left to hold the
+        arm with (set-up before the brakes were released, a failed measurement or emulator)."""
+        self.exit_code, self.reason = exit_code, reason
+        self._stop_target_state = final
+        if final is SessionState.faulted:
+            self._event("fault", "safety", reason)
+        self._enter(SessionState.stopping, reason)
+        self._stop_bounds, self._stop_cause = None, ()
+        self._category0 = True  # there is no gentler stop to escalate from
+        self._cut_torque()
+
+    def _fault_in_cycle(self, error: BaseException, measured: bool) -> None:
+        """An exception inside the cycle becomes the safest stop the bus still allows. measured:
+        the cycle's measurements are valid (the failure came later, in the phase logic or the
+        controller), so a controlled stop can hold the arm; otherwise brakes and torque off now."""
+        if isinstance(error, LogError):
+            self._on_log_failure(error)
+            return
+        if isinstance(error, ModuleMissingError):
+            code, reason = 3, str(error)
+        elif isinstance(error, BusError):
+            # bus-off or a receive failure: the bus carries nothing, so nothing can be sent
+            self._abandon(3, str(error))
+            return
+        elif isinstance(error, MrmHilError):
+            code, reason = (4 if isinstance(error, ProtocolError) else error.exit_code), str(error)
+        else:
+            code, reason = 4, f"internal error in the {self.state.value} cycle: {type(error).__name__}: {error}"
+            import traceback
+
+            self._event("fault", "runtime", "".join(traceback.format_exception(error)).strip()[-4000:])
+        if self.state is SessionState.stopping:
+            if not self._category0:
+                self._category0_stop(reason)
+            return
+        if self.state in (SessionState.stopped, SessionState.faulted):
+            return
+        if self.state in _SETUP_STATES:
+            self._stop_from_setup(SessionState.faulted, code, reason)
+        elif measured:
+            self._begin_stop(SessionState.faulted, code, reason)
+            try:
+                # this cycle's command already comes from the hold law, not from what failed
+                self._command_from(self._hold, enable=True)
+            except Exception:  # noqa: BLE001 - the hold law itself failed: no gentler stop is left
+                self._category0_stop("the hold law failed too")
+        else:
+            self._stop_now(code, reason)
+
+    def _abandon(self, code: int, reason: str) -> None:
+        """Nothing can be sent (bus-off, a failing send): say so and end. The modules' own command
+        timeout is the last line: each brakes and turns its torque off by itself."""
+        self._abandoned = True
+        if self.exit_code == 0 or self.state not in (SessionState.stopping,):
+            self.exit_code = code
+        text = f"{reason}; nothing can be sent on the bus: the modules brake on their own command timeout"
+        self.reason = text if self.state is not SessionState.stopping or not self.reason else f"{self.reason}; then {text}"
+        self._fail(SessionState.faulted, self.exit_code, self.reason)
+
+    def _emulator_failed(self, error: BaseException) -> None:
+        """The in-process emulator (the arm, in lock-step) raised: it is not serviced any more, and
+        the session ends as it would with failed hardware: brakes and torque off at once."""
+        self._emu_failure = f"emulator: {type(error).__name__}: {error}"
+        if self.state in (SessionState.stopped, SessionState.faulted):
+            return
+        if self.state is SessionState.stopping:
+            if not self._category0:
+                self._category0_stop(self._emu_failure)
+            if self.exit_code in (0, 4):
+                self.exit_code = 3
+            return
+        self._stop_now(3, self._emu_failure)
+
+    def _on_log_failure(self, error: BaseException) -> None:
+        """The log cannot be written: the loop goes on without it and stops the arm under control
+        (exit 5). Never an abandoned arm because a disk filled up or the writer died."""
+        if self._log_failure is not None:
+            return
+        self._log_failure = str(error)
+        reason = f"{error}: controlled stop, the session is not recorded from here"
+        if self.state in (SessionState.stopped, SessionState.faulted):
+            if self.exit_code == 0:
+                self.exit_code, self.reason = 5, f"{self.reason}; then {error}"
+            return
+        if self.state is SessionState.stopping:
+            if self.exit_code == 0:
+                self.exit_code, self.reason = 5, f"{self.reason}; then {reason}"
+            return
+        if self.state in _SETUP_STATES:
+            self._stop_from_setup(SessionState.faulted, 5, reason)
+        else:
+            self._begin_stop(SessionState.faulted, 5, reason)
 
     def _fail(self, state: SessionState, code: int, reason: str) -> None:
         self.exit_code, self.reason = code, reason
@@ -780,6 +1029,7 @@ class Session:
         for i, command, argument, counter in pending:
             node = self.profile.joints[i].node_id
             self._send(codec.encode_control(node, command, signed32(argument), counter))
+            self._sent_controls[(i, counter)] = int(command)  # an ACK of anything else is foreign
 
     def _all_acked(self) -> bool:
         for i, (command, counter) in list(self._awaiting.items()):
@@ -803,6 +1053,10 @@ class Session:
 
     def _phase_logic(self) -> None:
         s = self.state
+        if self._stop_requested is not None and s in _SETUP_STATES:
+            # a stop request in set-up ends the session from there: the brakes are never released
+            self._stop_from_setup(SessionState.stopped, 0, f"stop requested ({self._stop_requested}) during {s.value}")
+            return
         if s is SessionState.discovering:
             self._phase_discover()
         elif s is SessionState.homing:
@@ -820,17 +1074,18 @@ class Session:
             self._phase_step = 1
             return
         sensor_ok = self.sensor_node is None or self.f_sensor is not None
+        if self._phase_step in (2, 3):
+            self._await_fault_reset()
+            return
         if self._all_acked() and all(self.feedback_seen) and sensor_ok:
             faulted = [i for i in range(self.n) if self.status_flags[i] & codec.StatusFlag.FAULT]
-            if faulted and self._phase_step == 1:
+            if faulted:
                 # A module left in FAULT (e.g. by its timeout when the last host died) is reset once.
                 self._awaiting = {}
                 for i in faulted:
                     self._control(i, codec.ControlCommand.FAULT_RESET)
-                self._phase_step = 2
+                self._phase_step, self._step_k = 2, self.k
                 return
-            if faulted:
-                return self._refuse(f"{self.supervisor.names[faulted[0]]} stays in FAULT after FAULT_RESET")
             self._enter(SessionState.homing, "all modules answered")
             return
         if self._elapsed_s() > self.profile.safety.discovery_timeout_s:
@@ -844,6 +1099,33 @@ class Session:
             raise ModuleMissingError(
                 f"{names}: no answer within {self.profile.safety.discovery_timeout_s} s; refusing to enable"
             )
+
+    def _await_fault_reset(self) -> None:
+        """Phase steps 2-3 of discovery: the FAULT_RESET answers, then a FEEDBACK answered after
+        them (the one read with an answer was sampled before the module took the reset)."""
+        timeout_s = self._ack_timeout_s
+        if self._phase_step == 2:
+            if self._all_acked():
+                rejected = [i for i, (c, n) in self._awaiting.items() if self._acks[(i, n)].result != codec.ControlResult.OK]
+                if rejected:
+                    names = "; ".join(f"{self.supervisor.names[i]} (fault code {self.fault_codes[i]})" for i in rejected)
+                    self._refuse(f"{names}: FAULT_RESET refused, the module's fault persists")
+                self._phase_step, self._step_k = 3, self.k
+            elif (self.k - self._step_k) * self.dt_s > timeout_s:
+                self._refuse(f"{self._unanswered()}: no answer to FAULT_RESET within {timeout_s} s")
+            return
+        faulted = [i for i in self._awaiting if self.status_flags[i] & _FAULT_FLAG]
+        # k > step_k + 1: the commands sent after the answers came back have been answered
+        if not faulted and self.k > self._step_k + 1 and all(self.feedback_ok):
+            self._event("info", "runtime", "modules left in FAULT were reset: "
+                        + ", ".join(self.supervisor.names[i] for i in self._awaiting))
+            self._enter(SessionState.homing, "all modules answered")
+        elif (self.k - self._step_k) * self.dt_s > timeout_s:
+            self._refuse(f"{self.supervisor.names[faulted[0]] if faulted else self._unanswered()} "
+                         f"stays in FAULT after an accepted FAULT_RESET ({timeout_s} s)")
+
+    def _unanswered(self) -> str:
+        return ", ".join(self.supervisor.names[i] for i, (c, n) in self._awaiting.items() if (i, n) not in self._acks)
 
     def _refuse(self, reason: str) -> None:
         raise ModuleMissingError(reason)
@@ -908,6 +1190,7 @@ class Session:
         self._command_from(self._hold, enable=True)
         if self._phase_step == 2 and (self.k - self._step_k) * self.dt_s >= 0.02:
             self._control_all(codec.ControlCommand.BRAKE_RELEASE)
+            self._brake_release_sent = True
             self._phase_step = 3
             self._step_k = self.k
         elif self._phase_step == 3:
@@ -943,7 +1226,7 @@ class Session:
             return
         self._command_from(self.controller, enable=True)
 
-    def _begin_stop(self, final: SessionState, exit_code: int, reason: str) -> None:
+    def _begin_stop(self, final: SessionState, exit_code: int, reason: str, cause: tuple = ()) -> None:
         self.exit_code, self.reason = exit_code, reason
         self._stop_target_state = final
         if final is SessionState.faulted:
@@ -951,6 +1234,9 @@ class Session:
         # Category 1: ramp the motion to rest under the hold law, then brake, then torque off.
         self._hold = HoldController(self.profile, self._motor_positions())
         self._enter(SessionState.stopping, reason)
+        # supervised while it runs: no faster and no further out than the arm was at its start
+        self._stop_bounds = StopBounds(self.profile, self.q, self.qd, self._stop_reaction_cycles)
+        self._stop_cause = cause
 
     def _phase_stop(self) -> None:
         profile = self.profile
@@ -980,6 +1266,15 @@ class Session:
             self._phase_step, self._step_k = 2, self.k
             return
         self.u_next, self.enable_next = [0.0] * self.n, [False] * self.n
+        if self._phase_step == 5:
+            # category 0: torque off and BRAKE_ENGAGE + DISABLE sent; wait for the brakes (those of
+            # modules that answer) and the DISABLE answers, or the time they may take
+            since = (self.k - self._step_k) * self.dt_s
+            engaged = all(f & _BRAKE_FLAG for f, ok in zip(self.status_flags, self.feedback_seen) if ok)
+            if (engaged and self._all_acked() and since >= profile.emulator.brake_engage_s) or (
+                    since >= profile.emulator.brake_engage_s + self._ack_timeout_s):
+                self._phase_step, self._step_k = 3, self.k
+            return
         if self._phase_step == 2 and (self._all_acked() or (self.k - self._step_k) * self.dt_s > self._ack_timeout_s):
             self._phase_step, self._step_k = 3, self.k
         elif self._phase_step == 3 and self.k - self._step_k >= STOP_TAIL_CYCLES:
@@ -1048,6 +1343,13 @@ class Session:
             self.max_force_n = max(self.max_force_n, force)
             d = self.supervisor.interaction_force(force)
             if d.verdict is not Verdict.ok:
+                # the root cause first: an encoder that froze or slipped makes a phantom force of
+                # the torsion it corrupts; the stop names the encoder, not the force
+                suspect = self.supervisor.encoder_suspect(self.torsion_rad, self.joint_state.u_acting_nm.tolist(),
+                                                          self._motor_accel())
+                if suspect.verdict is not Verdict.ok:
+                    d = Decision(suspect.verdict, f"{suspect.reason} (its estimated interaction force {force:.1f} N "
+                                 "is not trusted)", suspect.cause)
                 self._react(d)
 
     def _motor_positions(self) -> list[float]:
@@ -1061,17 +1363,30 @@ class Session:
 
     # ===================================================================== log
     def _event(self, kind: str, source: str, message: str, state: SessionState | None = None) -> None:
-        if self._log is not None:
+        if self._log is not None and self._log_failure is None:
             t = self.k * self.period_ns
-            self._log.write(topics.TOPIC_EVENTS, t, (t, kind, source, message, (state or self.state).value))
+            try:
+                self._log.write(topics.TOPIC_EVENTS, t, (t, kind, source, message, (state or self.state).value))
+            except LogError as e:
+                self._on_log_failure(e)
 
     def _write_truth(self, t_ns: int, values: tuple) -> None:
-        self._log.write(topics.TOPIC_TRUTH, t_ns, values)
+        if self._log_failure is None:
+            try:
+                self._log.write(topics.TOPIC_TRUTH, t_ns, values)
+            except LogError as e:
+                self._on_log_failure(e)
 
     def _write_cycle(self, k: int, deadline: int, lateness: int, compute_ns: int, received: list[RawFrame]) -> None:
-        log = self._log
-        if log is None:
+        if self._log is None or self._log_failure is not None:
             return
+        try:
+            self._write_cycle_records(k, deadline, lateness, compute_ns, received)
+        except LogError as e:
+            self._on_log_failure(e)
+
+    def _write_cycle_records(self, k: int, deadline: int, lateness: int, compute_ns: int, received: list[RawFrame]) -> None:
+        log = self._log
         channel = self._log_channel
         # in the order of the cycle (read, then write): replay groups frames into cycles by it
         for raw in received:
@@ -1117,9 +1432,27 @@ class Session:
 
 _FAULT_FLAG = int(codec.StatusFlag.FAULT)
 _BRAKE_FLAG = int(codec.StatusFlag.BRAKE_ENGAGED)
+# While running or holding every module reads enabled and homed, with no brake, fault or timeout
+_RUN_FLAGS_MASK, _RUN_FLAGS = feedback_cycle.RUN_FLAGS_MASK, feedback_cycle.RUN_FLAGS
+
+
+def _command_name(command: int) -> str:
+    try:
+        return codec.ControlCommand(command).name
+    except ValueError:
+        return str(command)
+
+
+def _frame_name(msg, arbitration_id: int) -> str:
+    if isinstance(msg, codec.TorqueCommand):
+        return f"TORQUE_CMD group {msg.group} (id 0x{arbitration_id:03X})"
+    if isinstance(msg, codec.Control):
+        return f"CONTROL {_command_name(msg.command)} for node {msg.node} (id 0x{arbitration_id:03X})"
+    return f"HOST_HEARTBEAT (id 0x{arbitration_id:03X})"
 _FAULT_NAMES = {int(c) for c in codec.FaultCode}
 
 
+_SETUP_STATES = (SessionState.discovering, SessionState.homing, SessionState.enabling)
 _SEVERITY = {Verdict.ok: 0, Verdict.hold: 1, Verdict.stop: 2, Verdict.bus_stop: 3}
 
 

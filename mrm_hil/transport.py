@@ -10,13 +10,19 @@ Interfaces and what the Transport does for each:
 - ``udp_multicast``: across processes (``mrm-hil emulate`` in another process on this machine).
   The channel is a multicast group with an optional port: ``239.74.163.2``, ``239.74.163.2:43200``,
   ``[ff15::1234]:43200`` or a bare IPv6 group; a symbolic name (a profile's ``channel = "mrm2"``)
-  means python-can's default group. Multicast loops every datagram back to the sender, and
+  means python-can's default IPv4 group, 239.74.163.2. The bus stays on this machine
+  (LoopbackUdpMulticastBus: bound to the group, joined on loopback only, TTL 0; IPv4 groups only,
+  Linux carries no IPv6 multicast over loopback). A host elsewhere is reached only when the channel
+  says so, ``239.74.163.2:43200@lan``: python-can's own socket (bound to 0.0.0.0, the group joined
+  on the default interface, TTL 1), and ``Transport.warnings`` says that any host on the LAN can
+  then send frames to the arm. Multicast loops every datagram back to the sender, and
   python-can cannot turn that off (``receive_own_messages`` is "unsupported" there, i.e. always on):
   the Transport filters the profile's receive ids itself and drops the echo of its own sends. (Not
   python-can's software filter: ``recv(timeout=0)`` returns None after discarding one frame that
   fails it, so draining the socket stopped at our own looped-back command with the answers behind it.)
-  Sessions on one machine are kept apart by the *port* (Linux delivers a group joined by any socket
-  to every socket bound to the port, IP_MULTICAST_ALL), not by the group alone.
+  Sessions on one machine are kept apart by the group and the port; on ``@lan`` by the *port* only
+  (there Linux delivers a group joined by any socket to every socket bound to the port,
+  IP_MULTICAST_ALL).
 - ``socketcan`` (the production path; vcan0/can0): kernel receive filters for the profile's ids
   (CAN_RAW_FILTER; error frames pass by their own mask, CAN_RAW_ERR_FILTER, which python-can
   opens), error frames decoded into ``bus_state`` (error-active / warning / passive / bus-off),
@@ -30,7 +36,10 @@ Interfaces and what the Transport does for each:
 from __future__ import annotations
 
 import errno
+import ipaddress
 import queue
+import socket
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -38,11 +47,16 @@ from enum import Enum
 from typing import Callable, NamedTuple
 
 import can
+from can import BusABC, CanProtocol
+from can.interfaces.udp_multicast.bus import SO_TIMESTAMPNS, GeneralPurposeUdpMulticastBus, UdpMulticastBus
+from can.interfaces.udp_multicast.utils import is_msgpack_installed
 from can.interfaces.virtual import VirtualBus
 
 from mrm_hil.errors import BusError
 
 UDP_DEFAULT_PORT = 43113  # python-can's UdpMulticastBus default
+UDP_SCOPES = ("loopback", "lan")  # a udp_multicast channel's "@scope"; loopback unless it says lan
+UDP_LAN_WARNING = "udp_multicast open to the LAN: any host on it can send frames to the arm"
 DEFAULT_SEND_RETRY_S = 0.0005  # how long a full transmit queue may stay full before BusError
 
 
@@ -112,6 +126,98 @@ class _StampedMessage(can.Message):
         self.session_ns = session_ns
         self.clock_key = clock_key
         self.mono_ns = mono_ns
+
+
+# --------------------------------------------------------------------- udp_multicast, loopback
+_LOOPBACK_V4 = "127.0.0.1"
+# linux/in.h; Python's socket module does not name it. 1 (the default): a socket bound to the port
+# also receives a group that *any* socket on the machine joined, on any interface; 0: only its own
+# memberships (here: the group on loopback) count. (BSD and macOS behave as 0 always.)
+_IP_MULTICAST_ALL = 49
+
+
+class LoopbackUdpMulticastBus(UdpMulticastBus):
+    """python-can's udp_multicast bus with its socket kept on this machine.
+
+    python-can binds its socket to 0.0.0.0 (a unicast datagram to the port from any host is a
+    frame, error frames included), joins the group on the default interface (so LAN multicast to the
+    group is a frame too) and sends with TTL 1 (our frames reach the LAN). It does that inside
+    GeneralPurposeUdpMulticastBus._create_socket, and a bind or a join cannot be taken back on the
+    open socket: configuring python-can's bus afterwards would leave it bound to 0.0.0.0 and would
+    already have joined on the LAN interface. So this subclass makes the socket itself
+    (_LoopbackGroupSocket._create_socket, the one hook python-can has) and keeps the rest of
+    python-can: the datagram format (msgpack), receive with kernel timestamps, send, shutdown.
+
+    IPv4 groups only: Linux carries no IPv6 multicast over loopback (no ff00::/8 route on lo,
+    ENETUNREACH; with one added, in a private network namespace, nothing was delivered either).
+    """
+
+    def __init__(self, channel: str, port: int = UDP_DEFAULT_PORT, fd: bool = True, **kwargs):
+        # UdpMulticastBus.__init__ without its own socket (which would bind and join before we
+        # could stop it); the two attributes are what the rest of UdpMulticastBus uses
+        is_msgpack_installed()
+        BusABC.__init__(self, channel, **kwargs)
+        self._multicast = _LoopbackGroupSocket(channel, port)
+        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+
+    @property
+    def udp_socket(self) -> socket.socket:
+        """The socket, for inspection (tests read its options back)."""
+        return self._multicast._socket
+
+
+class _LoopbackGroupSocket(GeneralPurposeUdpMulticastBus):
+    def __init__(self, group: str, port: int):
+        super().__init__(group, port, hop_limit=0)
+
+    def _create_socket(self, address_family: socket.AddressFamily) -> socket.socket:
+        if address_family != socket.AF_INET:
+            raise can.CanInitializationError(f"{self.group}: only IPv4 groups can be kept on loopback")
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            # the host and its emulator processes share group and port
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if hasattr(socket, "SO_REUSEPORT"):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            try:  # the kernel's receive time, as on python-can's own socket (Transport relies on it)
+                sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                self.timestamp_nanosecond = True
+            except OSError:
+                self.timestamp_nanosecond = False  # not on macOS; python-can then stamps on read
+            # TTL 0: the kernel never puts the datagram on a device ("must not go beyond the host");
+            # the copy looped back to this machine's members is the only one delivered
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+            # sends leave by loopback (from 127.0.0.1) should the TTL ever be raised
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(_LOOPBACK_V4))
+            if sys.platform.startswith("linux"):
+                sock.setsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL, 0)  # another socket's join opens nothing
+            # bound to the group, not 0.0.0.0: a unicast datagram to the port (at 127.0.0.1 or a LAN
+            # address) finds no socket and is refused (ICMP port unreachable)
+            sock.bind((self.group, self.port))
+            # joined on loopback only: multicast to the group arriving on a LAN interface is dropped
+            # by IP there (no membership on that interface)
+            mreq = socket.inet_aton(self.group) + socket.inet_aton(_LOOPBACK_V4)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+        except OSError as e:
+            sock.close()
+            raise can.CanInitializationError(f"cannot open {self.group}:{self.port} on loopback: {e}") from e
+        return sock
+
+
+def check_loopback_group(group: str) -> None:
+    """BusError unless `group` is an IPv4 multicast group (what LoopbackUdpMulticastBus can keep)."""
+    try:
+        address = ipaddress.ip_address(group)
+    except ValueError:
+        raise BusError(f"udp_multicast group {group!r} is not an IP address") from None
+    if address.version == 6:
+        raise BusError(
+            f"udp_multicast group {group} is IPv6: Linux carries no IPv6 multicast over loopback; use an "
+            f"IPv4 group (e.g. {UdpMulticastBus.DEFAULT_GROUP_IPv4}), or add @lan to open the bus to the LAN"
+        )
+    if not address.is_multicast:
+        raise BusError(f"udp_multicast group {group} is not a multicast address (224.0.0.0/4)")
 
 
 # ------------------------------------------------------------------------------ error frames
@@ -256,16 +362,34 @@ def default_channel(interface: str, channel: str) -> str:
     # (e.g. "mrm2") means "the default group" there.
     if interface == "udp_multicast":
         group, port = parse_udp_channel(channel)
-        return group if port == UDP_DEFAULT_PORT else _format_udp(group, port)
+        text = group if port == UDP_DEFAULT_PORT else _format_udp(group, port)
+        return text + "@lan" if udp_scope(channel) == "lan" else text
     return channel
 
 
-def parse_udp_channel(channel: str | None) -> tuple[str, int]:
-    """A udp_multicast channel -> (group, port). Symbolic names mean python-can's default group."""
-    from can.interfaces.udp_multicast import UdpMulticastBus
-
-    default_group = UdpMulticastBus.DEFAULT_GROUP_IPv6
+def split_udp_scope(channel: str | None) -> tuple[str, str]:
+    """A udp_multicast channel -> (the channel without its scope, scope): "...@lan" opens the bus to
+    the LAN; no suffix (or "@loopback") keeps it on this machine."""
     text = (channel or "").strip()
+    head, sep, scope = text.rpartition("@")
+    if not sep:
+        return text, "loopback"
+    scope = scope.strip().lower()
+    if scope not in UDP_SCOPES:
+        raise BusError(f"udp_multicast channel {channel!r}: scope {scope!r} is neither loopback nor lan")
+    return head.strip(), scope
+
+
+def udp_scope(channel: str | None) -> str:
+    """The scope of a udp_multicast channel: "lan" if it asks to reach other hosts, else "loopback"."""
+    return split_udp_scope(channel)[1]
+
+
+def parse_udp_channel(channel: str | None) -> tuple[str, int]:
+    """A udp_multicast channel -> (group, port); its scope, if any, is split_udp_scope's. Symbolic
+    names mean python-can's default IPv4 group (IPv6 multicast does not work over loopback)."""
+    default_group = UdpMulticastBus.DEFAULT_GROUP_IPv4
+    text, _ = split_udp_scope(channel)
     port = UDP_DEFAULT_PORT
     if text.startswith("["):  # [IPv6]:port
         group, sep, rest = text[1:].partition("]")
@@ -333,6 +457,8 @@ class Transport:
     in-process virtual bus (both sides share the clock), else the time receive() returned them
     (bus_timestamps=False/True overrides the kernel part). So a frame that waited in a queue while
     this process stalled keeps the time it arrived: "older than my command" is decidable.
+    warnings: lines the opener must show on start (the runtime as /events warnings, `mrm-hil
+    emulate` on stderr): a udp_multicast channel ending in @lan is open to the LAN.
     """
 
     def __init__(
@@ -372,6 +498,8 @@ class Transport:
         self.error_frames = 0
         self.tx_queue_full = 0  # sends that found the transmit queue full (ENOBUFS) and retried
         self.echo_dropped = 0  # our own frames looped back by udp_multicast, dropped
+        # what whoever opened this bus should say on start (a udp_multicast bus open to the LAN)
+        self.warnings: list[str] = []
         self._closed = False
         filters = None
         if self.receive_ids is not None:
@@ -381,9 +509,15 @@ class Transport:
         self._echo: deque | None = None
         self._echo_ids: frozenset[int] = frozenset()
         self._accept: frozenset[int] | None = None  # ids filtered here (udp_multicast), None: all
+        loopback_group: tuple[str, int] | None = None  # udp_multicast kept on this machine
         if interface == "udp_multicast":
             group, port = parse_udp_channel(channel)
-            kwargs = {"interface": interface, "channel": group, "port": port}
+            if udp_scope(channel) == "lan":  # asked for: python-can's own socket, as it opens it
+                kwargs = {"interface": interface, "channel": group, "port": port}
+                self.warnings.append(UDP_LAN_WARNING)
+            else:
+                check_loopback_group(group)
+                loopback_group = (group, port)
             self._accept = None if self.receive_ids is None else frozenset(self.receive_ids)
             if not receive_own_messages:
                 self._echo = deque()
@@ -400,6 +534,8 @@ class Transport:
             if interface == "virtual" and zero_copy:
                 self.bus = ZeroCopyVirtualBus(channel=self.channel, receive_own_messages=receive_own_messages)
                 self._zero_copy_virtual = True
+            elif loopback_group is not None:
+                self.bus = LoopbackUdpMulticastBus(*loopback_group)
             else:
                 self.bus = can.Bus(**kwargs)
         except (can.CanError, OSError, ValueError, ImportError, NotImplementedError, TypeError) as e:

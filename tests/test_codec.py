@@ -238,8 +238,8 @@ def test_reserved_bits_rejected(arbitration_id, byte_index, bits):
 def test_unknown_enum_values_rejected_but_commands_pass():
     with pytest.raises(ProtocolError, match="unknown state 4"):
         codec.decode(0x301, _refresh_crc(0x301, bytes([4, 0, 0, 0, 0, 0, 0])))
-    with pytest.raises(ProtocolError, match="unknown fault code 6"):
-        codec.decode(0x301, _refresh_crc(0x301, bytes([3, 6, 0, 0, 0, 0, 0])))
+    with pytest.raises(ProtocolError, match="unknown fault code 9"):  # 0..8 and 16 are defined
+        codec.decode(0x301, _refresh_crc(0x301, bytes([3, 9, 0, 0, 0, 0, 0])))
     with pytest.raises(ProtocolError, match="unknown result 3"):
         codec.decode(0x281, _refresh_crc(0x281, bytes([1, 3, 0, 0, 0, 0, 0])))
     # An unknown command must reach the module (it answers UNKNOWN_COMMAND) and its echo the host.
@@ -307,7 +307,7 @@ def test_non_finite_torque_refused(bad):
         (lambda: codec.encode_control(1, 1, -(2**31) - 1, 0), "argument"),
         (lambda: codec.encode_control_ack(1, 1, 3, 0, 0), "result"),
         (lambda: codec.encode_status(1, 4, 0, 0, 0, 0), "state"),
-        (lambda: codec.encode_status(1, 1, 6, 0, 0, 0), "fault_code"),
+        (lambda: codec.encode_status(1, 1, 9, 0, 0, 0), "fault_code"),
         (lambda: codec.encode_status(1, 1, 0, 0x80, 0, 0), "reserved"),
         (lambda: codec.encode_host_heartbeat(256, 0), "host_state"),
     ],

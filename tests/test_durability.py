@@ -69,6 +69,8 @@ def test_modules_brake_and_drop_torque_when_the_host_stops_sending(mrm2):
 
     def cycle(torques, enables, controls=()):
         nonlocal t, counter
+        if t % 100_000_000 == 0:  # the host's heartbeat (a module enables only with a live host)
+            arm.handle(*_frame(codec.encode_host_heartbeat(1, t // 100_000_000)), t)
         for c in controls:
             arm.handle(*_frame(c), t)
         frame, _ = codec.encode_torque_command(torques, enables, counter)
@@ -79,7 +81,9 @@ def test_modules_brake_and_drop_torque_when_the_host_stops_sending(mrm2):
         arm.advance_to(t)
 
     hold = [th / 100.0 for th in arm.plant.holding_torque_nm]
-    cycle([0.0, 0.0], [False, False], [codec.encode_control(n, codec.ControlCommand.ENABLE, 0, n) for n in (1, 2)])
+    home = [codec.encode_control(n, codec.ControlCommand.SET_HOME, 0, 20 + n) for n in (1, 2)]
+    cycle([0.0, 0.0], [False, False], home + [codec.encode_control(n, codec.ControlCommand.ENABLE, 0, n) for n in (1, 2)])
+    assert all(m.state is codec.ModuleState.ENABLED for m in arm.modules)
     for _ in range(30):
         cycle(hold, [True, True])
     cycle(hold, [True, True], [codec.encode_control(n, codec.ControlCommand.BRAKE_RELEASE, 0, 10 + n) for n in (1, 2)])
@@ -117,9 +121,12 @@ def test_a_silent_host_gets_damping_then_the_timeout_even_inside_one_long_advanc
     arm = EmulatedArm(profile, seed=1)
     period = profile.period_ns
     t = 0
-    enable = [codec.encode_control(n, codec.ControlCommand.ENABLE, 0, n) for n in (1, 2)]
+    enable = [codec.encode_host_heartbeat(1, 0)] + [codec.encode_control(n, codec.ControlCommand.SET_HOME, 0, 20 + n)
+                                                     for n in (1, 2)]
+    enable += [codec.encode_control(n, codec.ControlCommand.ENABLE, 0, n) for n in (1, 2)]
     for c in enable:
         arm.handle(*_frame(c), t)
+    assert all(mod.state is codec.ModuleState.ENABLED for mod in arm.modules)
     frame, _ = codec.encode_torque_command([0.0, 0.2], [True, True], 1)  # spins the elbow up
     arm.handle(*_frame(frame), t)
     m = arm.modules[1]

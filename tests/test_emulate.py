@@ -183,9 +183,14 @@ def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path):
     emu_summary = json.loads(emu_out.strip().splitlines()[-1])
     assert emu_summary["exit_code"] == 0 and emu_summary["host_sessions"] == 1
     assert emu_summary["reason"] == "SIGTERM" and emu_summary["truth_files"] == [str(truth)]
-    assert emu_summary["frames_in"] > 1000 and emu_summary["frames_out"] > 3000
     # the session log: every executed cycle, the phases, the controlled stop
     s = open_log(log)
+    # the two sides' counts agree with the log (no rate: a busy machine sends fewer frames in 2 s):
+    # the emulator heard only what the host sent, the host read only what the emulator answered
+    sent = sum(1 for m in s.messages(topics.TOPIC_CAN) if m["direction"] == "tx")
+    read = sum(1 for m in s.messages(topics.TOPIC_CAN) if m["direction"] == "rx" and not m["is_error_frame"])
+    assert 0 < emu_summary["frames_in"] <= sent, (emu_summary["frames_in"], sent)
+    assert 0 < read <= emu_summary["frames_out"], (read, emu_summary["frames_out"])
     assert s.finished and s.topic_counts[topics.TOPIC_CYCLE] == summary["cycles"]
     cyc = s.columns(topics.TOPIC_CYCLE)
     states = list(cyc["state"])

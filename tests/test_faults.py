@@ -9,11 +9,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
+from _bus_doubles import FailingTransport
 
 from mrm_hil.clock import SteppedClock
 from mrm_hil.control import JointPdController
 from mrm_hil.emulator.faults import parse_fault
-from mrm_hil.errors import BusError
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
 from mrm_hil.runtime import Session, SessionOptions
@@ -22,37 +22,18 @@ AT_S = 0.4  # faults start here (session time), inside the running phase
 AT_K = int(AT_S * 1000)
 
 
-def moving_pd(profile):
-    """A PD that swings joint 1 (0.1 rad at 1 Hz, ~0.6 rad/s): encoders that freeze show at once."""
+def moving_pd(profile, joint=0):
+    """A PD that swings one joint (0.1 rad at 1 Hz, ~0.6 rad/s): its encoder, frozen, shows at once."""
     q0 = tuple(profile.arm.start_pose_rad)
 
     def trajectory(t):
         w = 2 * math.pi
-        return (q0[0] + 0.1 * math.sin(w * t), *q0[1:]), (0.1 * w * math.cos(w * t), *([0.0] * (len(q0) - 1)))
+        swing = [0.0] * len(q0)
+        swing[joint] = 1.0
+        return (tuple(q + a * 0.1 * math.sin(w * t) for q, a in zip(q0, swing)),
+                tuple(a * 0.1 * w * math.cos(w * t) for a in swing))
 
     return JointPdController(profile, 400.0, 10.0, trajectory=trajectory)
-
-
-class FailingTransport:
-    """A transport double whose sends fail from a given cycle on (bus-off / send failure)."""
-
-    def __init__(self, real, fail_after_sends):
-        self.real, self.left = real, fail_after_sends
-
-    def send(self, arbitration_id, data):
-        self.left -= 1
-        if self.left < 0:
-            raise BusError("CAN send failed on virtual:test: bus-off (transport double)")
-        return self.real.send(arbitration_id, data)
-
-    def receive(self, timeout_s):
-        return self.real.receive(timeout_s)
-
-    def drain(self):
-        return self.real.drain()
-
-    def close(self):
-        self.real.close()
 
 
 @dataclass
@@ -62,6 +43,9 @@ class Case:
     exit_code: int = 0
     reason: str = "duration"
     detect_max_cycles: int | None = None  # cycles from AT_K to the stop
+    # controllers whose motion of the faulty joint is too slow for detect_max_cycles to apply
+    # (a frozen encoder shows only as fast as its joint moves): the reason is still asserted
+    slow_for: tuple = ()
     profile: dict = field(default_factory=dict)
     hook: object = None
     moving: bool = False
@@ -69,19 +53,21 @@ class Case:
     check: object = None
 
 
+def _replaced(out, **fields):
+    """A controller output with some fields replaced, whatever the controller (PD's slotted
+    output or the paper controllers' NamedTuple)."""
+    if hasattr(out, "_replace"):
+        return out._replace(**fields)
+    copy = out.__class__(out.torque_nm, out.q_ref)
+    for name in out.__slots__:
+        setattr(copy, name, fields.get(name, getattr(out, name)))
+    return copy
+
+
 def _nan_after(k0):
     def hook(k, out):
         if k == k0:
-            return out.__class__(tuple(float("nan") for _ in out.torque_nm), out.q_ref)
-        return out
-
-    return hook
-
-
-def _scale_torque(k0, k1, factor):
-    def hook(k, out):
-        if k0 <= k < k1:
-            return out.__class__(tuple(factor * t for t in out.torque_nm), out.q_ref)
+            return _replaced(out, torque_nm=tuple(float("nan") for _ in out.torque_nm))
         return out
 
     return hook
@@ -93,7 +79,7 @@ def _push_joint(k0, k1, joint, torque_nm):
         if k0 <= k < k1:
             t = list(out.torque_nm)
             t[joint] = torque_nm
-            return out.__class__(tuple(t), out.q_ref)
+            return _replaced(out, torque_nm=tuple(t))
         return out
 
     return hook
@@ -102,14 +88,25 @@ def _push_joint(k0, k1, joint, torque_nm):
 def _force(k0, force_n):
     def hook(k, out):
         if k >= k0:
-            out.interaction_force_n = force_n
+            return _replaced(out, interaction_force_n=force_n)
         return out
 
     return hook
 
 
 def _late(k0, k1, late_ns):
-    return SteppedClock(lateness_ns=lambda deadline: late_ns if k0 * 1_000_000 <= deadline < k1 * 1_000_000 else 0)
+    """A factory of stepped clocks late in [k0, k1): a clock keeps time, so each session gets its own."""
+    return lambda: SteppedClock(lateness_ns=lambda deadline: late_ns if k0 * 1_000_000 <= deadline < k1 * 1_000_000 else 0)
+
+
+def _over_limit(k0, k1, torque_nm):
+    """Commands +-torque_nm (signed as the controller's command), above the limit, for k0 <= k < k1."""
+    def hook(k, out):
+        if k0 <= k < k1:
+            return _replaced(out, torque_nm=tuple(torque_nm if t >= 0 else -torque_nm for t in out.torque_nm))
+        return out
+
+    return hook
 
 
 LIMIT = 3  # the shipped profile's feedback_loss_limit
@@ -135,12 +132,18 @@ CASES = [
     Case("module-silent", (parse_fault(f"silence:at={AT_S},joint=2"),), 4, "joint 2 (elbow, node 2): no feedback", LIMIT + 1),
     Case("module-fault", (parse_fault(f"module-fault:at={AT_S},joint=2,code=4"),), 4,
          "joint 2 (elbow, node 2): module reports fault 4 (OVER_CURRENT)", 2),
-    Case("stuck-encoder", (parse_fault(f"stuck-encoder:at={AT_S},joint=1"),), 4, "stuck or slipped encoder", 50, moving=True),
+    # the human of the paper's controllers swings mostly the elbow: the shoulder moves at a few
+    # mrad/s, so DRC and DISMC (F/T sensor) see its frozen encoder 140-160 cycles on; the
+    # sensorless proposed controller's phantom force trips first, and the stop names the encoder
+    Case("stuck-encoder-shoulder", (parse_fault(f"stuck-encoder:at={AT_S},joint=1"),), 4,
+         "joint 1 (shoulder, node 1)", 50, moving=True, slow_for=("drc", "dismc")),
+    Case("stuck-encoder-elbow", (parse_fault(f"stuck-encoder:at={AT_S},joint=2"),), 4,
+         "joint 2 (elbow, node 2)", 50, moving=True),
     Case("encoder-jump", (parse_fault(f"encoder-jump:at={AT_S},joint=2"),), 4, "joint 2 (elbow, node 2): link encoder jumped", 3),
     Case("babbling-node", (parse_fault(f"babble:at={AT_S},duration=0.3"),), 4, "no feedback for 4 cycles", LIMIT + 1),
     Case("nan-in-controller", exit_code=4, reason="non-finite torque command", detect_max_cycles=1, hook=_nan_after(AT_K),
          check=lambda r, log: np.all(np.isfinite(np.asarray(log.columns(topics.TOPIC_CYCLE)["tau_cmd_nm"])))),
-    Case("torque-limit", hook=_scale_torque(AT_K, AT_K + 5, 100.0),
+    Case("torque-limit", hook=_over_limit(AT_K, AT_K + 5, 1.0),  # mrm2's limit: 0.4 N*m
          check=lambda r, log: min(r.stats["torque_saturated_cycles"]) >= 5),
     Case("speed-limit", exit_code=4, reason="joint 2 (elbow, node 2): speed", detect_max_cycles=60,
          hook=_push_joint(AT_K, AT_K + 400, 1, 0.2), profile={"joints": None}),
@@ -154,18 +157,28 @@ CASES = [
 ]
 
 
+CONTROLLERS = ("pd", "proposed", "drc", "dismc")
+
+
+@pytest.mark.parametrize("controller", CONTROLLERS)
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
-def test_fault_matrix(mrm2, tmp_path, channel, case):
+def test_fault_matrix(mrm2, tmp_path, channel, case, controller):
+    """Every row for every controller: the reason names the root cause, whatever the law (an
+    encoder fault is reported as such, not as the phantom force a sensorless estimate makes of it)."""
     profile = mrm2.with_overrides(bus={"channel": channel}, **{k: v for k, v in case.profile.items() if v is not None})
     if "joints" in case.profile:  # speed-limit row: a low speed limit on every joint
         profile = profile.with_overrides(joints=[{**j.model_dump(mode="json"), "speed_limit_rad_s": 0.3} for j in profile.joints])
     log_path = tmp_path / "fault.mcap"
-    options = SessionOptions(controller="pd", duration_s=0.8, lockstep=True, log_path=log_path, seed=5, faults=case.faults)
-    session = Session(profile, options, core_hook=case.hook, clock=case.clock,
-                      controller=moving_pd(profile) if case.moving else None)
+    options = SessionOptions(controller=controller, duration_s=0.8, lockstep=True, log_path=log_path, seed=5, faults=case.faults)
+    # the PD holds the arm still: it swings joint 1 where the row needs motion; the paper's
+    # controllers follow the human, who moves the arm
+    session = Session(profile, options, core_hook=case.hook, clock=case.clock() if case.clock else None,
+                      controller=moving_pd(profile, case.faults[0].joint - 1) if case.moving and controller == "pd" else None)
     result = session.run()
     assert result.exit_code == case.exit_code, result.reason
     assert case.reason in result.reason, result.reason
+    if case.name.startswith("stuck-encoder"):  # the root cause, never the force it corrupts
+        assert "stuck or slipped encoder" in result.reason.split(";")[0], result.reason
     log = open_log(log_path)
     assert log.finished
     cyc = log.columns(topics.TOPIC_CYCLE)
@@ -178,7 +191,7 @@ def test_fault_matrix(mrm2, tmp_path, channel, case):
     assert np.all(np.asarray(truth["brake_engaged"])[-1]), "the session must end braked"
     assert np.all(np.asarray(truth["tau_m_nm"])[-1] == 0.0), "the session must end with torque off"
     assert np.all(np.asarray(cyc["tau_cmd_nm"])[-1] == 0.0)
-    if case.exit_code in (3, 4) and case.detect_max_cycles is not None:
+    if case.exit_code in (3, 4) and case.detect_max_cycles is not None and controller not in case.slow_for:
         stop_k = int(k[np.nonzero(states == "stopping")[0][0]])
         assert 0 <= stop_k - AT_K <= case.detect_max_cycles, f"detected after {stop_k - AT_K} cycles"
         # the arm does not fall during the controlled stop: it comes to rest near where it was

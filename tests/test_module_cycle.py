@@ -3,8 +3,9 @@
 Two arms from one profile and seed: one without faults (compiled path), one with a fault that
 never becomes active (every frame through the Python path of emulator/arm.py). Fed the same
 frames, advanced the same way, they must answer with the same bytes, keep the same module state
-and the same physics, through commands that are stale, duplicated, over the torque limit or
-without their enable bit, a silence long enough for the damping, and a command timeout.
+(every field of emulator/modules.py) and the same physics, through host heartbeats, commands that
+are exact duplicates, lost, over the torque limit or without their enable bit, a silence long
+enough for the damping, a command timeout, and a second sender's command. tests/test_module_safety.py compares them rule by rule as well.
 """
 
 from __future__ import annotations
@@ -14,11 +15,10 @@ import random
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator.arm import EmulatedArm
 from mrm_hil.emulator.faults import parse_fault
+from mrm_hil.emulator.modules import FLOAT_FIELDS, INT_FIELDS
 
 MS = 1_000_000
-FIELDS = ("state", "fault_code", "torque_nm", "enable_bit", "torque_limited", "last_cmd_ns", "last_cmd_counter",
-          "homed", "command_timeout", "rejected_commands", "status_counter", "next_status_ns", "last_status_key",
-          "brake_engaged_cmd", "counter_offset")
+FIELDS = tuple(f for f in INT_FIELDS | FLOAT_FIELDS if not f.startswith("status_key_")) + ("last_status_key",)
 
 
 def _module_states(arm):
@@ -39,27 +39,32 @@ def test_compiled_cycle_answers_and_moves_as_the_python_path(mrm2):
     t = 0
     counter = 0
     sent = 0
+    heartbeat = codec.encode_host_heartbeat(1, 0)
+    for arm in pair:
+        assert arm.handle(heartbeat.arbitration_id, heartbeat.data, t) == []
     for node in nodes:  # home, enable, release the brakes (control frames: Python on both)
         for k, (cmd, arg) in enumerate(((codec.ControlCommand.SET_HOME, 123456), (codec.ControlCommand.ENABLE, 0),
                                         (codec.ControlCommand.BRAKE_RELEASE, 0))):
             a, b = _control(pair, node, cmd, arg, k, t)
-            assert a == b
+            assert a == b and codec.decode(*a[0]).result is codec.ControlResult.OK
+    frame = None
     for k in range(400):
         t = k * MS
         frames = ([], [])
         silent = 150 <= k < 160 or k >= 300  # 10 ms of silence (damping), then the timeout
+        if k % 100 == 0 and k < 300:  # the host's heartbeat, until it goes
+            heartbeat = codec.encode_host_heartbeat(1, k // 100)
+            for arm, out in zip(pair, frames):
+                out.extend(arm.handle(heartbeat.arbitration_id, heartbeat.data, t))
         if not silent:
-            kind = rng.random()
-            if kind < 0.1:
-                c = counter  # a duplicate: rejected
-            elif kind < 0.15:
-                c = (counter - 3) % 16  # stale: rejected
+            if frame is not None and rng.random() < 0.1:
+                pass  # the last frame again, bit for bit (a CAN retransmission): rejected, counted
             else:
+                # gaps (lost frames) are no error; a silence (a host's skip) does not advance it
                 counter = (counter + rng.choice((1, 1, 1, 2, 5))) % 16
-                c = counter
-            torques = [rng.uniform(-1.2, 1.2) if rng.random() < 0.2 else rng.uniform(-0.05, 0.05) for _ in nodes]
-            enables = [rng.random() > 0.05 for _ in nodes]
-            frame, _ = codec.encode_torque_command(torques, enables, c, 0)
+                torques = [rng.uniform(-1.2, 1.2) if rng.random() < 0.2 else rng.uniform(-0.05, 0.05) for _ in nodes]
+                enables = [rng.random() > 0.05 for _ in nodes]
+                frame, _ = codec.encode_torque_command(torques, enables, counter, 0)
             for arm, out in zip(pair, frames):
                 out.extend(arm.handle(frame.arbitration_id, frame.data, t))
             sent += 1
@@ -69,6 +74,8 @@ def test_compiled_cycle_answers_and_moves_as_the_python_path(mrm2):
         assert frames[0] == frames[1], k
         assert _module_states(fast) == _module_states(slow), k
         assert repr(fast.truth()) == repr(slow.truth()), k
+        if k == 299:  # the duplicates and the silence left them enabled, for the timeout to come
+            assert all(m.state is codec.ModuleState.ENABLED for m in fast.modules)
     assert sent > 250
     # the run went through what it was meant to: rejections, the limit, a timeout
     assert all(m.rejected_commands > 0 for m in fast.modules)
@@ -78,3 +85,25 @@ def test_compiled_cycle_answers_and_moves_as_the_python_path(mrm2):
     bad = frame.data[:7] + bytes([frame.data[7] ^ 0xFF])
     assert fast.handle(frame.arbitration_id, bad, t) == slow.handle(frame.arbitration_id, bad, t) == []
     assert _module_states(fast) == _module_states(slow)
+    # reset, enable again, then a second sender: the host's counter with other data
+    t += MS
+    heartbeat = codec.encode_host_heartbeat(1, 3)
+    assert fast.handle(heartbeat.arbitration_id, heartbeat.data, t) == slow.handle(heartbeat.arbitration_id, heartbeat.data, t)
+    for node in nodes:
+        for k, cmd in enumerate((codec.ControlCommand.FAULT_RESET, codec.ControlCommand.ENABLE)):
+            a, b = _control(pair, node, cmd, 0, 10 + k, t)
+            assert a == b and codec.decode(*a[0]).result is codec.ControlResult.OK
+    for k in range(20):  # the first command comes after a long silence: taken whatever its counter
+        foreign = k == 19
+        counter = (counter + (0 if foreign else 1)) % 16
+        torques = [0.3, -0.3] if foreign else [0.01, -0.01]
+        frame, _ = codec.encode_torque_command(torques, [True] * len(nodes), counter, 0)
+        assert fast.handle(frame.arbitration_id, frame.data, t) == slow.handle(frame.arbitration_id, frame.data, t)
+        assert fast.periodic(t) == slow.periodic(t)
+        t += MS
+        for arm in pair:
+            arm.advance_to(t)
+        assert _module_states(fast) == _module_states(slow), k
+        assert repr(fast.truth()) == repr(slow.truth()), k
+    assert all(m.state is codec.ModuleState.FAULT and m.fault_code == codec.FaultCode.FOREIGN_COMMAND
+               for m in fast.modules)

@@ -44,7 +44,7 @@ def test_bus_spec_and_udp_channels():
         parse_bus_spec(":x")
     from can.interfaces.udp_multicast import UdpMulticastBus
 
-    default_group = UdpMulticastBus.DEFAULT_GROUP_IPv6
+    default_group = UdpMulticastBus.DEFAULT_GROUP_IPv4  # IPv6 multicast does not work over loopback
     assert parse_udp_channel("mrm2") == (default_group, UDP_DEFAULT_PORT)  # a profile's symbolic name
     assert parse_udp_channel("239.1.2.3") == ("239.1.2.3", UDP_DEFAULT_PORT)
     assert parse_udp_channel("239.1.2.3:47001") == ("239.1.2.3", 47001)

@@ -65,11 +65,11 @@ class MrmcanProtocol:
     def dbc_text(self) -> str:
         return self.dbc_path.read_text(encoding="ascii")
 
-    def cycle_frames(self, n_joints: int, force_sensor: bool) -> list[FrameSpec]:
-        return schedule.cycle_frames(n_joints, force_sensor)
+    def cycle_frames(self, n_joints: int, force_sensor: bool, node_ids=None) -> list[FrameSpec]:
+        return schedule.cycle_frames(n_joints, force_sensor, node_ids)
 
-    def busload(self, n_joints: int, force_sensor: bool, rate_hz: float, bitrate: float) -> BusLoad:
-        return schedule.busload(n_joints, force_sensor, rate_hz, bitrate)
+    def busload(self, n_joints: int, force_sensor: bool, rate_hz: float, bitrate: float, node_ids=None) -> BusLoad:
+        return schedule.busload(n_joints, force_sensor, rate_hz, bitrate, node_ids)
 
     def __repr__(self) -> str:
         return f"<protocol {self.name} v{self.version}>"

@@ -117,6 +117,9 @@ class FaultCode(IntEnum):
     ENCODER = 3
     OVER_CURRENT = 4
     OVER_TEMPERATURE = 5
+    HOST_LOST = 6  # no valid HOST_HEARTBEAT within the module's heartbeat timeout while ENABLED
+    OVERSPEED = 7  # link speed above the module's own speed limit while ENABLED
+    FOREIGN_COMMAND = 8  # a TORQUE_CMD only a second sender can have sent (PROTOCOL.md, Counters)
     INTERNAL = 16  # injected module fault
 
 

@@ -13,6 +13,7 @@ intermission.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -101,9 +102,10 @@ def worst_case_bits(dlc: int, extended: bool = False) -> int:
     return frame_bits(dlc, extended=extended, stuffing=True)
 
 
-def cycle_frames(n_joints: int, force_sensor: bool) -> list[FrameSpec]:
-    """Every frame the protocol puts on the bus in steady state for joints on nodes 1..n_joints
-    (and the force-sensor node codec.FT_SENSOR_NODE when `force_sensor`)."""
+def cycle_frames(n_joints: int, force_sensor: bool, node_ids: Sequence[int] | None = None) -> list[FrameSpec]:
+    """Every frame the protocol puts on the bus in steady state for joints on `node_ids` (default
+    nodes 1..n_joints), and the force-sensor node codec.FT_SENSOR_NODE when `force_sensor`. The
+    TORQUE_CMD groups are those the node ids fall in: nodes 1 and 5 need two command frames."""
     max_joints = codec.FT_SENSOR_NODE - 1 if force_sensor else codec.MAX_NODE
     is_int = isinstance(n_joints, int) and not isinstance(n_joints, bool)
     if not is_int or not 1 <= n_joints <= max_joints:
@@ -111,14 +113,16 @@ def cycle_frames(n_joints: int, force_sensor: bool) -> list[FrameSpec]:
             f"n_joints must be 1..{max_joints}"
             f"{' (the force sensor is node 0x20)' if force_sensor else ''}, got {n_joints!r}"
         )
+    nodes = list(range(1, n_joints + 1)) if node_ids is None else sorted(node_ids)
+    if len(nodes) != n_joints or len(set(nodes)) != n_joints or not all(codec.MIN_NODE <= n <= max_joints for n in nodes):
+        raise ProtocolError(f"node_ids must be {n_joints} distinct ids in 1..{max_joints}, got {list(nodes)!r}")
     length = codec.FRAME_LENGTH
-    groups = (n_joints + codec.JOINTS_PER_GROUP - 1) // codec.JOINTS_PER_GROUP
+    groups = sorted({(node - codec.MIN_NODE) // codec.JOINTS_PER_GROUP for node in nodes})
     frames = [
         FrameSpec(f"TORQUE_CMD_G{group}", codec.TORQUE_CMD_BASE_ID + group, length,
                   Direction.HOST_TO_MODULE, frames_per_cycle=1)
-        for group in range(groups)
+        for group in groups
     ]
-    nodes = range(1, n_joints + 1)
     frames += [
         FrameSpec(f"FEEDBACK_{node}", codec.FEEDBACK_BASE_ID + node, length,
                   Direction.MODULE_TO_HOST, frames_per_cycle=1)
@@ -141,7 +145,8 @@ def cycle_frames(n_joints: int, force_sensor: bool) -> list[FrameSpec]:
     return frames
 
 
-def busload(n_joints: int, force_sensor: bool, rate_hz: float, bitrate: float) -> BusLoad:
+def busload(n_joints: int, force_sensor: bool, rate_hz: float, bitrate: float,
+            node_ids: Sequence[int] | None = None) -> BusLoad:
     """Worst-case bus load of the schedule at control rate `rate_hz` and `bitrate` bit/s."""
     if not rate_hz > 0 or rate_hz == float("inf"):
         raise ProtocolError(f"control rate must be a positive finite number of Hz, got {rate_hz!r}")
@@ -149,7 +154,7 @@ def busload(n_joints: int, force_sensor: bool, rate_hz: float, bitrate: float) -
         raise ProtocolError(f"bitrate must be a positive finite number of bit/s, got {bitrate!r}")
     rows = []
     frames_total = worst_total = nominal_total = 0.0
-    for frame in cycle_frames(n_joints, force_sensor):
+    for frame in cycle_frames(n_joints, force_sensor, node_ids):
         if frame.frames_per_cycle is not None:
             per_cycle = float(frame.frames_per_cycle)
         else:

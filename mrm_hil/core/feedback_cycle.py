@@ -31,6 +31,10 @@ _NODE_MASK = 0x7F
 _ID_BASE_MASK = 0x780
 _F_BRAKE = int(codec.StatusFlag.BRAKE_ENGAGED)
 _F_FAULT = int(codec.StatusFlag.FAULT)
+# running or holding (the only states this step serves): enabled and homed, no brake, fault or timeout
+RUN_FLAGS_MASK = int(codec.StatusFlag.ENABLED | codec.StatusFlag.BRAKE_ENGAGED | codec.StatusFlag.FAULT
+                      | codec.StatusFlag.HOMED | codec.StatusFlag.COMMAND_TIMEOUT)
+RUN_FLAGS = int(codec.StatusFlag.ENABLED | codec.StatusFlag.HOMED)
 _RESERVED = codec.STATUS_RESERVED_MASK
 _FORCE_STEP = codec.FORCE_STEP_N
 _MASK24 = (1 << 24) - 1
@@ -152,8 +156,8 @@ def steady_feedback(frames, count, k, prev_k, cmd_counter, t_cmd_ns, period_ns, 
         payload = frames[r, 1]
         arrival = frames[r, 3]
         flags = (payload >> 48) & 0xFF
-        if flags & _F_FAULT:
-            return FALL_BACK
+        if flags & RUN_FLAGS_MASK != RUN_FLAGS:
+            return FALL_BACK  # not enabled, not homed, braked, faulted, timed out: the Python path stops
         # JointTracker.peek
         delta = ((payload & _MASK24) - ints[_FULL, i]) % (1 << 24)
         if delta >= 1 << 23:

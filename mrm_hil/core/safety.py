@@ -28,9 +28,14 @@ class Verdict(Enum):
 class Decision:
     verdict: Verdict
     reason: str = ""
+    # what failed, as (kind, joint index or -1): a controlled stop compares the causes of later
+    # decisions with the one that began it (a new cause during a stop escalates it)
+    cause: tuple = ()
 
 
 OK = Decision(Verdict.ok)
+# status bits as the modules report them (drivers/mrmcan PROTOCOL.md, "Status bits")
+_FLAG_NAMES = ((1, "enabled"), (2, "brake_engaged"), (4, "fault"), (8, "homed"), (16, "command_timeout"))
 MISMATCH_FILTER_GAIN = 0.05  # first-order low-pass per back-to-back sample: ~20 ms at 1 kHz
 
 
@@ -99,6 +104,7 @@ class Supervisor:
             (4.0 * j.speed_limit_rad_s, 2 * (2 * math.pi / (1 << j.link_encoder_bits))) for j in profile.joints
         )
         self._gear = tuple(j.gear_ratio for j in profile.joints)
+        self._rotor_inertia_link = tuple(j.motor_inertia_kg_m2 * j.gear_ratio**2 for j in profile.joints)
         for j in profile.joints:
             p = compliance.DriveParams(
                 j.gear_ratio, j.drive.k_f0_nm_per_rad, j.drive.c_f_per_nm, j.drive.k_w0_nm_per_rad, j.drive.c_w_per_nm
@@ -118,6 +124,7 @@ class Supervisor:
                 Verdict.stop,
                 f"{self.names[i]}: no feedback for {c.consecutive_lost} cycles in a row (limit {self.s.feedback_loss_limit}): "
                 "module silent or its commands lost",
+                ("feedback", i),
             )
         return OK
 
@@ -134,7 +141,8 @@ class Supervisor:
             c.crc_errors += 1
             if c.crc_errors > self.s.crc_error_limit:
                 return Decision(
-                    Verdict.stop, f"{self.names[k]}: {c.crc_errors} corrupted frames (limit {self.s.crc_error_limit})"
+                    Verdict.stop, f"{self.names[k]}: {c.crc_errors} corrupted frames (limit {self.s.crc_error_limit})",
+                    ("feedback", k),
                 )
         return OK
 
@@ -159,6 +167,7 @@ class Supervisor:
                     Verdict.stop,
                     f"{self.names[i]}: {which} encoder jumped {step:+.4f} rad in one cycle "
                     f"({c.consecutive_implausible} implausible samples, limit {self.s.encoder_jump_limit})",
+                    ("encoder", i),
                 )
             return Decision(Verdict.hold, "implausible encoder step")
         c.consecutive_implausible = 0
@@ -170,6 +179,7 @@ class Supervisor:
                 Verdict.stop,
                 f"{self.names[i]}: motor and link encoders disagree by {torsion_rad:+.5f} rad, more than the drive "
                 f"can twist ({self.max_torsion_rad[i]:.5f} rad): stuck or slipped encoder",
+                ("encoder", i),
             )
         return OK
 
@@ -190,24 +200,69 @@ class Supervisor:
                     Verdict.stop,
                     f"{self.names[i]}: encoders disagree with the motor torque by {mismatch:.1f} N*m for "
                     f"{c.consecutive_mismatch} cycles (torsion {torsion_rad:+.2e} rad): stuck or slipped encoder",
+                    ("encoder", i),
                 )
         else:
             c.consecutive_mismatch = 0
         return OK
 
-    def module_fault(self, i: int, fault_code: int, fault_name: str) -> Decision:
-        return Decision(Verdict.stop, f"{self.names[i]}: module reports fault {fault_code} ({fault_name})")
-
-    def limits(self, q_rad, qd_rad_s) -> Decision:
-        for i, j in enumerate(self.profile.joints):
-            if not j.position_min_rad <= q_rad[i] <= j.position_max_rad:
+    def encoder_suspect(self, torsion_rad, motor_torque_nm, motor_accel_rad_s2) -> Decision:
+        """Checked before a force verdict, whose estimate is built on the torsion: the motor side's
+        balance this cycle, gamma * u = drive torque + rotor inertia * acceleration (+ friction),
+        with the drive torque from the torsion. The rotor's inertial torque included, it stays
+        within a few N*m in normal running (measured: 4.5 N*m over a 3 s handshake), so unlike
+        torque_consistency it needs no filter; a frozen or slipped encoder breaks it by tens of
+        N*m (28-35 measured when its phantom force passed the hard limit)."""
+        limit = self.s.torque_mismatch_limit_nm
+        for i in range(self.n):
+            drive_nm = self.low_stiffness[i] * torsion_rad[i]
+            motor_nm = self._gear[i] * motor_torque_nm[i]
+            balance = drive_nm - motor_nm + self._rotor_inertia_link[i] * motor_accel_rad_s2[i]
+            if not abs(balance) <= limit:
                 return Decision(
                     Verdict.stop,
-                    f"{self.names[i]}: position {q_rad[i]:+.4f} rad outside [{j.position_min_rad}, {j.position_max_rad}]",
+                    f"{self.names[i]}: the drive's torsion carries {drive_nm:+.1f} N*m where the motor applies "
+                    f"{motor_nm:+.1f} N*m ({abs(balance):.1f} N*m unexplained by the rotor's inertia, limit {limit:g}): "
+                    "stuck or slipped encoder",
+                    ("encoder", i),
                 )
-            if abs(qd_rad_s[i]) > j.speed_limit_rad_s:
+        return OK
+
+    def module_fault(self, i: int, fault_code: int, fault_name: str) -> Decision:
+        return Decision(Verdict.stop, f"{self.names[i]}: module reports fault {fault_code} ({fault_name})", ("module", i))
+
+    def module_state(self, i: int, flags: int, required: int, mask: int, what: str) -> Decision:
+        """The status flags of joint i must read `required` in the bits of `mask` (e.g. enabled,
+        homed and not braked while running): anything else is a module that left its state
+        without the host asking (a reset, a foreign DISABLE or BRAKE_ENGAGE)."""
+        if flags & mask == required:
+            return OK
+        wrong = [name for bit, name in _FLAG_NAMES if mask & bit and (flags & bit) != (required & bit)]
+        said = ", ".join(f"{name} {'set' if flags & bit else 'clear'}" for bit, name in _FLAG_NAMES if name in wrong)
+        return Decision(Verdict.stop, f"{self.names[i]}: module status {said} while {what}, not asked by this host "
+                                      "(module reset, or another sender on the bus)", ("module", i))
+
+    def foreign_frame(self, what: str) -> Decision:
+        """A frame only this host may send (a command, a CONTROL, a heartbeat) that it did not send,
+        or a second answer of one node in one cycle with other data: two senders on the bus."""
+        return Decision(Verdict.stop, f"bus: {what}: another sender on the bus", ("bus", -1))
+
+    def limits(self, q_rad, qd_rad_s, speed_limits_rad_s=None, position_bounds_rad=None) -> Decision:
+        """Position and speed limits of every joint; a controlled stop passes the bounds it began
+        with (the limits, or the state at its start where that was already beyond them), so that
+        a stop which makes anything worse is caught."""
+        for i, j in enumerate(self.profile.joints):
+            low, high = (j.position_min_rad, j.position_max_rad) if position_bounds_rad is None else position_bounds_rad[i]
+            if not low <= q_rad[i] <= high:
                 return Decision(
-                    Verdict.stop, f"{self.names[i]}: speed {qd_rad_s[i]:+.3f} rad/s above the limit {j.speed_limit_rad_s}"
+                    Verdict.stop,
+                    f"{self.names[i]}: position {q_rad[i]:+.4f} rad outside [{low:g}, {high:g}]", ("position", i),
+                )
+            speed_limit = j.speed_limit_rad_s if speed_limits_rad_s is None else speed_limits_rad_s[i]
+            if not abs(qd_rad_s[i]) <= speed_limit:  # NaN too
+                return Decision(
+                    Verdict.stop, f"{self.names[i]}: speed {qd_rad_s[i]:+.3f} rad/s above the limit {speed_limit:g}",
+                    ("speed", i),
                 )
         return OK
 
@@ -222,6 +277,12 @@ class Supervisor:
         self.counters.joints[i].saturated_total += 1
 
     def interaction_force(self, force_n: float) -> Decision:
+        # A NaN compares False with every limit and would pass silently; a non-finite estimate
+        # means the estimator is broken, so nothing about the human's force is known: a fault
+        # (a controlled stop whatever force_reaction says, since a compliant hold follows a force).
+        if not math.isfinite(force_n):
+            self.counters.nonfinite_total += 1
+            return Decision(Verdict.stop, f"controller: non-finite interaction force estimate ({force_n})")
         if force_n > self.s.force_safe_n:
             self.counters.force_over_safe_cycles += 1
         if force_n > self.s.force_hard_limit_n:
@@ -239,9 +300,48 @@ class Supervisor:
         else:
             c.consecutive_overruns = 0
         if c.consecutive_overruns >= 2 * self.s.overrun_limit:
-            return Decision(Verdict.stop, f"loop: {c.consecutive_overruns} consecutive overruns persist after safe hold")
+            return Decision(Verdict.stop, f"loop: {c.consecutive_overruns} consecutive overruns persist after safe hold",
+                            ("overrun", -1))
         if c.consecutive_overruns >= self.s.overrun_limit:
             return Decision(
                 Verdict.hold, f"loop: {c.consecutive_overruns} consecutive overruns (limit {self.s.overrun_limit}): safe hold"
             )
         return OK
+
+
+class StopBounds:
+    """The speed and position bounds a controlled stop must stay inside (pure; the runtime feeds
+    it the measured state every stop cycle).
+
+    A joint within its limits at the stop's start keeps its limits. A joint already beyond one
+    (the stop's own cause, often) may not exceed the furthest value measured within the stop's
+    reaction time: its first command acts one period later, and the velocity filter shows it a
+    few time constants after that, so the measured speed still rises for a few cycles under a
+    correct hold (measured: 0.32 -> 0.49 rad/s over 5 cycles after a 0.3 rad/s stop). After
+    that, anything further means the stop itself drives the arm."""
+
+    def __init__(self, profile: Profile, q_rad, qd_rad_s, reaction_cycles: int):
+        joints = profile.joints
+        self.reaction_cycles = reaction_cycles
+        self.speed_limit = [j.speed_limit_rad_s for j in joints]
+        self.low = [min(j.position_min_rad, q) for j, q in zip(joints, q_rad)]
+        self.high = [max(j.position_max_rad, q) for j, q in zip(joints, q_rad)]
+        self._speed_over = [not abs(v) <= lim for v, lim in zip(qd_rad_s, self.speed_limit)]
+        self._low_over = [q < j.position_min_rad for j, q in zip(joints, q_rad)]
+        self._high_over = [q > j.position_max_rad for j, q in zip(joints, q_rad)]
+        for i, v in enumerate(qd_rad_s):
+            if self._speed_over[i] and math.isfinite(v):
+                self.speed_limit[i] = abs(v)
+
+    def update(self, cycles_since_start: int, q_rad, qd_rad_s) -> tuple[list[float], list[tuple[float, float]]]:
+        """(speed bounds, position bounds) for this stop cycle."""
+        if cycles_since_start <= self.reaction_cycles:
+            for i, (q, v) in enumerate(zip(q_rad, qd_rad_s)):
+                if self._speed_over[i] and abs(v) > self.speed_limit[i]:
+                    self.speed_limit[i] = abs(v)
+                if self._low_over[i] and q < self.low[i]:
+                    self.low[i] = q
+                if self._high_over[i] and q > self.high[i]:
+                    self.high[i] = q
+        return self.speed_limit, list(zip(self.low, self.high))
+

@@ -4,10 +4,13 @@ EmulatedArm is pure in the sense the core is: it never reads a clock and never t
 It is given frames with their session time and answers with frames; it is advanced to a time.
 EmulatorNode (emulator/node.py) puts it on a bus, in lock-step or in real time.
 
-Each module: BOOT -> DISABLED at power-up (brake engaged, torque off); ENABLE -> ENABLED; a
-torque is applied only while ENABLED with its enable bit set. A module that gets no valid torque
-command for its command timeout while ENABLED engages its brake, turns its torque off and goes to
-FAULT with fault code 1 (category 0 with brake, independent of the host).
+Each module: BOOT -> DISABLED at power-up (brake engaged, torque off); ENABLE -> ENABLED, only
+once homed and with a live HOST_HEARTBEAT; a torque is applied only while ENABLED with its enable
+bit set. While ENABLED, a module engages its brake, turns its torque off and goes to FAULT
+(category 0 with brake, independent of the host) when it gets no valid torque command for its
+command timeout (fault code 1), no HOST_HEARTBEAT for its heartbeat timeout (HOST_LOST), when
+the link turns faster than its own speed limit (OVERSPEED), or when a torque command can only
+come from a second sender (FOREIGN_COMMAND; drivers/mrmcan/PROTOCOL.md, Counters).
 
 Two paths, one state (emulator/modules.py): without faults, a torque command, the STATUS frames
 and the module side of a physics step run compiled (emulator/cycle.py); control frames, the
@@ -37,6 +40,7 @@ StatusFlag = codec.StatusFlag
 FaultCode = codec.FaultCode
 
 STATUS_PERIOD_NS = 100_000_000
+MODULE_SUPERVISION_TICK_NS = 1_000_000  # a drive's firmware loop checks its timeouts and limits every 1 ms
 _ENABLED = int(StatusFlag.ENABLED)
 _BRAKE = int(StatusFlag.BRAKE_ENGAGED)
 _FAULT = int(StatusFlag.FAULT)
@@ -63,11 +67,16 @@ class EmulatedArm:
         self.human = build_human(profile, seed) if human_on else None
         self.plant = build_plant(profile, self.human)
         self._substep_ns = int(round(profile.emulator.substep_s * 1e9))
+        # the modules' firmware checks its limits this often, in whole sub-steps (at 1 kHz: a period)
+        self._supervision_tick_ns = max(self._substep_ns, min(self.period_ns, MODULE_SUPERVISION_TICK_NS)
+                                        // self._substep_ns * self._substep_ns)
         self.t_ns = 0
         self._ma = ma = ModuleArrays(self.n)
         for i, j in enumerate(profile.joints):
             ma.node_id[i] = j.node_id
             ma.timeout_ns[i] = int(j.command_timeout_s * 1e9)
+            ma.heartbeat_timeout_ns[i] = int(j.heartbeat_timeout_s * 1e9)
+            ma.speed_limit_rad_s[i] = j.module_speed_limit_rad_s
             ma.silence_ns[i] = int(j.silence_damping_after_s * 1e9)
             ma.silence_damping[i] = j.silence_damping_nm_s_per_rad / (j.gear_ratio * j.gear_ratio)
             ma.limit_nm[i] = j.torque_limit_nm
@@ -186,17 +195,24 @@ class EmulatedArm:
             return []
         out: list[tuple[int, bytes]] = []
         if isinstance(frame, codec.TorqueCommand):
-            out.extend(self._on_torque_command(frame, now_ns, t_s))
+            out.extend(self._on_torque_command(frame, int.from_bytes(data[:7], "little"), now_ns, t_s))
         elif isinstance(frame, codec.Control):
             i = self._by_node.get(frame.node)
             if i is not None and not self._silent(i, t_s):
                 out.extend(self._on_control(i, frame, now_ns))
+        elif isinstance(frame, codec.HostHeartbeat):
+            # both paths: a heartbeat is decoded here with or without faults. Its counter is not
+            # checked: a restarted host counts from 0 again, and the heartbeat only says "alive".
+            for i, m in enumerate(self.modules):
+                if not self._silent(i, t_s):
+                    m.last_heartbeat_ns = now_ns
         self.frames_out += len(out)
         return out
 
-    def _on_torque_command(self, cmd, now_ns: int, t_s: float) -> list[tuple[int, bytes]]:
+    def _on_torque_command(self, cmd, payload: int, now_ns: int, t_s: float) -> list[tuple[int, bytes]]:
         # the Python path, taken while faults are injected (handle() answers a fault-free command
-        # in emulator/cycle.py): each frame may be dropped, corrupted, delayed, reordered or duplicated
+        # in emulator/cycle.py): each frame may be dropped, corrupted, delayed, reordered or
+        # duplicated. payload: data bytes 0..6, what an exact duplicate repeats.
         out = []
         babbling = self._babbling(t_s)
         plant = self.plant
@@ -206,9 +222,13 @@ class EmulatedArm:
                 continue
             if self._silent(i, t_s) or self._take(FaultKind.drop_command, i, t_s):
                 continue
-            if m.last_cmd_counter is None or codec.counter_is_newer(cmd.counter, m.last_cmd_counter):
+            # Counter rules: drivers/mrmcan/PROTOCOL.md, "Counters" (emulator/cycle.py the same)
+            last = m.last_cmd_counter
+            since_ns = None if last is None else now_ns - m.accepted_cmd_ns
+            if last is None or since_ns > m.timeout_ns or codec.counter_is_newer(cmd.counter, last):
                 m.last_cmd_counter = cmd.counter
-                m.last_cmd_ns = now_ns
+                m.last_cmd_payload = payload
+                m.last_cmd_ns = m.accepted_cmd_ns = now_ns
                 if m.state is ModuleState.ENABLED:
                     slot = (m.node_id - 1) % 4
                     requested = cmd.torques_nm[slot]
@@ -216,8 +236,10 @@ class EmulatedArm:
                     m.torque_nm = max(-m.limit_nm, min(m.limit_nm, requested))
                     m.enable_bit = bool(cmd.enables[slot])
                     m.command_timeout = False
+            elif m.state is ModuleState.ENABLED and (cmd.counter != last or payload != m.last_cmd_payload):
+                m.fail(FaultCode.FOREIGN_COMMAND)  # not the host's: stale, or its counter with other data
             else:
-                m.rejected_commands += 1
+                m.rejected_commands += 1  # an exact duplicate (a CAN retransmission), or not ENABLED
             fb = self._feedback(i, m, cmd.counter, t_s, thetas[i], qs[i], brakes[i])
             if m.held_frames:  # a delayed or reordered frame from an earlier cycle goes out now
                 out.extend(m.held_frames)
@@ -303,7 +325,10 @@ class EmulatedArm:
         if cmd == ControlCommand.PING:
             value = PROTOCOL_VERSION
         elif cmd == ControlCommand.ENABLE:
-            if state is ModuleState.DISABLED:
+            # only a homed module with a live host: nobody but a host that homed it may move it
+            last_heartbeat = m.last_heartbeat_ns
+            host_alive = last_heartbeat is not None and now_ns - last_heartbeat <= m.heartbeat_timeout_ns
+            if state is ModuleState.DISABLED and m.homed and host_alive:
                 m.state = ModuleState.ENABLED
                 m.last_cmd_ns = now_ns  # the timeout runs from the enable
             elif state is not ModuleState.ENABLED:
@@ -390,11 +415,14 @@ class EmulatedArm:
 
     # ---------------------------------------------------------------- physics
     def advance_to(self, t_ns: int) -> None:
-        """Integrate the plant up to t_ns in whole sub-steps, applying module timeouts, silence
-        damping and faults at least once a period (a long advance, e.g. over periods the host
-        skipped, is not one constant torque)."""
-        while t_ns - self.t_ns > self.period_ns:
-            self._advance_once(self.t_ns + self.period_ns)
+        """Integrate the plant up to t_ns in whole sub-steps, the modules' own supervision
+        (command timeout, heartbeat, speed limit, silence damping, faults) running every
+        supervision tick: at most 1 ms, as a drive's firmware loop, whatever the host's rate
+        (at 10 Hz a 100 ms step with one check at its start never saw a 20 ms timeout), and at
+        most a period (a long advance over periods the host skipped is not one constant torque)."""
+        tick = self._supervision_tick_ns
+        while t_ns - self.t_ns > tick:
+            self._advance_once(self.t_ns + tick)
         self._advance_once(t_ns)
 
     def _advance_once(self, t_ns: int) -> None:
@@ -408,17 +436,20 @@ class EmulatedArm:
                 self.t_ns += steps * self._substep_ns
             return
         t_s = self.t_ns * 1e-9
+        qd = self.plant.qd_rad_s  # the link speed, as the module's speed monitor sees it (ideal)
         for i, m in enumerate(self.modules):
             for _, f in self._faults_of(FaultKind.module_fault, i, t_s) if self.faults else ():
                 if m.state is not ModuleState.FAULT:
                     m.fail(f.code)
-            if (
-                m.state is ModuleState.ENABLED
-                and m.last_cmd_ns is not None
-                and self.t_ns - m.last_cmd_ns > m.timeout_ns
-            ):
+            if m.state is not ModuleState.ENABLED:
+                continue
+            if m.last_cmd_ns is not None and self.t_ns - m.last_cmd_ns > m.timeout_ns:
                 m.fail(FaultCode.COMMAND_TIMEOUT)
                 m.command_timeout = True
+            elif m.last_heartbeat_ns is None or self.t_ns - m.last_heartbeat_ns > m.heartbeat_timeout_ns:
+                m.fail(FaultCode.HOST_LOST)
+            elif not abs(qd[i]) <= m.speed_limit_rad_s:  # NaN too
+                m.fail(FaultCode.OVERSPEED)
         steps = (t_ns - self.t_ns) // self._substep_ns
         if steps <= 0:
             return

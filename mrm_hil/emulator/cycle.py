@@ -1,6 +1,7 @@
 """The emulated modules' per-cycle work without faults, compiled (numba): answering a torque
-command, the periodic STATUS frames, and the module side of a physics step (command timeouts,
-applied torques); and the force sensor's frame (both paths). The same rules, in the same arithmetic, as the Python paths of EmulatedArm,
+command (its counter rules), the periodic STATUS frames, and the module side of a physics step
+(command timeout, host heartbeat, speed limit, applied torques); and the force sensor's frame
+(both paths). The same rules, in the same arithmetic, as the Python paths of EmulatedArm,
 which handle everything else (control frames, faults); tests compare the two frame for frame.
 
 Frames travel as (node, 56-bit payload, CRC byte): mrm_hil/compiled_crc.py. Module state is
@@ -18,7 +19,7 @@ from numba import njit
 from mrm_hil.compiled_crc import crc as _crc
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator import plant
-from mrm_hil.emulator.modules import NO_TIME_NS, ROW
+from mrm_hil.emulator.modules import NO_COUNTER, NO_TIME_NS, ROW
 
 _DISABLED = int(codec.ModuleState.DISABLED)
 _ENABLED = int(codec.ModuleState.ENABLED)
@@ -30,6 +31,9 @@ _F_HOMED = int(codec.StatusFlag.HOMED)
 _F_TIMEOUT = int(codec.StatusFlag.COMMAND_TIMEOUT)
 _F_LIMITED = int(codec.StatusFlag.TORQUE_LIMITED)
 _TIMEOUT_CODE = int(codec.FaultCode.COMMAND_TIMEOUT)
+_HOST_LOST_CODE = int(codec.FaultCode.HOST_LOST)
+_OVERSPEED_CODE = int(codec.FaultCode.OVERSPEED)
+_FOREIGN_CODE = int(codec.FaultCode.FOREIGN_COMMAND)
 _TORQUE_STEP = codec.TORQUE_STEP_NM
 _FORCE_STEP = codec.FORCE_STEP_N
 _FT_MIN, _FT_MAX = codec.FT_RAW_MIN, codec.FT_RAW_MAX
@@ -45,7 +49,10 @@ _STATE, _BRAKE_CMD, _ENABLE, _LIMITED, _LAST_NS, _LAST_COUNTER, _HOMED, _FAULT_C
 _TIMED_OUT, _REJECTED, _STATUS_COUNTER, _NEXT_STATUS, _KEY_STATE, _KEY_FAULT, _KEY_FLAGS = (ROW[k] for k in (
     "command_timeout", "rejected_commands", "status_counter", "next_status_ns", "status_key_state",
     "status_key_fault", "status_key_flags"))
+_HB_TIMEOUT, _LAST_PAYLOAD, _ACCEPTED_NS, _LAST_HB = (ROW[k] for k in (
+    "heartbeat_timeout_ns", "last_cmd_payload", "accepted_cmd_ns", "last_heartbeat_ns"))
 _DAMPING, _LIMIT, _TORQUE = ROW["silence_damping"], ROW["limit_nm"], ROW["torque_nm"]
+_SPEED_LIMIT = ROW["speed_limit_rad_s"]
 _BRAKE_ACTUAL = plant._A_BACT
 
 
@@ -54,6 +61,16 @@ def _put_frame(out, k, node, payload, register, table):
     out[k, 0] = node
     out[k, 1] = payload
     out[k, 2] = _crc(register, payload, table)
+
+
+@njit(cache=True)
+def _fail(ints, floats, i, code):
+    """Module.fail: FAULT with `code`, brake engaged, torque off."""
+    ints[_STATE, i] = _FAULT
+    ints[_FAULT_CODE, i] = code
+    ints[_BRAKE_CMD, i] = 1
+    ints[_ENABLE, i] = 0
+    floats[_TORQUE, i] = 0.0
 
 
 @njit(cache=True)
@@ -87,10 +104,15 @@ def answer_torque_command(payload, crc, register, group, now_ns, ints, floats, x
         slot = ints[_NODE, i] - 1
         if slot // 4 != group:
             continue
+        # counter rules (PROTOCOL.md, Counters; EmulatedArm._on_torque_command the same): newer
+        # (codec.counter_is_newer), or anything after a command timeout's silence, is accepted
         last = ints[_LAST_COUNTER, i]
-        if last < 0 or 0 < (counter - last) % 16 < 8:  # codec.counter_is_newer
+        since_ns = 0 if last == NO_COUNTER else now_ns - ints[_ACCEPTED_NS, i]
+        if last == NO_COUNTER or since_ns > ints[_TIMEOUT, i] or 0 < (counter - last) % 16 < 8:
             ints[_LAST_COUNTER, i] = counter
+            ints[_LAST_PAYLOAD, i] = payload
             ints[_LAST_NS, i] = now_ns
+            ints[_ACCEPTED_NS, i] = now_ns
             if ints[_STATE, i] == _ENABLED:
                 s = slot % 4
                 raw = (payload >> (12 * s)) & 0xFFF
@@ -102,8 +124,10 @@ def answer_torque_command(payload, crc, register, group, now_ns, ints, floats, x
                 floats[_TORQUE, i] = max(-lim, min(lim, requested))
                 ints[_ENABLE, i] = (payload >> (48 + s)) & 1
                 ints[_TIMED_OUT, i] = 0
+        elif ints[_STATE, i] == _ENABLED and (counter != last or payload != ints[_LAST_PAYLOAD, i]):
+            _fail(ints, floats, i, _FOREIGN_CODE)  # not the host's: stale, or its counter with other data
         else:
-            ints[_REJECTED, i] += 1
+            ints[_REJECTED, i] += 1  # an exact duplicate (a CAN retransmission), or not ENABLED
         motor = np.int64(math.floor(x[2 * n + i] * ints[_CPR, i] / _TWO_PI)) + ints[_OFFSET, i]
         modulus = np.int64(1) << ints[_LINK_BITS, i]
         link = (np.int64(math.floor(x[i] * modulus / _TWO_PI)) + ints[_LINK_ZERO, i]) % modulus
@@ -142,18 +166,22 @@ def status_due(now_ns, period_ns, ints, aux, st_registers, table, out):
 
 @njit(cache=True)
 def module_step(t_ns, ints, floats, x, tau_out, brake_out):
-    """At t_ns, before a physics step: command timeouts (fault, brake, torque off), then each
-    motor's applied torque and brake command for the step (EmulatedArm._advance_once)."""
+    """At t_ns, before a physics step: an ENABLED module's supervision (command timeout, host
+    heartbeat, link speed: fault, brake, torque off), then each motor's applied torque and brake
+    command for the step (EmulatedArm._advance_once)."""
     n = ints.shape[1]
     for i in range(n):
+        if ints[_STATE, i] != _ENABLED:
+            continue
         last = ints[_LAST_NS, i]
-        if ints[_STATE, i] == _ENABLED and last != NO_TIME_NS and t_ns - last > ints[_TIMEOUT, i]:
-            ints[_STATE, i] = _FAULT
-            ints[_FAULT_CODE, i] = _TIMEOUT_CODE
-            ints[_BRAKE_CMD, i] = 1
-            ints[_ENABLE, i] = 0
-            floats[_TORQUE, i] = 0.0
+        heartbeat = ints[_LAST_HB, i]
+        if last != NO_TIME_NS and t_ns - last > ints[_TIMEOUT, i]:
+            _fail(ints, floats, i, _TIMEOUT_CODE)
             ints[_TIMED_OUT, i] = 1
+        elif heartbeat == NO_TIME_NS or t_ns - heartbeat > ints[_HB_TIMEOUT, i]:
+            _fail(ints, floats, i, _HOST_LOST_CODE)
+        elif not abs(x[n + i]) <= floats[_SPEED_LIMIT, i]:  # NaN too
+            _fail(ints, floats, i, _OVERSPEED_CODE)
     for i in range(n):
         tau = 0.0
         if ints[_STATE, i] == _ENABLED and ints[_ENABLE, i]:

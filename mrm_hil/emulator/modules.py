@@ -17,6 +17,7 @@ _STATES = tuple(ModuleState(v) for v in range(max(ModuleState) + 1))
 
 NO_TIME_NS = np.iinfo(np.int64).min  # last_cmd_ns before the first command (None in Python)
 NO_COUNTER = -1  # last_cmd_counter before the first command (None in Python)
+NO_PAYLOAD = -1  # last_cmd_payload before the first command (payloads are 56-bit, never negative)
 
 # field -> kind: how an element reads in Python ("none_ns"/"none_count": the sentinel above
 # reads as None, None writes it). Integer and boolean fields are rows of ModuleArrays.ints,
@@ -25,6 +26,7 @@ INT_FIELDS = {
     "node_id": "int",
     "timeout_ns": "int",
     "silence_ns": "int",  # command silence after which the module damps
+    "heartbeat_timeout_ns": "int",
     "counts_per_rev": "int",
     "link_bits": "int",
     "link_zero": "int",
@@ -35,6 +37,11 @@ INT_FIELDS = {
     "torque_limited": "bool",
     "last_cmd_ns": "none_ns",
     "last_cmd_counter": "none_count",
+    "last_cmd_payload": "int",  # data bytes 0..6 of the last accepted command, NO_PAYLOAD before it
+    # arrival of the last accepted command (last_cmd_ns also restarts at ENABLE: the timeout runs
+    # from there): what the counter rules measure silence from
+    "accepted_cmd_ns": "none_ns",
+    "last_heartbeat_ns": "none_ns",  # arrival of the last valid HOST_HEARTBEAT
     "homed": "bool",
     "fault_code": "int",
     "command_timeout": "bool",
@@ -49,6 +56,7 @@ INT_FIELDS = {
 FLOAT_FIELDS = {
     "silence_damping": "float",  # motor side, N*m*s/rad of theta_m_d
     "limit_nm": "float",
+    "speed_limit_rad_s": "float",  # link side: faults the module above it while ENABLED
     "torque_nm": "float",
 }
 ROW = {name: k for k, name in enumerate(INT_FIELDS)} | {name: k for k, name in enumerate(FLOAT_FIELDS)}
@@ -64,6 +72,9 @@ class ModuleArrays(FieldRows):
         self.brake_engaged_cmd[:] = 1
         self.last_cmd_ns[:] = NO_TIME_NS
         self.last_cmd_counter[:] = NO_COUNTER
+        self.last_cmd_payload[:] = NO_PAYLOAD
+        self.accepted_cmd_ns[:] = NO_TIME_NS
+        self.last_heartbeat_ns[:] = NO_TIME_NS
         self.status_key_state[:] = -1
         self.status_key_fault[:] = -1
         self.status_key_flags[:] = -1
