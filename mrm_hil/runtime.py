@@ -36,7 +36,7 @@ from mrm_hil.errors import BusError, LogError, ModuleMissingError, MrmHilError, 
 from mrm_hil.log import topics
 from mrm_hil.log.writer import DEFAULT_BATCH_INTERVAL_NS, LogWriter
 from mrm_hil.realtime import RealtimeOptions, apply_realtime_options
-from mrm_hil.transport import RawFrame, Transport, parse_bus_spec
+from mrm_hil.transport import RawFrame, Transport, host_receive_ids, parse_bus_spec
 
 
 class SessionState(str, Enum):
@@ -301,10 +301,7 @@ class Session:
             self.controller_name, self.profile, self.options.calibration,
             emulated=self.emulate if self.options.arm_emulated is None else self.options.arm_emulated,
         )
-        receive_ids = [0x100 + j.node_id for j in self.profile.joints] + [0x280 + j.node_id for j in self.profile.joints]
-        receive_ids += [0x300 + j.node_id for j in self.profile.joints]
-        if self.sensor_node is not None:
-            receive_ids.append(0x180 + self.sensor_node)
+        receive_ids = host_receive_ids(self.profile)
         self._open_log()
         if self._injected_transport is not None:
             self._transport = self._injected_transport

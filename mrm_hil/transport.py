@@ -425,13 +425,16 @@ def _looks_like_address(channel: str) -> bool:
 
 
 def host_receive_ids(profile) -> list[int]:
-    """The ids a host listens to for a profile: FEEDBACK, CONTROL_ACK, STATUS, FT_FEEDBACK."""
+    """The ids a host listens to for a profile: the answers (FEEDBACK, CONTROL_ACK, STATUS,
+    FT_FEEDBACK), and the frames only a host sends (the modules' ids: TORQUE_CMD, CONTROL,
+    HOST_HEARTBEAT). A node does not receive its own frames, so one of those that arrives comes
+    from a second sender, which the runtime stops for."""
     nodes = [j.node_id for j in profile.joints]
     ids = [0x100 + n for n in nodes] + [0x280 + n for n in nodes] + [0x300 + n for n in nodes]
     fs = profile.emulator.force_sensor
     if fs.present:
         ids.append(0x180 + fs.node_id)
-    return ids
+    return ids + module_receive_ids(profile)
 
 
 def module_receive_ids(profile) -> list[int]:

@@ -60,9 +60,10 @@ def test_bus_spec_and_udp_channels():
 
 def test_receive_ids_of_a_profile(mrm2):
     host = host_receive_ids(mrm2)
-    assert host == [0x101, 0x102, 0x281, 0x282, 0x301, 0x302, 0x1A0]
-    assert module_receive_ids(mrm2) == [0x080, 0x201, 0x202, 0x700]
-    assert not set(host) & set(module_receive_ids(mrm2))  # each side filters out its own frames
+    modules = module_receive_ids(mrm2)
+    assert modules == [0x080, 0x201, 0x202, 0x700]
+    # the answers, and the frames only a host sends (a second sender of them is stopped for)
+    assert host == [0x101, 0x102, 0x281, 0x282, 0x301, 0x302, 0x1A0] + modules
 
 
 # ---------------------------------------------------------------------------- error frames
