@@ -44,7 +44,7 @@ def digests() -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         for name, controller, faults in SCENARIOS:
             key = f"{name}/{controller}/{'+'.join(faults)}"
-            path = Path(tmp) / "run.mcap"
+            path = Path(tmp) / f"run{len(out)}.mcap"  # a log is never overwritten: one path a scenario
             profile = load_profile(name).with_overrides(bus={"channel": "log-digests"})
             result = Session(profile, SessionOptions(controller=controller, duration_s=2.0, lockstep=True, log_path=path,
                                                      seed=5, faults=tuple(parse_fault(f) for f in faults))).run()

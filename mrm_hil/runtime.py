@@ -214,6 +214,8 @@ class Session:
         self._prev_k = -1  # the period index of the cycle executed before this one
         self._bus_fault_reason: str | None = None
         self._last_control_k: int | None = None
+        self._last_control_sample_ns: int | None = None  # the newest joint sample the controller last stepped on
+        self._control_sample_ns = NO_INT
         self.command_held_cycles = 0  # running cycles without a new sample of any joint (the command is held)
         self._lateness_max_ns = 0
         self._compute_max_ns = 0
@@ -452,6 +454,15 @@ class Session:
         wake = self.clock.wait_until(deadline)
         t_start = perf_ns()
         lateness = wake - deadline
+        if lateness > 0 and self._emu is not None and not self.clock.is_realtime and self._emu_failure is None:
+            # a late lock-step host (a stepped clock's stall): the acting command keeps driving
+            # the plant until the host really wakes, and the answers carry the state at their
+            # stamps (the state at the deadline, stamped at the wake-up, read as no motion over
+            # the stall and all of it in the next period: 1.1 rad/s as 0.16, then 5.1)
+            try:
+                self._emu.advance_to(wake)
+            except Exception as e:  # noqa: BLE001 - the emulated hardware failed
+                self._emulator_failed(e)
         self._frames_tx = []
         # 1. Read: the answers to the last command (real time waits for late ones up to the window).
         self._sample_t_ns = self._t_cmd_ns  # the modules sampled when that command arrived
@@ -494,7 +505,7 @@ class Session:
         # lock-step: the modules answer now (sampled at t_k), read at the next cycle's start
         if self._emu is not None and not self.clock.is_realtime and self._emu_failure is None:
             try:
-                self._emu.service(deadline)
+                self._emu.service(max(deadline, wake))
             except Exception as e:  # noqa: BLE001 - the emulated hardware failed: stop what can be stopped
                 self._emulator_failed(e)
         # 4. Log this cycle; lock-step advances the plant one period with the command sent.
@@ -1281,8 +1292,19 @@ class Session:
 
     # =============================================================== controller
     def _control_input(self) -> ControlInput:
-        # the time since the controller last ran: one period, or more after skipped periods
-        gap = 1 if self._last_control_k is None else max(1, self.k - self._last_control_k)
+        # the time the samples span since the controller last ran, in periods: one, or more after
+        # skipped periods or a blackout; by the samples' own times, not the cycles' (a host that
+        # stalls after sending reads, next cycle, samples from before its stall). The newest
+        # sample: one joint's lost answer must not hold the time base back (its next sample
+        # would then count two periods for one)
+        sample_ns = int(self.joint_state.sample_t_ns.max())
+        self._control_sample_ns = sample_ns
+        if self._last_control_k is None:
+            gap = 1
+        elif sample_ns != NO_INT and self._last_control_sample_ns is not None:
+            gap = max(1, round((sample_ns - self._last_control_sample_ns) / self.period_ns))
+        else:
+            gap = max(1, self.k - self._last_control_k)
         if self._resync_ns is not None and gap > self._resync_max_gap:
             # a blackout longer than resync_gap_s is not integrated: the first samples after it
             # are from before it, and the controller re-anchors at the measured state when new
@@ -1314,6 +1336,7 @@ class Session:
             controller.resync(inp)
             self._event("warning", "runtime", f"controller re-anchored at the measured state after a {self._blackout_ns / 1e6:.0f} ms blackout")
         self._last_control_k = self.k
+        self._last_control_sample_ns = self._control_sample_ns if self._control_sample_ns != NO_INT else None
         out = controller.update(inp)
         if self._core_hook is not None and controller is self.controller:
             out = self._core_hook(self.k, out)

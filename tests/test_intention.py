@@ -84,21 +84,25 @@ def test_a_step_over_two_periods_equals_two_steps_of_one():
 
 
 def test_the_reference_keeps_time_across_skipped_periods():
-    """IntentionReference.update(dt_s=2*dt) once follows the same trajectory as two updates of dt
-    with the same input (to the first order the adaptation's step is exact too)."""
+    """IntentionReference.update(x, dt_s=2*dt) once follows the same trajectory as the two updates
+    of dt a loop that kept running would have made: the first on the inputs it had (held), the
+    second on the new ones (to the first order the adaptation's step is exact too). The new inputs
+    stand for one period, not for the periods that passed without them; the period stays dt."""
     ref_each, ref_skip = IntentionReference(GEOM, dt_s=DT), IntentionReference(GEOM, dt_s=DT)
     for r in (ref_each, ref_skip):
         r.reset(START)
         r.set_alpha(0.0)  # the RBF step is forward Euler; the filters are exact
     z = kinematics.forward_kinematics(GEOM, START)
+    f_last = None
     for k in range(200):
         f = (3.0 * math.sin(k * 0.02), -1.0)
-        ref_each.update(f, z, (0.0, 0.0))
+        ref_each.update(f if f_last is None else f_last, z, (0.0, 0.0))  # nothing held yet: the new input
         a = ref_each.update(f, z, (0.0, 0.0))
         b = ref_skip.update(f, z, (0.0, 0.0), dt_s=2 * DT)
         assert b.f_filtered == pytest.approx(a.f_filtered, rel=1e-9, abs=1e-12)
         assert b.q_hat == pytest.approx(a.q_hat, abs=1e-12)
-    assert ref_skip.dt_s == 2 * DT
+        f_last = f
+    assert ref_skip.dt_s == DT
 
 
 def test_filters_reject_bad_dt():

@@ -445,6 +445,7 @@ class ProposedController(_InteractionBase):
         self._th_s = [0.0] * n
         self._rz = [0.0] * n
         self._qhdd = (0.0,) * n
+        self._held = None  # the last cycle's integrands (see _catch_up); None: none since the reset
 
     def reset(self, inp: ControlInput) -> None:
         self._reset_common(inp)
@@ -453,6 +454,7 @@ class ProposedController(_InteractionBase):
     def _resync_integrals(self) -> None:
         self._int_etau = [0.0] * self.n
         self._qhdd = (0.0,) * self.n
+        self._held = None  # re-anchored: nothing from before the blackout is integrated over it
 
     @property
     def adaptive_state(self) -> dict[str, tuple[float, ...]]:
@@ -500,6 +502,37 @@ class ProposedController(_InteractionBase):
             gn.int_e_tau_max_nm_s,
         )
         self._set_rates(self.dt_s)
+
+    def _catch_up(self, gap_s: float) -> None:
+        """The integrals over the part of a longer step that no sample covered (skipped periods,
+        lost feedback), with the last cycle's integrands held, as its command was; a joint that
+        was saturated then stays frozen (conditional integration). The new samples then count for
+        one period (update), like the intention reference's (IntentionReference.update): the
+        tracking error of the first samples after a blackout is the largest of all, and
+        integrating it over the whole gap gave it the gap's weight."""
+        gn = self.gains
+        rho_b, rho_c, rho_s = gn.rho_viscous_nm_s_per_rad, gn.rho_coulomb_nm, gn.rho_stribeck_nm
+        rmax, imax = gn.rho_coupling_adapt_max_nm, gn.int_e_tau_max_nm_s
+        ka_b = gn.k_adapt_viscous_nm_s2_per_rad3 * gap_s
+        ka_c = gn.k_adapt_coulomb_nm_per_rad * gap_s
+        ka_s = gn.k_adapt_stribeck_nm_per_rad * gap_s
+        ka_z = gn.k_adapt_coupling_nm_per_rad * gap_s
+        leak = gn.adapt_leak_per_s * gap_s
+        int_e, th_b, th_c, th_s, rz = self._int_etau, self._th_b, self._th_c, self._th_s, self._rz
+        # the same laws as update's conditional integration, over gap_s
+        for i, (sat, etau, v, s, sv, ex) in enumerate(zip(*self._held)):
+            if sat:
+                continue
+            x = int_e[i] + etau * gap_s
+            int_e[i] = imax if x > imax else (-imax if x < -imax else x)
+            x = th_b[i] - ka_b * v * s
+            th_b[i] = rho_b if x > rho_b else (-rho_b if x < -rho_b else x)
+            x = th_c[i] - ka_c * sv * s
+            th_c[i] = rho_c if x > rho_c else (-rho_c if x < -rho_c else x)
+            x = th_s[i] - ka_s * ex * sv * s
+            th_s[i] = rho_s if x > rho_s else (-rho_s if x < -rho_s else x)
+            x = rz[i] + ka_z * (s if s >= 0.0 else -s) - leak * rz[i]
+            rz[i] = rmax if x > rmax else (0.0 if x < 0.0 else x)
 
     def _set_rates(self, dt_s: float) -> None:
         """Adaptation rates times the period (update recomputes them if inp.dt_s differs)."""
@@ -553,6 +586,11 @@ class ProposedController(_InteractionBase):
         # --- per joint law
         (kp, ktau, kap, kap1, klin, inv_es, inv_ev, motor_vel, fr_w, inertial_ff,
          rho_b, rho_c, rho_s, rho_z, rmax, imax) = self._law
+        if dt > self.dt_s:
+            # a longer step: the gap with the last integrands, then this cycle's over one period
+            if self._held is not None:
+                self._catch_up(dt - self.dt_s)
+            dt = self.dt_s
         if dt != self._rates_dt_s:
             self._set_rates(dt)
         ka_b, ka_c, ka_s, ka_z, leak = self._rates
@@ -609,10 +647,11 @@ class ProposedController(_InteractionBase):
                 th_s[i] = rho_s if x > rho_s else (-rho_s if x < -rho_s else x)
                 x = rz[i] + ka_z * (s if s >= 0.0 else -s) - leak * rz[i]
                 rz[i] = rmax if x > rmax else (0.0 if x < 0.0 else x)
-            rows.append((u, e, ed, s, u1, u2, u3, sat))
+            rows.append((u, e, ed, s, u1, u2, u3, sat, v, sv, ex))
         # one tuple per quantity, joints in order
-        u_t, e_t, ed_t, s_t, u1_t, u2_t, u3_t, sat = zip(*rows)
+        u_t, e_t, ed_t, s_t, u1_t, u2_t, u3_t, sat, v_t, sv_t, ex_t = zip(*rows)
         self._sat_prev = sat
+        self._held = (sat, etau, v_t, s_t, sv_t, ex_t)
         self._qhdd = qhdd
         terms = (tau, tdb, text, qh, qhd, qhdd, e_t, ed_t, etau, tuple(int_e), s_t, u1_t, u2_t, u3_t)
         scalars = f + fd + z + z_hd_hat + (fnorm, limited, float(sum(self.torque_estimator.clamped)))
@@ -824,6 +863,7 @@ class DISMC(_InteractionBase):
         self.scalar_names = _axis_names("f_ext", m) + _axis_names("z", m) + _axis_names("z_hd_hat", m) + ("f_norm",)
         self._int_e = [0.0] * self.n
         self._w = [0.0] * self.n
+        self._held = None
 
     def reset(self, inp: ControlInput) -> None:
         self._reset_common(inp)
@@ -832,6 +872,20 @@ class DISMC(_InteractionBase):
     def _resync_integrals(self) -> None:
         self._int_e = [0.0] * self.n
         self._w = [0.0] * self.n
+        self._held = None  # the last cycle's (saturated, e_q, sgn s): see ProposedController._catch_up
+
+    def _catch_up(self, gap_s: float) -> None:
+        """int(e_q) and the super-twisting state over the unseen part of a longer step, with the
+        last cycle's integrands held (ProposedController._catch_up says why)."""
+        gn = self.gains
+        im, wm = gn.int_e_q_max_rad_s, gn.v_max_nm
+        for i, (sat, e, sg) in enumerate(self._held):
+            if sat:
+                continue
+            ie = self._int_e[i] + e * gap_s
+            self._int_e[i] = im if ie > im else (-im if ie < -im else ie)
+            w = self._w[i] - gn.k2_nm_per_s * sg * gap_s
+            self._w[i] = wm if w > wm else (-wm if w < -wm else w)
 
     def update(self, inp: ControlInput) -> ControlOutput:
         gn = self.gains
@@ -840,11 +894,16 @@ class DISMC(_InteractionBase):
         q = inp.q_rad
         qd = inp.qd_rad_s
         tau, fs, jac, z, ref, tdb = self._sensor_front_end(inp, gn.static_feedforward)
+        if dt > self.dt_s:
+            # a longer step: the gap with the last integrands, then this cycle's over one period
+            if self._held is not None:
+                self._catch_up(dt - self.dt_s)
+            dt = self.dt_s
         qh, qhd, qhdd = ref.q_hat, ref.q_hat_d, ref.q_hat_dd
         kp, ki = gn.kp_per_s, gn.ki_per_s2
         inv_ev = 1.0 / gn.eps_v_rad_per_s
         motor_vel = gn.velocity_source is VelocitySource.MOTOR
-        u_out, sat = [], []
+        u_out, sat, held = [], [], []
         t_eq, t_eqd, t_s, t_u1, t_u2, t_u3 = [], [], [], [], [], []
         for i in range(n):
             mo = self.motors[i]
@@ -878,6 +937,7 @@ class DISMC(_InteractionBase):
                 self._w[i] = wm if w > wm else (-wm if w < -wm else w)
             u_out.append(u)
             sat.append(st)
+            held.append((st, e, sg))
             t_eq.append(e)
             t_eqd.append(ed)
             t_s.append(s)
@@ -885,6 +945,7 @@ class DISMC(_InteractionBase):
             t_u2.append(u2)
             t_u3.append(u3)
         self._sat_prev = tuple(sat)
+        self._held = held
         fn = math.sqrt(fs[0] * fs[0] + fs[1] * fs[1])
         terms = (tau, qh, qhd, qhdd, tuple(t_eq), tuple(t_eqd), tuple(t_s), tuple(t_u1), tuple(t_u2), tuple(t_u3),
                  tuple(self._int_e), tuple(self._w))

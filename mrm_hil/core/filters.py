@@ -2,8 +2,11 @@
 
 Every filter is a small class holding its state; ``update(x)`` advances it by one period and
 returns the new output; ``reset(...)`` puts it back to a known state. Coefficients are computed
-in the constructor, and again by ``set_dt`` when a step covers another time (a skipped period),
-so the hot path is a few float multiplications.
+in the constructor, and again by ``set_dt`` when the period changes, so the hot path is a few
+float multiplications. ``step(x, dt_s)`` (LowPassVector, CriticalFilter2 and its vector)
+advances once over another time with x held (the exact discretization of that step; the period's
+coefficients are kept): a caller catching up over a gap without samples steps the gap with the
+last input it had, then the period with the new one (intention.IntentionReference.update).
 
 * :class:`LowPass1` - first-order low-pass, the exact (step-invariant) discretization of
   ``1/(tau*s + 1)``: ``y_k = y_{k-1} + a*(x_k - y_{k-1})`` with ``a = 1 - exp(-2*pi*f_c*dt)``.
@@ -143,9 +146,23 @@ class LowPassVector:
             y[i] += a * (x[i] - y[i])
         return tuple(y)
 
+    def step(self, x: Sequence[float], dt_s: float) -> tuple[float, ...]:
+        """One update over dt_s with x held (exact); the period's coefficient is kept."""
+        a = 1.0 - lowpass_coefficient(self.cutoff_hz, dt_s)
+        y = self.y
+        for i in range(self.n):
+            y[i] += a * (x[i] - y[i])
+        return tuple(y)
+
     @property
     def value(self) -> tuple[float, ...]:
         return tuple(self.y)
+
+
+def _critical_coefficients(w: float, h: float) -> tuple[float, float, float, float, float, float]:
+    """(a11, a12, a21, a22, b1, b2) of CriticalFilter2's exact ZOH step of h seconds."""
+    e = math.exp(-w * h)
+    return (e * (1.0 + w * h), e * h, -e * w * w * h, e * (1.0 - w * h), 1.0 - e * (1.0 + w * h), w * w * h * e)
 
 
 class CriticalFilter2:
@@ -180,14 +197,7 @@ class CriticalFilter2:
         """The period of the following updates (the state is kept): the exact discretization
         for that step, so a filter stepped over the time that really passed stays on time."""
         self.dt_s = h = _check_dt(dt_s)
-        w = self.omega
-        e = math.exp(-w * h)
-        self._a11 = e * (1.0 + w * h)
-        self._a12 = e * h
-        self._a21 = -e * w * w * h
-        self._a22 = e * (1.0 - w * h)
-        self._b1 = 1.0 - e * (1.0 + w * h)
-        self._b2 = w * w * h * e
+        self._a11, self._a12, self._a21, self._a22, self._b1, self._b2 = _critical_coefficients(self.omega, h)
 
     def reset(self, value: float = 0.0, derivative: float = 0.0) -> None:
         self.y = float(value)
@@ -199,6 +209,16 @@ class CriticalFilter2:
         y, yd = self.y, self.yd
         y_new = self._a11 * y + self._a12 * yd + self._b1 * x
         yd_new = self._a21 * y + self._a22 * yd + self._b2 * x
+        ydd = self._w2 * (x - y_new) - self._2w * yd_new
+        self.y, self.yd, self.ydd = y_new, yd_new, ydd
+        return y_new, yd_new, ydd
+
+    def step(self, x: float, dt_s: float) -> tuple[float, float, float]:
+        """One update over dt_s with x held (exact); the period's coefficients are kept."""
+        a11, a12, a21, a22, b1, b2 = _critical_coefficients(self.omega, _check_dt(dt_s))
+        y, yd = self.y, self.yd
+        y_new = a11 * y + a12 * yd + b1 * x
+        yd_new = a21 * y + a22 * yd + b2 * x
         ydd = self._w2 * (x - y_new) - self._2w * yd_new
         self.y, self.yd, self.ydd = y_new, yd_new, ydd
         return y_new, yd_new, ydd
@@ -232,6 +252,11 @@ class CriticalFilter2Vector:
             yds.append(yd)
             ydds.append(ydd)
         return tuple(ys), tuple(yds), tuple(ydds)
+
+    def step(self, x: Sequence[float], dt_s: float) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """One update over dt_s with x held (exact); the period's coefficients are kept."""
+        out = [f.step(x[i], dt_s) for i, f in enumerate(self._f)]
+        return tuple(o[0] for o in out), tuple(o[1] for o in out), tuple(o[2] for o in out)
 
     @property
     def value(self) -> tuple[float, ...]:

@@ -362,6 +362,9 @@ class IntentionReference:
         self.ref_filter = CriticalFilter2Vector(self.n, params.reference_omega_rad_s, self.dt_s)
         self.q_target: tuple[float, ...] = (0.0,) * self.n
         self.last: IntentionOutput | None = None
+        # the inputs of the last update (f_ext, z, z_dot, learn): what the chain is stepped with over
+        # the unseen part of a longer step (see update); None: nothing seen since the reset
+        self._held: tuple | None = None
 
     def reset(self, q0: Sequence[float]) -> None:
         q0 = tuple(float(v) for v in q0)
@@ -374,6 +377,7 @@ class IntentionReference:
         self.q_target = q0
         zero = (0.0,) * self.n
         self.last = IntentionOutput((0.0,) * self.task_dim, tuple(z0), q0, q0, zero, zero)
+        self._held = None
 
     def resync(self, q: Sequence[float], qd: Sequence[float] | None = None) -> None:
         """Re-anchor at the measured joint state after a loop blackout (the arm moved while the
@@ -389,7 +393,7 @@ class IntentionReference:
         self.estimator.set_alpha(alpha_m_per_n_s, alpha_rot_rad_per_nm_s)
 
     def set_dt(self, dt_s: float) -> None:
-        """The time the following updates cover (the states are kept)."""
+        """The period: the time an ordinary update covers (the states are kept)."""
         self.dt_s = float(dt_s)
         self.force_filter.set_dt(self.dt_s)
         if self.input_filter is not None:
@@ -399,18 +403,44 @@ class IntentionReference:
     def update(self, f_ext: Sequence[float], z: Sequence[float], z_dot: Sequence[float], learn: bool = True,
                dt_s: float | None = None) -> IntentionOutput:
         """One step; dt_s, when given, is the time since the last update (more than the period
-        after skipped periods): the filters and the adaptation step over the time that really
-        passed, so that the reference keeps time with the human. A reference stepped by one period
-        for two that passed lagged the hand, and its q_hat_dd fed back into f_ext through the
-        model inertia (METHOD.md 9.4): 20 % skipped periods drove the arm to the speed limit."""
-        if dt_s is not None and dt_s != self.dt_s:
-            self.set_dt(dt_s)
-        ff = self.force_filter.update(f_ext)
-        fin = None if self.input_filter is None else self.input_filter.update(f_ext)
-        zh = self.estimator.update(ff, z, z_dot, self.dt_s, learn, fin)
+        after skipped periods or lost samples): the chain steps over the time that really passed,
+        so that the reference keeps time with the human. A reference stepped by one period for two
+        that passed lagged the hand, and its q_hat_dd fed back into f_ext through the model
+        inertia (METHOD.md 9.4): 20 % skipped periods drove the arm to the speed limit.
+
+        The new inputs stand for one period only: the time before it, which no sample covered,
+        is stepped with the last inputs held (what the loop held too: its command and estimate),
+        then the period with the new ones; `update(x, dt_s=n T)` equals `update(x_last, dt_s=(n-1) T)`
+        followed by `update(x)`. Stepping the whole gap with the new sample gave that one sample the
+        weight of the gap: after 5-8 periods without samples the first force estimate (off by the
+        link acceleration of the resumed loop, which the model inertia's q_hat_dd does not see)
+        moved the 8 Hz filter 5-7x as far as one period does (26-36 % of its error at once instead
+        of 5 %). Lock-step host stalls of 6 periods: force error up to 2.9 N above the no-stall
+        error, 0.6 N with the held step (tests/test_blackout.py)."""
+        held = self._held
+        self._held = (f_ext, z, z_dot, learn)
+        if dt_s is None or dt_s == self.dt_s:
+            return self._step(f_ext, z, z_dot, learn, None)
+        if dt_s < self.dt_s:
+            return self._step(f_ext, z, z_dot, learn, dt_s)  # a shorter step (the period is set_dt's)
+        # nothing seen since the reset: nothing to hold but the new inputs
+        self._step(*(held or self._held), dt_s - self.dt_s)
+        return self._step(f_ext, z, z_dot, learn, None)
+
+    def _step(self, f_ext, z, z_dot, learn: bool, over_s: float | None) -> IntentionOutput:
+        """The chain once: over one period (over_s None: the hot path) or over over_s seconds."""
+        if over_s is None:
+            ff = self.force_filter.update(f_ext)
+            fin = None if self.input_filter is None else self.input_filter.update(f_ext)
+            h = self.dt_s
+        else:
+            ff = self.force_filter.step(f_ext, over_s)
+            fin = None if self.input_filter is None else self.input_filter.step(f_ext, over_s)
+            h = over_s
+        zh = self.estimator.update(ff, z, z_dot, h, learn, fin)
         qt = kinematics.inverse_kinematics(self.geometry, zh, self.q_target)
         self.q_target = qt
-        qh, qhd, qhdd = self.ref_filter.update(qt)
+        qh, qhd, qhdd = self.ref_filter.update(qt) if over_s is None else self.ref_filter.step(qt, over_s)
         out = IntentionOutput(ff, zh, qt, qh, qhd, qhdd)
         self.last = out
         return out
