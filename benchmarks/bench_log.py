@@ -118,13 +118,13 @@ def bench_control_thread(seconds: float, tmp: Path) -> None:
           f"(timer overhead {statistics.median(timer):.0f} ns, included below)")
     results = {}
     for name, make in (
-        ("list.append (floor)", lambda: _Append()),
-        ("LogWriter.write", lambda: LogWriter(tmp / "bench_proc.mcap", TYPES, {"bench": "1"})),
-        ("InlineLogWriter.write", lambda: InlineLogWriter(tmp / "bench_inline.mcap", TYPES, {"bench": "1"})),
+        ("list.append (floor)", lambda mode: _Append()),
+        ("LogWriter.write", lambda mode: LogWriter(tmp / f"bench_proc_{mode}.mcap", TYPES, {"bench": "1"})),
+        ("InlineLogWriter.write", lambda mode: InlineLogWriter(tmp / f"bench_inline_{mode}.mcap", TYPES, {"bench": "1"})),
     ):
         line = f"  {name:22s}"
         for per_call in (False, True):
-            w = make()
+            w = make("call" if per_call else "cycle")  # a log is never overwritten: one file each
             costs = paced(w, cycles, per_call)
             w.close()
             dropped = getattr(w, "dropped_records", 0)

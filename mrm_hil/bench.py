@@ -569,12 +569,50 @@ def machine_info() -> dict:
             "python_reference_us": python_reference_us()}
 
 
+#: Ports a benchmark uses above --port: the sessions' port + 10 i (+ 1 for the floor), the soak's + 50, 51
+PORTS_ABOVE = 51
+
+
+def check_options(duration_s, buses, controller, lockstep_s, wake_cycles, soak_s, soak_profile, port, soak_controller,
+                  soak_rate_hz, spin_window_s) -> None:
+    """ConfigError naming the first bad option, before any part runs (each part reports its own
+    failure in the report and the others go on: a bad option would otherwise end as an error
+    entry after minutes of the rest)."""
+    from mrm_hil.config import MAX_DURATION_S, check_duration
+    from mrm_hil.control import CONTROLLERS
+    from mrm_hil.errors import ConfigError
+
+    bad = [b for b in buses if b not in ("virtual", "udp_multicast")]
+    if bad or not buses:
+        raise ConfigError(f"--buses {','.join(buses)!r}: give virtual, udp_multicast or both, comma-separated")
+    for option, name in (("--controller", controller), ("--soak-controller", soak_controller or controller)):
+        if name not in CONTROLLERS:
+            raise ConfigError(f"{option} {name!r}: choose {', '.join(CONTROLLERS)}")
+    check_duration(duration_s, "--duration")
+    for option, value in (("--lockstep-s", lockstep_s), ("--soak", soak_s)):  # 0: that part is skipped
+        if value != 0:
+            check_duration(value, option)
+    if isinstance(wake_cycles, bool) or not isinstance(wake_cycles, int) or not 1 <= wake_cycles <= MAX_DURATION_S * 1000:
+        raise ConfigError(f"--wake-cycles {wake_cycles}: must be a whole number from 1 to {MAX_DURATION_S * 1000:.0f} (1 ms each)")
+    if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535 - PORTS_ABOVE:
+        raise ConfigError(f"--port {port}: must be 1 to {65535 - PORTS_ABOVE} (the benchmark uses up to {PORTS_ABOVE} ports above it)")
+    # the profiles as the parts will override them: the profile's own checks, now
+    spin = {} if spin_window_s is None else {"spin_window_s": spin_window_s}
+    if spin:
+        load_profile("mrm2-vm").with_overrides(control=spin)
+    soak = load_profile(soak_profile)
+    if soak_rate_hz is not None or spin:
+        soak.with_overrides(control={**spin, **({} if soak_rate_hz is None else {"rate_hz": soak_rate_hz})})
+
+
 def run_benchmark(duration_s: float = 4.0, buses=("virtual", "udp_multicast"), controller: str = "proposed",
                   lockstep_s: float = 3.0, wake_cycles: int = 3000, soak_s: float = 0.0, soak_profile: str = "mrm2-vm",
                   port: int = 47610, soak_controller: str | None = None, soak_rate_hz: float | None = None,
                   spin_window_s: float | None = None, progress: Callable[[str], None] = lambda line: None) -> dict:
     from mrm_hil import __version__
 
+    check_options(duration_s, buses, controller, lockstep_s, wake_cycles, soak_s, soak_profile, port, soak_controller,
+                  soak_rate_hz, spin_window_s)
     report: dict = {"benchmark": "mrm-hil bench", "version": __version__, "machine_before": machine_info()}
 
     def part(name: str, fn):

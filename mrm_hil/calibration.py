@@ -36,9 +36,11 @@ be read-only: the table never goes there).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import secrets
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -170,15 +172,27 @@ def load_calibration(profile: Profile, path: Path | None = None) -> TorqueDataba
 
 
 def save_calibration(db: TorqueDatabase, path: Path) -> Path:
-    """Write atomically (a temporary file renamed over the target)."""
+    """Write atomically: a temporary file of this writer's own in the same folder, renamed over
+    the target. Two processes saving the same table at once (two test workers, two sessions
+    calibrating on a fresh machine) each rename a whole file; a reader sees one or the other,
+    never a mix, and no temporary file is left behind."""
     path = Path(path)
+    tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(db.to_bytes())
+        # created exclusively under a name no other writer uses, with the mode any new file gets
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        with os.fdopen(fd, "wb") as f:
+            f.write(db.to_bytes())
         os.replace(tmp, path)
+        tmp = None
     except OSError as e:
         raise ConfigError(f"calibration table {path}: cannot write ({e.strerror})") from e
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
     return path
 
 

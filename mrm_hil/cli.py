@@ -57,8 +57,15 @@ def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks of 
 
 
 def _default_log_path(profile_name: str, controller: str) -> Path:
+    """logs/<profile>-<controller>-<time>.mcap, with -2, -3, ... when a run of the same second
+    has it already (a log is never overwritten; an explicit --log that exists is refused)."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path("logs") / f"{profile_name}-{controller}-{stamp}.mcap"
+    path = Path("logs") / f"{profile_name}-{controller}-{stamp}.mcap"
+    n = 1
+    while path.exists():
+        n += 1
+        path = Path("logs") / f"{profile_name}-{controller}-{stamp}-{n}.mcap"
+    return path
 
 
 @app.command()
@@ -89,8 +96,9 @@ def run(
     json_out: bool = typer.Option(False, "--json", help="Print the summary as one JSON object."),
 ) -> None:
     """Run a session: discover, home, enable, run the controller, controlled stop; log to MCAP."""
-    from mrm_hil.config import load_profile
+    from mrm_hil.config import check_duration, check_seed, load_profile
     from mrm_hil.emulator.faults import parse_fault
+    from mrm_hil.outputs import output_folder
     from mrm_hil.realtime import RealtimeOptions
     from mrm_hil.runtime import Session, SessionOptions
 
@@ -101,12 +109,14 @@ def run(
         prof = prof.with_overrides(control={"spin_window_s": spin_window})
     if controller is not None and controller not in ("proposed", "drc", "dismc", "pd"):
         raise ConfigError(f"--controller {controller!r}: choose proposed, drc, dismc or pd")
-    if duration is not None and not duration > 0:
-        raise ConfigError(f"--duration {duration}: must be > 0")
+    # Session() checks these too; here they come before the log's folder is made
+    if duration is not None:
+        check_duration(duration, "--duration")
+    check_seed(seed, "--seed")
     faults = tuple(parse_fault(f) for f in fault)
     name = controller or prof.control.controller
     log_path = log or _default_log_path(prof.name, name)
-    log_path.parent.mkdir(parents=True, exist_ok=True)
+    output_folder(log_path.parent, f"log {log_path}")
     if live is None:
         live = sys.stdout.isatty() and not json_out
     options = SessionOptions(
@@ -175,8 +185,22 @@ def profile_check(profile: str = typer.Argument(..., help="Profile path or shipp
     from mrm_hil.config import load_profile
 
     prof = load_profile(profile)
+    _check_gains(prof)
     typer.echo(json.dumps(prof.model_dump(mode="json"), indent=2))
     typer.echo(f"profile {prof.name}: valid, {prof.n_joints} joints, hash {prof.hash}, plant hash {prof.plant_hash}")
+
+
+def _check_gains(prof) -> None:
+    """Refuse every [controllers.NAME] table that `run --controller NAME` would refuse, by the
+    check run makes (the names are the model's; keys and values are the controller's)."""
+    from mrm_hil.control import make_controller
+    from mrm_hil.paper import resolve_gains
+
+    for name in prof.controllers:
+        if name == "pd":
+            make_controller("pd", prof)  # run's pd is control.JointPdController, with its own two gains
+        else:
+            resolve_gains(prof, name)
 
 
 from mrm_hil.cli_realtime import register as _register_rt; _register_rt(app)

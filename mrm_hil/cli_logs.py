@@ -27,7 +27,7 @@ def register(app: typer.Typer) -> None:
         log: Path = typer.Argument(..., help="An mrm-hil MCAP log."),
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder for the PNG files (default <log>-plots/ next to the log)."),
         topic: Optional[str] = typer.Option(None, "--topic", help="Plot the fields of this topic over time (/cycle, /truth, /can, /events)."),
-        field: List[str] = typer.Option([], "--field", "-f", help="Field to plot over time, as [/topic.]field[[i]] (repeatable), e.g. q_rad, tau_cmd_nm[0], /truth.f_h_n."),
+        field: List[str] = typer.Option([], "--field", "-f", help="Field to plot over time (repeatable): FIELD, FIELD[INDEX] or /TOPIC.FIELD[INDEX], e.g. q_rad, tau_cmd_nm[0], /truth.f_h_n."),
         truth: Optional[Path] = typer.Option(None, "--truth", help="Truth log of a separate emulator process (its /truth)."),
         figure: List[str] = typer.Option([], "--figure", help="Only these standard figures (repeatable): position, tracking_error, torque, force, control_torque, hand_path, timing."),
     ) -> None:
@@ -73,6 +73,11 @@ def register(app: typer.Typer) -> None:
             typer.echo(
                 f"wrote {result.path}: {result.rows} {what} of {result.topic} as {result.format}"
                 f" ({result.elapsed_s:.2f} s, {result.rate_per_s:,.0f} {what}/s)"
+            )
+        if result.log_damage is not None:  # on stderr: standard output may be the export itself
+            typer.echo(
+                f"mrm-hil: warning: {log} is not a finished log, the export holds what it reads: {result.log_damage}",
+                err=True,
             )
 
     @app.command()

@@ -46,7 +46,9 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"mrm-hil: calibrating the arm on {prof.bus.interface}:{prof.bus.channel}: it will move", err=True)
         path = out or calibration_path(prof)
         if log is not None:
-            log.parent.mkdir(parents=True, exist_ok=True)
+            from mrm_hil.outputs import output_folder
+
+            output_folder(log.parent, f"log {log}")
         progress = (lambda m: typer.echo(f"mrm-hil: {m}", err=True)) if json_out else (lambda m: typer.echo(m))
         try:
             result = run_calibration(prof, progress=progress, log_path=log, bus=bus)
@@ -79,13 +81,15 @@ def register(app: typer.Typer) -> None:
         """The comparison experiment of METHOD.md 7: calibrate if needed, run the same emulated
         handshake (same seed, same human) in lock-step with each controller, write the table
         (Markdown and CSV) and the figures (PNG)."""
-        from mrm_hil.config import load_profile
+        from mrm_hil.config import check_duration, check_seed, load_profile
         from mrm_hil.errors import ConfigError
         from mrm_hil.experiment import run_experiment
 
         prof = load_profile(profile)
-        if duration is not None and not duration > 0:
-            raise ConfigError(f"--duration {duration}: must be > 0")
+        # the sessions check these too, but only after a calibration that may take a minute
+        if duration is not None:
+            check_duration(duration, "--duration")
+        check_seed(seed, "--seed")
         names = tuple(controller) or ("proposed", "drc", "dismc")
         for name in names:
             if name not in ("proposed", "drc", "dismc", "pd"):

@@ -41,13 +41,19 @@ def register(app: typer.Typer) -> None:
         from mrm_hil.emulator.faults import parse_fault
         from mrm_hil.errors import ConfigError
         from mrm_hil.realtime import RealtimeOptions
+        from mrm_hil.transport import parse_bus_spec
 
         prof = load_profile(profile)
         if rate is not None:
             prof = prof.with_overrides(control={"rate_hz": rate})
-        if duration is not None and not duration > 0:
-            raise ConfigError(f"--duration {duration}: must be > 0")
         faults = tuple(parse_fault(f) for f in fault)
+        interface = parse_bus_spec(bus)[0] if bus else prof.bus.interface
+        if interface == "virtual":
+            # python-can's virtual bus lives inside one process: an emulator process on it would run
+            # alone until stopped, unreachable by any host (Emulator() itself serves in-process tests)
+            shown = f"--bus {bus}" if bus else f"the profile's bus (virtual:{prof.bus.channel})"
+            raise ConfigError(f"{shown}: an in-process virtual bus no other process can reach; give --bus, "
+                              "e.g. --bus udp_multicast or --bus socketcan:vcan0")
         options = EmulateOptions(
             bus=bus,
             faults=faults,
@@ -85,15 +91,14 @@ def register(app: typer.Typer) -> None:
         the virtual and udp_multicast buses; with --soak, a long session against an emulator
         process (records lost, stalls). One JSON line on stdout, a table on stderr."""
         from mrm_hil.bench import render_report, run_benchmark
-        from mrm_hil.errors import ConfigError
+        from mrm_hil.errors import LogError
+        from mrm_hil.outputs import output_folder
 
         names = tuple(b.strip() for b in buses.split(",") if b.strip())
-        bad = [b for b in names if b not in ("virtual", "udp_multicast")]
-        if bad:
-            raise ConfigError(f"--buses: unknown {', '.join(bad)} (virtual, udp_multicast)")
-        for c in (controller, soak_controller or controller):
-            if c not in ("proposed", "drc", "dismc", "pd"):
-                raise ConfigError(f"--controller {c!r}: choose proposed, drc, dismc or pd")
+        if out is not None:  # before minutes of benchmark whose line would have nowhere to go
+            if out.is_dir():
+                raise LogError(f"--out {out}: is a folder; give the file to append the JSON line to")
+            output_folder(out.parent, f"--out {out}")
         report = run_benchmark(
             duration_s=duration, buses=names, controller=controller, lockstep_s=lockstep_s,
             wake_cycles=wake_cycles, soak_s=soak, soak_profile=soak_profile, port=port, soak_controller=soak_controller,
@@ -102,6 +107,9 @@ def register(app: typer.Typer) -> None:
         line = json.dumps(report, allow_nan=False, default=str)
         typer.echo(line)
         if out is not None:
-            with open(out, "a") as f:
-                f.write(line + "\n")
+            try:
+                with open(out, "a") as f:
+                    f.write(line + "\n")
+            except OSError as e:  # the line is on stdout already: nothing is lost
+                raise LogError(f"cannot write --out {out}: {e.strerror or e}") from None
         typer.echo(render_report(report), err=True)

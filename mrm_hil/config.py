@@ -11,6 +11,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import operator
+import re
 import tomllib
 from enum import Enum
 from importlib import resources
@@ -27,6 +29,30 @@ NonNegativeFloat = Annotated[float, Field(ge=0)]
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+#: The longest session (run, emulate, experiment, bench): a week. Beyond any session the runtime is
+#: for (its log alone would be ~100 GB at 1 kHz), far below what its time arithmetic holds (int64
+#: ns: 292 years; the emulator's waiting human starts at 1e9 s, emulator/arm.py).
+MAX_DURATION_S = 7 * 24 * 3600.0
+
+
+def check_duration(value, option: str) -> float:
+    """A run time in s, finite, > 0 and at most MAX_DURATION_S; ConfigError naming the option."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= MAX_DURATION_S:
+        raise ConfigError(f"{option} {value}: must be > 0 and at most {MAX_DURATION_S:g} s (a week)")
+    return float(value)
+
+
+def check_seed(value, option: str) -> int:
+    """A seed: a whole number >= 0 (numpy seeds its generators from non-negative integers only)."""
+    try:
+        seed = operator.index(value)
+    except TypeError:
+        seed = None
+    if seed is None or isinstance(value, bool) or seed < 0:
+        raise ConfigError(f"{option} {value}: must be a whole number >= 0")
+    return seed
 
 
 class BusConfig(_Model):
@@ -56,7 +82,7 @@ class BusConfig(_Model):
 class ControlConfig(_Model):
     rate_hz: Annotated[float, Field(ge=10, le=4000)] = 1000.0
     controller: Literal["proposed", "drc", "dismc", "pd"] = "proposed"
-    duration_s: PositiveFloat = 10.0
+    duration_s: Annotated[float, Field(gt=0, le=MAX_DURATION_S)] = 10.0
     spin_window_s: Annotated[float, Field(ge=0, le=0.005)] = 0.0002
     # a loop blackout (skipped periods or feedback lost from any joint) longer than this makes the
     # controller continue from the measured state instead of pulling back to where its reference
@@ -170,7 +196,7 @@ class ForceSensorConfig(_Model):
 class EmulatorConfig(_Model):
     """The emulated modules' truth: how they deviate from the nominal values above."""
 
-    seed: int = Field(7, description="seeds the drive's deviations from nominal (not --seed)")
+    seed: int = Field(7, ge=0, description="seeds the drive's deviations from nominal (not --seed)")
     drive_deviation_rel: Annotated[float, Field(ge=0, le=0.5)] = 0.10
     friction_deviation_rel: Annotated[float, Field(ge=0, le=0.5)] = 0.20
     structural_damping_nm_s_per_rad: NonNegativeFloat = 1.0
@@ -229,6 +255,15 @@ class SafetyConfig(_Model):
     torque_mismatch_limit_nm: PositiveFloat = 20.0
     torque_mismatch_cycles: Annotated[int, Field(ge=1, le=1000)] = 10
 
+    @model_validator(mode="after")
+    def _force_band(self) -> "SafetyConfig":
+        # the safe band ends below the hard limit: above it the supervision would stop before the
+        # controller's force reaction could ever act
+        if not self.force_safe_n < self.force_hard_limit_n:
+            raise ValueError(f"force_safe_n: {self.force_safe_n} N must be below force_hard_limit_n "
+                             f"({self.force_hard_limit_n} N)")
+        return self
+
 
 class Profile(_Model):
     name: str
@@ -242,6 +277,25 @@ class Profile(_Model):
     safety: SafetyConfig = SafetyConfig()
     controllers: dict[str, dict[str, float]] = Field(default_factory=dict)
     calibration_path: str | None = None
+
+    @field_validator("name")
+    @classmethod
+    def _name_is_a_file_name(cls, name: str) -> str:
+        # the name makes file names (logs/<name>-..., calibration/<name>-<hash>.npz): a "/" or
+        # "../" would put them elsewhere, a leading "-" or "." makes an option or a hidden file
+        if not _PROFILE_NAME.fullmatch(name):
+            raise ValueError(f"{name!r}: use 1 to 64 letters, digits, '.', '_' or '-', starting with a letter "
+                             "or digit (the name makes the log and calibration file names)")
+        return name
+
+    @field_validator("controllers")
+    @classmethod
+    def _controllers_known(cls, tables: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
+        known = ControlConfig.model_fields["controller"].annotation.__args__
+        for name in tables:
+            if name not in known:
+                raise ValueError(f"{name}: unknown controller (known: {', '.join(known)})")
+        return tables
 
     @model_validator(mode="after")
     def _joints_match(self) -> "Profile":
@@ -260,6 +314,28 @@ class Profile(_Model):
             if j.command_timeout_s < 2 * period_s:
                 raise ValueError(f"joints: {j.name}.command_timeout_s = {j.command_timeout_s} s is shorter than two "
                                  f"control periods ({2 * period_s:g} s at {self.control.rate_hz:g} Hz)")
+        return self
+
+    @model_validator(mode="after")
+    def _faults_name_joints(self) -> "Profile":
+        # EmulatorConfig parses each spec; which joints exist only the profile knows
+        from mrm_hil.emulator.faults import check_faults, parse_fault
+
+        try:
+            check_faults(tuple(parse_fault(text) for text in self.emulator.faults), self.n_joints)
+        except ConfigError as e:
+            raise ValueError(f"emulator.faults: {str(e).replace('--fault ', '')}") from None
+        return self
+
+    @model_validator(mode="after")
+    def _emulated_arm_integrates(self) -> "Profile":
+        # a plant that cannot start (a drive overloaded at rest) or whose sub-steps diverge (NaN
+        # within milliseconds, reported by the session as a bus fault) is the profile's error
+        from mrm_hil.emulator.plant import profile_plant_problem
+
+        problem = profile_plant_problem(self)
+        if problem:
+            raise ValueError(problem)
         return self
 
     @property
@@ -301,6 +377,9 @@ class Profile(_Model):
         return _validate(data, f"profile {self.name} (overridden)")
 
 
+_PROFILE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+
+
 def _deep_update(base: dict, changes: dict) -> None:
     for key, value in changes.items():
         if isinstance(value, dict) and isinstance(base.get(key), dict):
@@ -338,35 +417,78 @@ def load_profile(name_or_path: str | Path) -> Profile:
             data = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError, ValueError) as e:
         raise ConfigError(f"profile {label}: not valid {'JSON' if label.endswith('.json') else 'TOML'}: {e}") from e
-    _reject_non_finite(data, label, "")
+    except RecursionError:  # the parsers recurse per nesting level
+        raise ConfigError(f"profile {label}: nested deeper than the parser can read "
+                          f"(a profile is at most {MAX_PROFILE_DEPTH} levels deep)") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"profile {label}: (top level): must be a table of keys, got {type(data).__name__}")
+    _reject_non_finite(data, label, "", 0)
     return _validate(data, f"profile {label}")
 
 
-def _reject_non_finite(value, label: str, where: str) -> None:
+#: Levels of tables and arrays in a profile: joints -> [i] -> drive -> key is 4; more is a mistake
+#: (and a free-form table nested thousands deep would exhaust the recursion of the checks below).
+MAX_PROFILE_DEPTH = 6
+
+
+def _reject_non_finite(value, label: str, where: str, depth: int) -> None:
     # TOML allows nan and inf literals; pydantic's allow_inf_nan catches most, but a NaN inside a
     # free-form gains table would otherwise slip through.
     if isinstance(value, float) and not math.isfinite(value):
         raise ConfigError(f"{'profile ' + label}: {where.lstrip('.')}: must be a finite number, got {value}")
+    if isinstance(value, (dict, list)) and depth >= MAX_PROFILE_DEPTH:
+        raise ConfigError(f"profile {label}: {where.lstrip('.')}: nested deeper than any profile field "
+                          f"(at most {MAX_PROFILE_DEPTH} levels)")
     if isinstance(value, dict):
         for k, v in value.items():
-            _reject_non_finite(v, label, f"{where}.{k}")
+            _reject_non_finite(v, label, f"{where}.{k}", depth + 1)
     elif isinstance(value, list):
         for i, v in enumerate(value):
-            _reject_non_finite(v, label, f"{where}.{i}")
+            _reject_non_finite(v, label, f"{where}.{i}", depth + 1)
 
 
 def _validate(data: dict, label: str) -> Profile:
+    # Validated as JSON in strict mode: a profile's values are typed (TOML, JSON), so a bool or a
+    # string where a number belongs is a mistake, never converted (node_id = true would be node 1,
+    # gear_ratio = "100" a silent 100.0); a whole number is still a valid float, as in JSON.
     try:
-        return Profile.model_validate(data)
+        text = json.dumps(data, default=_plain)
+    except (TypeError, ValueError, RecursionError) as e:
+        raise ConfigError(f"{label}: (top level): not plain data: {e}") from None
+    try:
+        return Profile.model_validate_json(text, strict=True)
     except ValidationError as e:
         first = e.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "(top level)"
+        loc = [str(p) for p in first["loc"]]
         message = first["msg"]
+        if first["type"] == "value_error":
+            # a validator's own message, which starts with the field it is about below loc
+            message = message.removeprefix("Value error, ")
+            head, sep, rest = message.partition(": ")
+            if sep and _FIELD_PATH.fullmatch(head):
+                loc, message = loc + [head], rest
+        where = ".".join(loc) or "(top level)"
         if first["type"] == "extra_forbidden":
             message = "unknown key"
         elif first["type"] == "missing":
             message = "missing field"
         got = first.get("input")
-        got_text = "" if first["type"] in ("missing", "extra_forbidden") or isinstance(got, dict) else f" (got {got!r})"
+        # a validator's message names the value itself
+        quiet = first["type"] in ("missing", "extra_forbidden", "value_error") or isinstance(got, dict)
+        got_text = "" if quiet else f" (got {got!r})"
         more = f" [+{e.error_count() - 1} more]" if e.error_count() > 1 else ""
         raise ConfigError(f"{label}: {where}: {message}{got_text}{more}") from e
+
+
+_FIELD_PATH = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z0-9_]+)*")
+
+
+def _plain(value):
+    """json.dumps default for what with_overrides may be handed besides plain JSON values."""
+    if isinstance(value, BaseModel):
+        return value.model_dump(mode="json")
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "item") and hasattr(value, "dtype"):  # a numpy scalar
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not a profile value")

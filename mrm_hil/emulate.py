@@ -249,6 +249,11 @@ class Emulator:
         else:
             self.interface, self.channel = profile.bus.interface, profile.bus.channel
         check_faults(options.faults, self.n)
+        from mrm_hil.config import check_duration, check_seed
+
+        if options.duration_s is not None:
+            check_duration(options.duration_s, "--duration")
+        check_seed(options.seed, "--seed")
         self.clock = clock or RealTimeClock(0)
         self._injected_transport = transport
         self._say = log or (lambda line: print(f"mrm-hil emulate: {line}", file=sys.stderr, flush=True))
@@ -370,8 +375,10 @@ class Emulator:
         from mrm_hil.emulator.build import true_drives
         from mrm_hil.log.writer import LogWriter
 
+        from mrm_hil.outputs import output_folder
+
         path = truth_path_for(Path(self.options.truth_path), index)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        output_folder(path.parent, f"truth log {path}")
         record_types = {
             topics.TOPIC_TRUTH: topics.truth_record_type(self.n, 3 if self.n == 3 else 2),
             topics.TOPIC_EVENTS: topics.EVENT,

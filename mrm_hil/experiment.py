@@ -181,11 +181,20 @@ def run_experiment(
 ) -> ExperimentResult:
     from mrm_hil import calibration as cal
     from mrm_hil.metrics import inspect_log
+    from mrm_hil.outputs import output_folder
     from mrm_hil.runtime import Session, SessionOptions
 
     say = progress or (lambda m: None)
     out_dir = Path(out_dir)
-    (out_dir / "logs").mkdir(parents=True, exist_ok=True)
+    output_folder(out_dir / "logs", f"the experiment's results to {out_dir}")
+    # logs are never overwritten: a second experiment into the same folder is refused before
+    # anything runs, not after the first controller's session
+    existing = [out_dir / "logs" / f"{name}.mcap" for name in controllers if (out_dir / "logs" / f"{name}.mcap").exists()]
+    if existing:
+        from mrm_hil.errors import LogError
+
+        raise LogError(f"cannot write the experiment's logs: {existing[0]} exists (a log is never overwritten: "
+                       f"give another --out, or move {out_dir} away first)")
     duration = float(duration_s if duration_s is not None else profile.control.duration_s)
     # 1. the table
     if calibration is not None:
@@ -325,9 +334,14 @@ def _finish(ax, ylabel=None, xlabel=None, legend=True):
 
 
 def _save(fig, path: Path, title: str) -> Path:
+    from mrm_hil.outputs import output_folder
+
     fig.suptitle(title, fontsize=10)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    output_folder(path.parent, f"figure {path}")
+    try:
+        fig.savefig(path)
+    except OSError as e:
+        raise LogError(f"cannot write {path}: {e.strerror or e}") from e
     return path
 
 

@@ -14,6 +14,13 @@ ns for CSV; candump timestamps are the integer ns rounded to microseconds (its f
 Times are the log's clock: session time, 0 at the session start. time_base="wall" adds the
 session's wall-clock start (metadata start_wall_ns) for real-time logs; lock-step logs have none.
 
+Output: a new path or a regular file is written under a temporary name beside it and renamed
+over it at the end (no half-written export under its name). Anything else that exists there (a
+device such as /dev/null, a FIFO, a terminal) is written in place and never replaced; BLF, which
+rewrites its header at the end, refuses a FIFO or a socket. A log that is not finished (cut,
+its writer killed, a damaged chunk) exports what it holds, and ExportResult.log_damage says
+what is missing (the reader's one line).
+
 Errors: LogError (exit 5) for an unreadable log or an output that cannot be written; ConfigError
 (exit 2) for an unknown format, topic, direction or time base.
 """
@@ -23,6 +30,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import stat
 import sys
 import time
 from collections.abc import Iterator
@@ -52,6 +60,7 @@ class ExportResult:
     rows: int  # CSV rows or CAN frames written
     elapsed_s: float
     complete: bool = True  # False: standard output was closed early (a pipe into head)
+    log_damage: str | None = None  # the log is not finished: what the reader says is missing
 
     @property
     def rate_per_s(self) -> float:
@@ -104,7 +113,7 @@ def export_log(
     if target is None and fmt in ("asc", "blf"):
         raise ConfigError(f"--out -: {fmt.upper()} is written through python-can's writer; give a file path")
     if target is not None:
-        if target.exists() and target.resolve() == log_path.resolve():
+        if target.exists() and os.path.samefile(target, log_path):
             raise ConfigError(f"--out {target}: that is the log itself")
         if target.is_dir():
             raise ConfigError(f"--out {target}: is a directory; give a file path")
@@ -112,10 +121,10 @@ def export_log(
     complete = True
     try:
         if fmt == "csv":
-            with _text_out(target) as f:
+            with _text_out(target, fmt) as f:
                 rows = _write_csv(log, topic, f, units_row, offset_ns)
         elif fmt == "candump":
-            with _text_out(target) as f:
+            with _text_out(target, fmt) as f:
                 rows = _write_candump(log, f, direction, channel, offset_ns)
         else:
             rows = _write_python_can(log, fmt, target, direction, channel, offset_ns)
@@ -129,7 +138,8 @@ def export_log(
     except OSError as e:
         raise LogError(f"cannot write {target or 'standard output'}: {e.strerror or e}") from e
     return ExportResult(
-        str(target) if target is not None else STDOUT, fmt, topic, rows, time.perf_counter() - t0, complete
+        str(target) if target is not None else STDOUT, fmt, topic, rows, time.perf_counter() - t0, complete,
+        None if log.finished else (log.damage or "not finished"),
     )
 
 
@@ -147,20 +157,43 @@ def _time_offset(log: LogFile, time_base: str) -> int:
 
 
 @contextmanager
-def _text_out(target: Path | None) -> Iterator[TextIO]:
+def _written_as(target: Path, fmt: str) -> Iterator[Path]:
+    """The path to write an export to (see the module doc, "Output"). Renaming over a device
+    would put a regular file where it was (as root: /dev/null or /dev/full gone), so only a
+    regular file, or nothing, is ever replaced."""
+    try:
+        mode = os.stat(target).st_mode  # through a symlink: /dev/stdout is what it points at
+    except FileNotFoundError:
+        mode = None
+    except OSError as e:
+        raise LogError(f"cannot write {target}: {e.strerror or e}") from e
+    if mode is not None and not stat.S_ISREG(mode):
+        if fmt == "blf" and (stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode)):
+            raise LogError(
+                f"cannot write {target}: BLF rewrites its header at the end and needs a seekable file, not a FIFO or socket"
+            )
+        yield target
+        return
+    final = Path(os.path.realpath(target))  # a symlink to a file stays a symlink
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.with_name(final.name + ".part")
+    try:
+        yield tmp
+        os.replace(tmp, final)  # no half-written export under the final name
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+@contextmanager
+def _text_out(target: Path | None, fmt: str) -> Iterator[TextIO]:
     if target is None:
         yield sys.stdout
         sys.stdout.flush()
         return
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(target.name + ".part")
-    try:
-        with open(tmp, "w", newline="", encoding="utf-8") as f:
+    with _written_as(target, fmt) as path:
+        with open(path, "w", newline="", encoding="utf-8") as f:
             yield f
-        os.replace(tmp, target)  # no half-written export under the final name
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 # ------------------------------------------------------------------------------------ CSV
@@ -290,23 +323,16 @@ def _write_python_can(
             raise ConfigError(f"--channel {channel}: {fmt.upper()} channels start at 1")
     writer_cls = can.ASCWriter if fmt == "asc" else can.BLFWriter
     assert target is not None
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(target.name + ".part")
-    writer = writer_cls(str(tmp), channel=number)
     n = 0
-    ok = False
-    try:
-        for rec in _frames(log, direction):
-            msg = frame_to_message(rec, channel=None)  # the writer's channel number applies
-            if offset_ns:
-                msg.timestamp = (int(rec["timestamp_ns"]) + offset_ns) / 1_000_000_000
-            writer.on_message_received(msg)
-            n += 1
-        ok = True
-    finally:
-        writer.stop()
-        if ok:
-            os.replace(tmp, target)
-        elif tmp.exists():
-            tmp.unlink()
+    with _written_as(target, fmt) as path:
+        writer = writer_cls(str(path), channel=number)
+        try:
+            for rec in _frames(log, direction):
+                msg = frame_to_message(rec, channel=None)  # the writer's channel number applies
+                if offset_ns:
+                    msg.timestamp = (int(rec["timestamp_ns"]) + offset_ns) / 1_000_000_000
+                writer.on_message_received(msg)
+                n += 1
+        finally:
+            writer.stop()
     return n

@@ -13,8 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from mrm_hil.errors import LogError
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
+from mrm_hil.log.writer import END_METADATA, SESSION_METADATA
 
 RUNNING_STATES = ("running",)
 
@@ -137,28 +139,49 @@ def measured_busload(log, duration_s: float, bitrate_bps: float) -> dict:
     return {"frames": n, "load_worst_case": bits / duration_s / bitrate_bps if duration_s > 0 else None}
 
 
+def _meta_value(log, record: str, key: str, parse, default, kind: type):
+    """A metadata value parsed (json.loads, int); LogError (one line, exit 5) naming the record
+    and key if it does not parse or is not of the kind expected: a damaged or hand-edited log
+    is reported, not a traceback."""
+    raw = log.metadata.get(record, {}).get(key)
+    if raw is None or raw == "":
+        return default
+    try:
+        value = parse(raw)
+    except (ValueError, TypeError) as e:
+        raise LogError(f"{log.path}: metadata {record!r} key {key!r} does not parse ({type(e).__name__}: {e})") from None
+    if not isinstance(value, kind):
+        raise LogError(f"{log.path}: metadata {record!r} key {key!r} is a {type(value).__name__}, not a {kind.__name__}")
+    return value
+
+
 def inspect_log(path: Path, truth_path: Path | None = None) -> dict:
     log = open_log(Path(path))
-    meta = log.metadata.get("mrm_hil", {})
-    end = log.metadata.get("mrm_hil.end", {})
-    profile = json.loads(meta["profile"]) if "profile" in meta else {}
+    meta = log.metadata.get(SESSION_METADATA, {})
+    end = log.metadata.get(END_METADATA, {})
+    profile = _meta_value(log, SESSION_METADATA, "profile", json.loads, {}, dict)
     counts = dict(log.topic_counts)
     report: dict = {
         "log": str(path),
         "finished": bool(log.finished),
+        "truncated": bool(log.truncated),
+        "readable_bytes": log.valid_bytes,
+        "file_bytes": log.size_bytes,
+        "skipped_chunks": log.skipped_chunks,
+        "skipped_records": log.skipped_records,
         "profile": meta.get("profile_name"),
         "profile_hash": meta.get("profile_hash"),
         "controller": meta.get("controller"),
-        "seed": int(meta["seed"]) if "seed" in meta else None,
+        "seed": _meta_value(log, SESSION_METADATA, "seed", int, None, int),
         "lockstep": meta.get("lockstep") == "true",
         "software_version": meta.get("software_version"),
         "plant_hash": meta.get("plant_hash"),
         "bus": meta.get("bus"),
-        "injected_faults": json.loads(meta.get("faults", "[]")),
-        "period_ns": int(meta["period_ns"]) if "period_ns" in meta else None,
+        "injected_faults": _meta_value(log, SESSION_METADATA, "faults", json.loads, [], list),
+        "period_ns": _meta_value(log, SESSION_METADATA, "period_ns", int, None, int),
         "calibration_attached": "calibration.npz" in log.attachments,
-        "dropped_records": int(end.get("log.dropped_records", 0) or 0),
-        "bad_records": int(end.get("log.bad_records", 0) or 0),
+        "dropped_records": _meta_value(log, END_METADATA, "log.dropped_records", int, 0, int),
+        "bad_records": _meta_value(log, END_METADATA, "log.bad_records", int, 0, int),
         "topics": counts,
         "topic_time_span_s": {},
         "cycles": counts.get(topics.TOPIC_CYCLE, 0),
@@ -173,7 +196,7 @@ def inspect_log(path: Path, truth_path: Path | None = None) -> dict:
             else "unknown: the log was not finished (read as a stream up to its last complete record)"
         ),
         "reason": end.get("reason", ""),
-        "exit_code": int(end["exit_code"]) if "exit_code" in end else None,
+        "exit_code": _meta_value(log, END_METADATA, "exit_code", int, None, int),
     }
     for topic in counts:
         ts = [t for _cid, t, _body in log.raw_messages(topic)]  # times without decoding

@@ -42,6 +42,7 @@ from mrm_hil.errors import ConfigError, LogError
 from mrm_hil.log import TOPIC_CYCLE, TOPIC_TRUTH, open_log
 from mrm_hil.log.reader import LogFile
 from mrm_hil.metrics import sample_times_ns
+from mrm_hil.outputs import output_folder
 
 __all__ = ["PlotResult", "plot_session", "plot_fields", "default_out_dir", "parse_field_path", "FIGURES"]
 
@@ -206,7 +207,6 @@ def _legend_above(ax) -> None:
 
 def _save(fig, s: _Session, heading: str, out: Path, result: PlotResult) -> None:
     fig.suptitle(f"{heading}\n{s.title}", fontsize=10)
-    out.parent.mkdir(parents=True, exist_ok=True)
     try:
         fig.savefig(out)
     except OSError as e:
@@ -524,6 +524,7 @@ def plot_session(
     result = PlotResult(out, notes=list(s.notes))
     if s.n == 0:
         raise LogError(f"{log.path}: /cycle has no q_rad; not an mrm-hil session log")
+    output_folder(out, f"figures to {out}")
     for name in figures:
         _DRAW[name](s, out / f"{name}.png", result)
     result.elapsed_s = time.perf_counter() - t0
@@ -587,6 +588,7 @@ def plot_fields(
         else:
             groups.append([(tp, f, index)])
     result = PlotResult(Path(out_dir) if out_dir is not None else default_out_dir(log.path))
+    output_folder(result.out_dir, f"figures to {result.out_dir}")
     session = _FieldsSession(log)
     if one_file:
         panels = [p for g in groups for p in g]
@@ -642,7 +644,6 @@ def _draw_fields(session, columns, panels, out: Path, result: PlotResult) -> Non
         ax.yaxis.label.set_size(9)
     axes[-1].set_xlabel("session time (s)")
     fig.suptitle(f"Fields over time\n{session.title}", fontsize=10)
-    out.parent.mkdir(parents=True, exist_ok=True)
     try:
         fig.savefig(out)
     except OSError as e:

@@ -120,6 +120,11 @@ class Session:
         self.dt_s = self.period_ns * 1e-9
         self.controller_name = options.controller or profile.control.controller
         self.duration_s = options.duration_s if options.duration_s is not None else profile.control.duration_s
+        # before anything starts: an infinite run has no cycle limit, numpy takes no negative seed
+        from mrm_hil.config import check_duration, check_seed
+
+        check_duration(self.duration_s, "--duration")
+        check_seed(options.seed, "--seed")
         if options.bus:
             interface, channel = parse_bus_spec(options.bus)
             self.interface, self.channel = interface, channel or profile.bus.channel
@@ -271,6 +276,13 @@ class Session:
             self._fail(SessionState.faulted, 4, str(e))
         except LogError as e:
             self._fail(SessionState.faulted, 5, str(e))
+        except BaseException as e:
+            # leaving run() with an exception (a refused profile in set-up, a crash, Ctrl-C outside
+            # the handlers): the process ends with its code, and the end record must say that code,
+            # not the 0 of a session that never reached its end
+            self.exit_code = e.exit_code if isinstance(e, MrmHilError) else 1
+            self.reason = str(e) if isinstance(e, MrmHilError) else f"{type(e).__name__}: {e}"
+            raise
         finally:
             self._teardown()
             restore_signals()
@@ -345,7 +357,6 @@ class Session:
         path = self.options.log_path
         if path is None:
             return
-        self.log_path = Path(path)
         terms = self.controller.log_fields()
         record_types = topics.session_record_types(
             self.n, terms, truth=self.emulate, cartesian_dim=3 if self.n == 3 else 2
@@ -388,8 +399,12 @@ class Session:
         # write (waking the writer process) cost 30-50 us, 3-5 us a cycle; a crash of a lock-step
         # run is not a real arm's, and 50 ms of its log time is ~10 ms of wall time.
         batch_ns = DEFAULT_BATCH_INTERVAL_NS if self.clock.is_realtime else LOCKSTEP_LOG_BATCH_NS
-        self._log = LogWriter(self.log_path, record_types, metadata, attachments, on_full=on_full,
+        self._log = LogWriter(Path(path), record_types, metadata, attachments, on_full=on_full,
                               wait_ready=self.clock.is_realtime, batch_interval_ns=batch_ns)
+        # Only a file this session created is its log: a refused path (it exists: LogWriter never
+        # overwrites) is another session's, which the result must not point at (the CLI's
+        # summary would show that session's figures as this one's).
+        self.log_path = Path(path)
 
     def _teardown(self) -> None:
         self._emu_stop.set()
@@ -400,6 +415,16 @@ class Session:
         if self._transport is not None:
             self._transport.close()
         if self._log is not None:
+            # Every record but the end record first: a failure here still changes the exit code
+            # the end record states (close() only adds that record, and a close that fails leaves
+            # no end record in the file). Replay's comparing sink has nothing to drain.
+            drain = getattr(self._log, "drain", None)
+            try:
+                if drain is not None:
+                    drain()
+            except LogError as e:
+                if self.exit_code == 0:
+                    self.exit_code, self.reason = 5, str(e)
             final = {
                 "final_state": self.state.value,
                 "exit_code": str(self.exit_code),
@@ -668,6 +693,9 @@ class Session:
         worst: Decision = OK
         got = [False] * self.n
         first_data: list[bytes | None] = [None] * self.n  # the accepted answer of each joint this cycle
+        # an answer of the joint with another counter read after its accepted one: a backlog
+        # (a module or emulator that stalled answers every command it missed, in order)
+        backlog = [False] * self.n
         corrupt = [False] * self.n
         self.f_sensor_fresh = False
         for raw in frames:
@@ -689,10 +717,14 @@ class Session:
                     continue
                 if msg.counter != self._cmd_counter or raw.timestamp_ns < self._t_cmd_ns:
                     self.supervisor.frame_rejected(i)  # stale or reordered
+                    backlog[i] = backlog[i] or got[i]
                     continue
                 if got[i]:
-                    if raw.data == first_data[i]:
-                        self.supervisor.frame_rejected(i)  # the same frame twice: duplicated
+                    if raw.data == first_data[i] or backlog[i]:
+                        # the same frame twice (duplicated), or the 4-bit counter come round in a
+                        # backlog: the answers to commands k and k + 16 both echo it, with the
+                        # other counters' answers between them (a spoofer's frame comes alone)
+                        self.supervisor.frame_rejected(i)
                     else:
                         # One module sends one answer per command: a second, different answer with
                         # the right counter and CRC is a second sender for this node (a spoofer).

@@ -2,7 +2,9 @@
 
 Calibrations are cached once per test process (a module-level cache: a session fixture defined
 in one test module is not shared with another), so the suite calibrates each profile variant at
-most once. Every session runs in lock-step on a virtual channel no other test uses.
+most once; the modules using it (test_calibration, test_experiment, test_method) run on one
+pytest-xdist worker (xdist_group "calibration", --dist loadgroup). Every session runs in
+lock-step on a virtual channel no other test uses.
 """
 
 from __future__ import annotations

@@ -1,14 +1,24 @@
-"""Shared fixtures: shipped profiles, a lock-step session runner, and a virtual-bus leak check."""
+"""Shared fixtures: shipped profiles, a virtual-bus channel and a udp_multicast port of the test's
+own, and a virtual-bus leak check."""
 
 from __future__ import annotations
 
 import itertools
+import os
 
 import pytest
 
 from mrm_hil.config import load_profile
 
 _channels = itertools.count()
+
+
+def pytest_collection_modifyitems(config, items):
+    """On pytest-xdist workers, the slow tests first (in their order): on two workers the longest
+    ones (the wheel, the processes over udp) then no longer come last, alone on one worker while
+    the other idles. A plain run keeps the files' order."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 @pytest.fixture
@@ -25,6 +35,15 @@ def mrm3():
 def channel():
     """A virtual-bus channel name no other test uses (tests must not hear each other)."""
     return f"test-{next(_channels)}"
+
+
+@pytest.fixture
+def udp_port():
+    """A UDP port no other test (no other xdist worker, no other pytest run here) is using: the
+    kernel's choice of a free one (tests/_waits.py free_udp_port)."""
+    from _waits import free_udp_port
+
+    return free_udp_port()
 
 
 @pytest.fixture(autouse=True)

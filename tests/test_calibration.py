@@ -13,6 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 import _method_support as ms
+from _waits import EVENT_TIMEOUT_S
 from mrm_hil import calibration as cal
 from mrm_hil.cli import app
 from mrm_hil.config import load_profile
@@ -25,6 +26,8 @@ from mrm_hil.errors import ConfigError
 from mrm_hil.paper import make_paper_controller, resolve_gains
 
 runner = CliRunner()
+# one xdist worker for the modules that share tests/_method_support.py's calibrations (cached per process)
+pytestmark = pytest.mark.xdist_group("calibration")
 
 
 @pytest.fixture(autouse=True)
@@ -33,6 +36,7 @@ def _calibration_dir(tmp_path, monkeypatch):
     monkeypatch.setenv("MRM_HIL_AUTO_CALIBRATE", "0")
 
 
+@pytest.mark.slow
 def test_run_on_a_fresh_machine_calibrates_once_then_reuses_the_table(tmp_path, monkeypatch):
     """`mrm-hil run mrm2` (default controller: proposed) with no table: an emulated profile is
     calibrated automatically, says so, writes the table under the user path and runs; the next
@@ -67,6 +71,7 @@ class _Loaded:
         self.info = db.info
 
 
+@pytest.mark.slow
 def test_identified_stiffness_within_3_percent_of_the_truth():
     """Static holds against the gravity torque: each drive's low-torque stiffness within 3 % of the
     emulator's true drive (the nominal is 5-7 % off); c_f is not resolved by mrm2's gravity
@@ -112,6 +117,7 @@ def test_three_joint_wrist_stiffness_is_reported_unobservable():
     assert "not identified" in fit.joints[2].stiffness_message
 
 
+@pytest.mark.slow
 def test_calibrate_command_prints_nominal_identified_and_true(tmp_path, monkeypatch):
     """The command's plumbing (the run itself is the cached one): table written where asked,
     the report shows nominal, identified and true stiffness and the c_f verdict."""
@@ -168,8 +174,12 @@ def test_missing_table_without_auto_calibration_names_the_command():
     with pytest.raises(ConfigError) as e:
         make_controller("proposed", p)
     assert str(e.value).startswith("no calibration table for profile mrm2: run `mrm-hil calibrate mrm2`")
-    # pd needs no table
-    assert make_controller("pd", p) is not None
+    # pd needs no table: the joint PD with the default gains
+    from mrm_hil.control import JointPdController
+
+    pd = make_controller("pd", p)
+    assert isinstance(pd, JointPdController) and getattr(pd, "calibration_bytes", None) is None
+    assert (pd._hold.kp, pd._hold.kd) == (200.0, 10.0)
 
 
 def test_default_path_rules(tmp_path, monkeypatch):
@@ -184,6 +194,46 @@ def test_default_path_rules(tmp_path, monkeypatch):
     assert p.with_overrides(emulator={"hysteresis_nm": 0.1}).plant_hash != p.plant_hash
 
 
+def test_tables_saved_at_once_by_two_writers_are_always_whole(tmp_path):
+    """Two writers saving the same table path at once (two xdist workers calibrating, two
+    sessions on a fresh machine): a reader only ever finds one whole table or the other, and no
+    temporary file is left."""
+    import threading
+
+    p = load_profile("mrm2")
+    lo = tuple(j.position_min_rad for j in p.joints)
+    hi = tuple(j.position_max_rad for j in p.joints)
+    tables = [TorqueDatabase.from_function(lo, hi, (9, 9), lambda q, s=scale: (s * q[0], s * q[1]), profile_hash=p.plant_hash)
+              for scale in (1.0, 2.0)]
+    hashes = {t.content_hash() for t in tables}
+    assert len(hashes) == 2
+    path = tmp_path / "shared" / f"mrm2-{p.plant_hash}.npz"
+    cal.save_calibration(tables[0], path)
+    stop = threading.Event()
+    errors = []
+
+    def writer(table):
+        try:
+            while not stop.is_set():
+                cal.save_calibration(table, path)
+        except Exception as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=writer, args=(t,), daemon=True) for t in tables]
+    for t in threads:
+        t.start()
+    try:
+        seen = {cal.load_calibration(p, path).content_hash() for _ in range(300)}
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(EVENT_TIMEOUT_S)
+    assert errors == []
+    assert seen <= hashes and seen
+    assert sorted(f.name for f in path.parent.iterdir()) == [path.name]
+
+
+@pytest.mark.slow
 def test_table_round_trip_keeps_drives_offsets_and_report():
     db = ms.calibrated("default").database
     back = TorqueDatabase.from_bytes(db.to_bytes(), expected_profile_hash=db.profile_hash)

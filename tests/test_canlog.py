@@ -8,11 +8,11 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from importlib.metadata import entry_points
 
 import can
 import pytest
+from _waits import EVENT_TIMEOUT_S, process_is_idle_in_a_wait, wait_until
 
 from mrm_hil.canlog import McapReader, McapWriter, ns_to_seconds, seconds_to_ns
 from mrm_hil.config import load_profile
@@ -96,6 +96,7 @@ def test_logreader_yields_every_frame_of_a_session_log(session_log):
     assert len(rx) == sum(r["direction"] == "rx" for r in records) and all(m.is_rx for m in rx)
 
 
+@pytest.mark.slow
 def test_python_m_can_player_plays_an_mcap_file(session_log):
     out = subprocess.run(
         [sys.executable, "-m", "can.player", "-i", "virtual", "-c", "test-canlog-player", "--ignore-timestamps", "-g", "0", str(session_log)],
@@ -105,6 +106,7 @@ def test_python_m_can_player_plays_an_mcap_file(session_log):
     assert "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 def test_python_m_can_logger_writes_a_finished_mcap_file(tmp_path):
     path = tmp_path / "logger.mcap"
     proc = subprocess.Popen(
@@ -112,13 +114,15 @@ def test_python_m_can_logger_writes_a_finished_mcap_file(tmp_path):
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
     try:
-        deadline = time.monotonic() + 30
-        while not path.exists() and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.05)
-        assert path.exists(), "can.logger did not create the file"
-        time.sleep(0.2)
+        # can.logger handles KeyboardInterrupt only in its receive loop: wait until it is there,
+        # its file written (a readable MCAP) and the process parked in its receive (every thread
+        # in a futex wait, three looks in a row)
+        wait_until(lambda: _readable(path), "can.logger's file", alive=lambda: proc.poll() is None)
+        idle = []
+        wait_until(lambda: idle.append(process_is_idle_in_a_wait(proc.pid) is not False) or idle[-3:] == [True] * 3,
+                   "can.logger in its receive loop", alive=lambda: proc.poll() is None, poll_s=0.05)
         proc.send_signal(signal.SIGINT)  # can.logger stops on KeyboardInterrupt and calls stop()
-        output, _ = proc.communicate(timeout=30)
+        output, _ = proc.communicate(timeout=EVENT_TIMEOUT_S)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -126,6 +130,13 @@ def test_python_m_can_logger_writes_a_finished_mcap_file(tmp_path):
     assert proc.returncode == 0, output
     log = open_log(path)
     assert log.finished and log.topic_counts.get("/can") == 0
+
+
+def _readable(path):
+    try:
+        return open_log(path) is not None
+    except LogError:  # not there yet, or caught between two of its writes
+        return False
 
 
 def test_timestamps_convert_exactly():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -28,7 +29,12 @@ def test_run_lockstep_then_inspect_json(tmp_path):
     assert report["overruns"] == 0 and report["faults"] == []
     assert report["final_state"] == "stopped" and report["finished"] is True
     m = report["metrics"]
-    assert len(m["tracking_rms_rad"]) == 2 and m["force_peak_n"] > 0
+    assert len(m["tracking_rms_rad"]) == 2
+    # the human's force, from the log's /truth: at most the largest the emulator logged
+    from mrm_hil.log.reader import open_log
+
+    f_true = np.linalg.norm(np.asarray(open_log(log).columns("/truth")["f_h_n"])[:, :2], axis=1)
+    assert 0 < m["force_rms_n"] <= m["force_peak_n"] <= f_true.max()
 
 
 def test_run_at_another_rate(tmp_path):
@@ -76,7 +82,8 @@ def test_bad_input_is_one_line_and_a_code(tmp_path, args, code, text):
     result = runner.invoke(app, args)
     assert result.exit_code == code, result.output
     assert text in result.output
-    assert "Traceback" not in result.output
+    # an error the CLI reports, not an exception escaping it (the runner catches those: no traceback in the output)
+    assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
 
 
 def test_inspect_rejects_non_mcap_and_empty_files(tmp_path):
@@ -87,7 +94,7 @@ def test_inspect_rejects_non_mcap_and_empty_files(tmp_path):
     for path in (empty, junk):
         result = runner.invoke(app, ["inspect", str(path)])
         assert result.exit_code == 5, result.output
-        assert "Traceback" not in result.output
+        assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
 
 
 @pytest.mark.parametrize(
@@ -95,6 +102,7 @@ def test_inspect_rejects_non_mcap_and_empty_files(tmp_path):
     [(["inspect", "/nonexistent.mcap"], 5), (["run", "mrm2", "--bogus-option"], 2), (["run", "no-such-profile"], 2),
      (["profile", "check", "mrm2"], 0)],
 )
+@pytest.mark.slow
 def test_console_script_exit_codes(args, code, tmp_path):
     """Through the installed console script, not typer's runner: the shell sees the codes."""
     import shutil

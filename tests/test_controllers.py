@@ -266,6 +266,7 @@ def test_proposed_holds_the_arm_without_a_human():
     assert not any(out.saturated)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("direction", [(1.0, 0.0), (0.0, 1.0)])
 def test_force_term_yields_along_a_push_above_f_safe(direction):
     """Intention frozen (alpha = 0), a steady push that would hold 16 N at the hand: e_tau =

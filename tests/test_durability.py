@@ -8,13 +8,14 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
+from _waits import EVENT_TIMEOUT_S, observed_cli, read_progress, wait_running, wait_until
 
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator.arm import EmulatedArm
+from mrm_hil.errors import LogError
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
 from mrm_hil.metrics import inspect_log
@@ -22,7 +23,12 @@ from mrm_hil.metrics import inspect_log
 
 @pytest.mark.slow
 def test_sigkill_of_a_running_session_loses_at_most_a_quarter_second(tmp_path, mrm2):
+    """`mrm-hil run` killed while it runs: the log holds every cycle the session had produced but
+    for at most a quarter second of them (a batch is 10 ms of log time). Counted in cycles the
+    session published (tests/_waits.py observed_cli), not against the wall clock: a loaded
+    machine may stall the process just before the kill, and a stalled loop produces nothing."""
     log = tmp_path / "killed.mcap"
+    progress = tmp_path / "progress"
     # real time on a shared VM: loss limits sized to its stalls (TARGETS.md), not hardware-grade
     relaxed = mrm2.with_overrides(
         safety={"feedback_loss_limit": 500, "overrun_limit": 5000},
@@ -30,30 +36,42 @@ def test_sigkill_of_a_running_session_loses_at_most_a_quarter_second(tmp_path, m
     )
     profile = tmp_path / "relaxed.json"
     profile.write_text(relaxed.model_dump_json())
-    cmd = [sys.executable, "-m", "mrm_hil.cli", "run", str(profile), "--controller", "pd", "--duration", "20", "--log", str(log)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=tmp_path)
-    # wait until the session is running (the log grows), then give it a second more
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and (not log.exists() or log.stat().st_size < 200_000):
-        time.sleep(0.05)
-    time.sleep(1.0)
-    kill_wall_ns = time.time_ns()
+    cmd = observed_cli(progress, "run", str(profile), "--controller", "pd", "--duration", "600", "--log", str(log))
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        wait_running(progress, proc, 1000)  # a second of running cycles
+    except AssertionError as e:
+        proc.kill()
+        raise AssertionError(f"{e}\n{proc.communicate()[1]}") from None
     os.kill(proc.pid, signal.SIGKILL)
-    proc.wait(timeout=10)
-    time.sleep(1.0)  # the writer process notices and finishes what it has
+    proc.wait(EVENT_TIMEOUT_S)
+    produced, state = read_progress(progress)
+    assert state == "running"
+    # the writer process notices and finishes what it has
+    lf = wait_until(lambda: _finished(log), "the orphaned writer finishing the log")
+    assert lf.producer_lost
     report = inspect_log(log)
-    assert report["cycles"] > 500
     assert report["final_state"].startswith("unknown")
-    lf = open_log(log)
-    clock_event = next(e for e in lf.messages(topics.TOPIC_EVENTS) if e["kind"] == "clock")
-    start_wall_ns = int(clock_event["message"].split("wall time ")[1].split()[0])
-    last_t_ns = int(np.asarray(lf.columns(topics.TOPIC_CYCLE)["t_ns"])[-1])
-    lost_s = (kill_wall_ns - start_wall_ns - last_t_ns) * 1e-9
-    assert lost_s <= 0.25, f"lost {lost_s:.3f} s of cycles"
+    cyc = lf.columns(topics.TOPIC_CYCLE)
+    k = np.asarray(cyc["period_index"])
+    assert report["cycles"] == len(k) == lf.topic_counts[topics.TOPIC_CYCLE]
+    assert list(cyc["state"])[-1] == "running"
+    lost_s = (produced - int(k[-1])) * mrm2.period_ns * 1e-9
+    assert 0.0 <= lost_s <= 0.25, f"lost {lost_s:.3f} s of cycles (produced up to {produced}, logged up to {k[-1]})"
     # the CLI reads it too, without a traceback
-    done = subprocess.run([sys.executable, "-m", "mrm_hil.cli", "inspect", str(log), "--json"], capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-m", "mrm_hil.cli", "inspect", str(log), "--json"], capture_output=True,
+                          text=True, timeout=EVENT_TIMEOUT_S)
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout)["cycles"] == report["cycles"]
+
+
+def _finished(path):
+    """The log once its writer has finished it (None while it is still being written)."""
+    try:
+        f = open_log(path)
+    except LogError:
+        return None
+    return f if f.finished else None
 
 
 def _frame(f):

@@ -1,11 +1,13 @@
 """`mrm-hil emulate`: the emulated modules as their own process, and the host-time alignment of
-its truth. udp_multicast on loopback only, group 239.74.163.41, ports 47730-47739 (no other test
-uses them). Function is asserted, not timing: the VM stalls (see profiles/mrm2-vm.toml)."""
+its truth. udp_multicast on loopback only, group 239.74.163.41, a free port per test (the
+udp_port fixture). Function is asserted, not timing: the VM stalls (see profiles/mrm2-vm.toml);
+waits are for the emulator's own lines and frames, never for a time (tests/_waits.py)."""
 
 from __future__ import annotations
 
 import json
 import os
+import queue
 import signal
 import subprocess
 import sys
@@ -16,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _waits import EVENT_TIMEOUT_S, LineReader, wait_until
+
 from mrm_hil.emulate import (
     HEARTBEAT_EVERY_PERIODS,
     EmulateOptions,
@@ -25,9 +29,11 @@ from mrm_hil.emulate import (
     shift_faults,
     truth_path_for,
 )
+from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator.faults import parse_fault
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
+from mrm_hil.transport import Transport
 
 GROUP = "239.74.163.41"
 MS = 1_000_000
@@ -89,54 +95,87 @@ def _emulator_thread(profile, bus: str, **options):
     result = {}
     thread = threading.Thread(target=lambda: result.setdefault("r", emulator.run()), daemon=True)
     thread.start()
-    assert emulator.ready.wait(30)
+    assert emulator.ready.wait(EVENT_TIMEOUT_S)
     return emulator, thread, result
 
 
+@pytest.mark.slow
 def test_a_module_that_never_appears_makes_the_host_refuse(tmp_path, channel):
-    """Faults given to the emulator count from the host session's start."""
+    """Faults given to the emulator count from the host session's start. The host waits out its
+    whole discovery timeout for the missing module: 5 s, so that on a loaded machine the emulator
+    thread (sharing this process and its GIL with the host's busy loop) surely answers for the
+    other one in time (at 0.5 s it did not, under load: every module was reported missing)."""
     from mrm_hil.config import load_profile
     from mrm_hil.runtime import Session, SessionOptions
 
-    profile = load_profile("mrm2-vm").with_overrides(safety={"discovery_timeout_s": 0.5})
+    profile = load_profile("mrm2-vm").with_overrides(safety={"discovery_timeout_s": 5.0})
     bus = f"virtual:{channel}"
     emulator, thread, result = _emulator_thread(profile, bus, faults=(parse_fault("never-appear:joint=2"),))
     try:
         r = Session(profile, SessionOptions(controller="pd", duration_s=1.0, bus=bus, emulate=False, log_path=tmp_path / "s.mcap")).run()
     finally:
         emulator.request_stop("test over")
-        thread.join(30)
+        thread.join(EVENT_TIMEOUT_S)
     assert r.exit_code == 3 and "elbow" in r.reason and "refusing to enable" in r.reason
     assert "shoulder" not in r.reason  # joint 1 answered
     assert result["r"].exit_code == 0 and result["r"].host_sessions == 1
 
 
+@pytest.mark.slow
 def test_each_host_session_gets_its_own_truth_file(tmp_path, channel):
     from mrm_hil.config import load_profile
     from mrm_hil.runtime import Session, SessionOptions
 
     profile = load_profile("mrm2-vm")
     bus = f"virtual:{channel}"
-    emulator = Emulator(profile, EmulateOptions(bus=bus, truth_path=tmp_path / "truth.mcap"), log=lambda line: None)
+    said = queue.Queue()
+    emulator = Emulator(profile, EmulateOptions(bus=bus, truth_path=tmp_path / "truth.mcap"), log=said.put)
     emulator.tracker = HostTracker(profile.period_ns, lost_after_ns=300 * MS)
     out = {}
     thread = threading.Thread(target=lambda: out.setdefault("r", emulator.run()), daemon=True)
     thread.start()
-    assert emulator.ready.wait(30)
+    assert emulator.ready.wait(EVENT_TIMEOUT_S)
+    results = []
     try:
         for i in range(2):
-            Session(profile, SessionOptions(controller="pd", duration_s=0.3, bus=bus, emulate=False, log_path=tmp_path / f"s{i}.mcap")).run()
-            time.sleep(0.8)  # > the 0.3 s the emulator waits before it calls a host gone
+            results.append(Session(profile, SessionOptions(controller="pd", duration_s=0.3, bus=bus, emulate=False,
+                                                           log_path=tmp_path / f"s{i}.mcap")).run())
+            # the emulator calls the host gone after 0.3 s without its frames: wait until it says so
+            _wait_said(said, f"host session {i + 1} ended")
     finally:
         emulator.request_stop("test over")
-        thread.join(30)
+        thread.join(EVENT_TIMEOUT_S)
+    # real time on a shared machine: each ran and ended with a stated reason (its end, or a supervised stop)
+    assert all(x.exit_code in (0, 4) and x.reason and x.cycles > 0 for x in results), [x.reason for x in results]
     r = out["r"]
     assert r.host_sessions == 2 and r.exit_code == 0
     assert [Path(p).name for p in r.truth_files] == ["truth.mcap", "truth.2.mcap"]
+    said_written, dropped = 0, 0
     for p in r.truth_files:
         t = open_log(p)
-        assert t.finished and t.topic_counts.get(topics.TOPIC_TRUTH, 0) > 0
+        assert t.finished and t.end["end_reason"] == "host silent"
+        # what the emulator says it wrote is in the file, but for what a full channel dropped
+        # (a loaded machine: counted, never silent)
+        n, written = t.topic_counts.get(topics.TOPIC_TRUTH, 0), int(t.end["truth_records"])
+        assert 0 < n <= written <= n + t.dropped_records, (n, written, t.dropped_records)
+        said_written += written
+        dropped += t.dropped_records
+    assert said_written == r.truth_records and dropped == r.dropped_records
     assert not (tmp_path / "truth.3.mcap").exists()  # the pre-opened third file was never used
+
+
+def _wait_said(said: queue.Queue, text: str) -> str:
+    """The first line the emulator says (its log callback) holding text; fails after EVENT_TIMEOUT_S."""
+    end = time.monotonic() + EVENT_TIMEOUT_S
+    seen = []
+    while True:
+        try:
+            line = said.get(timeout=max(0.0, end - time.monotonic()))
+        except queue.Empty:
+            raise AssertionError(f"the emulator never said {text!r}; it said: {seen}") from None
+        seen.append(line)
+        if text in line:
+            return line
 
 
 # --------------------------------------------------------------- separate processes (udp)
@@ -144,38 +183,40 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "mrm_hil.cli", *args]
 
 
-def _wait_ready(proc: subprocess.Popen, timeout_s: float = 60.0) -> list[str]:
-    lines: list[str] = []
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        line = proc.stderr.readline()
-        if not line:
-            break
-        lines.append(line)
-        if "ready:" in line:
-            return lines
-    proc.kill()
-    raise AssertionError("the emulator did not get ready:\n" + "".join(lines) + proc.stderr.read())
+def _status_uptime_ms(frame) -> int | None:
+    if frame is None or frame.is_error_frame or frame.arbitration_id & 0x780 != codec.STATUS_BASE_ID:
+        return None
+    return codec.decode(frame.arbitration_id, frame.data).uptime_ms
 
 
-def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path):
-    bus = f"udp_multicast:{GROUP}:47731"
+@pytest.mark.slow
+def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path, udp_port):
+    bus = f"udp_multicast:{GROUP}:{udp_port}"
     truth, log = tmp_path / "truth.mcap", tmp_path / "session.mcap"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    emu = subprocess.Popen(_cli("emulate", "mrm2-vm", "--bus", bus, "--truth", str(truth), "--duration", "60", "--json"),
+    emu = subprocess.Popen(_cli("emulate", "mrm2-vm", "--bus", bus, "--truth", str(truth), "--duration", "600", "--json"),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    said = LineReader(emu.stderr)
+    run = None
     try:
-        _wait_ready(emu)
-        time.sleep(1.5)  # the emulator runs before a host comes, as a user's would (its human waits)
+        said.wait_for("ready:")
+        # the emulator runs a while before a host comes, as a user's would (its human waits): until
+        # its modules' STATUS frames report 1.5 s of uptime
+        with Transport("udp_multicast", f"{GROUP}:{udp_port}", 1_000_000, time.monotonic_ns) as watcher:
+            wait_until(lambda: (_status_uptime_ms(watcher.receive(0.2)) or 0) >= 1500, "the emulator's STATUS at 1.5 s",
+                       alive=lambda: emu.poll() is None)
         run = subprocess.run(
             _cli("run", "mrm2-vm", "--bus", bus, "--controller", "pd", "--duration", "2", "--log", str(log), "--json",
                  "--no-live"),
-            capture_output=True, text=True, timeout=60, env=env,
+            capture_output=True, text=True, timeout=EVENT_TIMEOUT_S, env=env,
         )
-        time.sleep(1.5)  # let the emulator see the host go (1 s without frames) before it stops
+        said.wait_for("host session 1 ended")  # the emulator saw the host go (1 s without its frames)
     finally:
         emu.send_signal(signal.SIGTERM)
-        emu_out, emu_err = emu.communicate(timeout=60)
+        emu_out, _ = emu.communicate(timeout=EVENT_TIMEOUT_S)
+        said.join()
+    emu_err = said.text()
+    assert run is not None
     summary = json.loads(run.stdout.strip().splitlines()[-1])
     assert summary["exit_code"] == 0 and summary["state"] == "stopped", f"{summary['reason']} {RUNTIME_HINT}\n{run.stderr}"
     # the emulator: a clean stop on SIGTERM, one host session, its truth file finished
@@ -205,7 +246,10 @@ def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path):
     from mrm_hil.metrics import inspect_log, sample_times_ns
 
     report = inspect_log(log, truth)
-    assert report["metrics"]["force_rms_n"] is not None  # computed from /truth, joined by time
+    # computed from /truth, joined by time: the session's own log has none, so without it there is no force
+    assert inspect_log(log)["metrics"].get("force_rms_n") is None
+    m = report["metrics"]
+    assert 0.0 < m["force_rms_n"] <= m["force_peak_n"] < 100.0, m
     # the joined truth is the plant the runtime measured: link angles agree within a few mrad
     running = np.asarray([st == "running" for st in states])
     j = np.clip(np.searchsorted(tt, sample_times_ns(cyc)[running], side="right") - 1, 0, len(tt) - 1)

@@ -263,6 +263,7 @@ def test_database_round_trip_bytes_and_hash_checks():
         TorqueDatabase.from_bytes(blob[: len(blob) // 2])
 
 
+@pytest.mark.slow
 def test_database_from_samples_removes_inertia_and_separates_directions():
     """A synthetic calibration sweep: tau_f = g(q) + sgn(q_d)*0.3 + M q_dd + C q_d."""
     lo, hi = (-2.0, 0.6), (-1.0, 2.4)

@@ -16,8 +16,11 @@ from mrm_hil.cli import app
 from mrm_hil.config import load_profile
 
 runner = CliRunner()
+# one xdist worker for the modules that share tests/_method_support.py's calibrations (cached per process)
+pytestmark = pytest.mark.xdist_group("calibration")
 
 
+@pytest.mark.slow
 def test_experiment_writes_table_figures_and_matches_inspect(tmp_path, monkeypatch):
     monkeypatch.setenv("MRM_HIL_CALIBRATION_DIR", str(tmp_path / "calibration"))
     monkeypatch.setenv("MRM_HIL_AUTO_CALIBRATE", "0")
@@ -52,3 +55,26 @@ def test_experiment_writes_table_figures_and_matches_inspect(tmp_path, monkeypat
             assert m[key] == pytest.approx(metrics[name][key]), (name, key)
         row = next(t for t in table if t["controller"] == name)
         assert float(row["force_rms_n"]) == pytest.approx(m["force_rms_n"])
+
+
+def test_comparison_rows_and_table_carry_every_metric_in_its_unit():
+    """The table's own arithmetic (no session): joint values as _j1, _j2 scaled to mrad / mN·m, the
+    share above F_safe as a percentage, missing and non-finite values as "-", one row each."""
+    from mrm_hil.experiment import comparison_rows, markdown_table
+
+    metrics = {
+        "proposed": {"tracking_rms_rad": [0.0012, 0.0034], "control_torque_rms_nm": [0.05, 0.25],
+                     "force_above_safe_share": 0.004, "force_rms_n": 3.25, "force_peak_n": 7.0, "window_s": 1.5},
+        "drc": {"tracking_rms_rad": [float("nan"), 0.002], "force_rms_n": None},
+    }
+    rows = comparison_rows(metrics)
+    assert [r["controller"] for r in rows] == ["proposed", "drc"]
+    p, d = rows
+    assert p["tracking_rms_mrad_j1"] == pytest.approx(1.2) and p["tracking_rms_mrad_j2"] == pytest.approx(3.4)
+    assert p["control_torque_rms_mnm_j2"] == pytest.approx(250.0)
+    assert p["force_above_safe_pct"] == pytest.approx(0.4) and p["force_rms_n"] == 3.25 and p["window_s"] == 1.5
+    assert "tracking_rms_mrad_j3" not in p and d["force_rms_n"] is None and d["force_peak_n"] is None
+    table = markdown_table(rows, force_safe_n=7.5).splitlines()
+    assert len(table) == 2 + 2 and "F_safe = 7.5 N" in table[0]
+    assert table[2].startswith("| proposed (sensorless) | 1.20 / 3.40 ;") and "| 3.25 / 7.00 | 0.40 |" in table[2]
+    assert table[3].startswith("| DRC (F/T sensor) | - / 2.00 ;") and "| - / - |" in table[3]

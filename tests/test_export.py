@@ -167,7 +167,9 @@ def test_bad_arguments_are_one_line_errors(session_log, args, code, text):
     result = runner.invoke(app, ["export", str(session_log), *args])
     assert result.exit_code == code, result.output
     assert text in result.output
-    assert "Traceback" not in result.output and len(result.output.strip().splitlines()) == 1
+    assert len(result.output.strip().splitlines()) == 1
+    # an error the CLI reports, not an exception escaping it (the runner catches those: no traceback in the output)
+    assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
 
 
 def test_missing_corrupt_and_non_mcap_logs_exit_5(session_log, tmp_path):
@@ -178,5 +180,6 @@ def test_missing_corrupt_and_non_mcap_logs_exit_5(session_log, tmp_path):
     for path in (tmp_path / "missing.mcap", junk, cut):
         result = runner.invoke(app, ["export", str(path), "--format", "csv"])
         assert result.exit_code == 5, (path, result.output)
-        assert result.output.startswith("mrm-hil: error: ") and "Traceback" not in result.output
+        assert result.output.startswith("mrm-hil: error: ") and len(result.output.strip().splitlines()) == 1
+        assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
         assert len(result.output.strip().splitlines()) == 1

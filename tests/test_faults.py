@@ -160,7 +160,8 @@ CASES = [
 CONTROLLERS = ("pd", "proposed", "drc", "dismc")
 
 
-@pytest.mark.parametrize("controller", CONTROLLERS)
+# every row with the PD in the fast loop (-m "not slow"), with the paper's controllers in the full suite
+@pytest.mark.parametrize("controller", [c if c == "pd" else pytest.param(c, marks=pytest.mark.slow) for c in CONTROLLERS])
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 def test_fault_matrix(mrm2, tmp_path, channel, case, controller):
     """Every row for every controller: the reason names the root cause, whatever the law (an

@@ -36,6 +36,7 @@ FAULTS = [
 # a stuck encoder is normally caught by the torque-consistency check; without it, by the torsion bound
 NO_MISMATCH_CHECK = {"safety": {"torque_mismatch_limit_nm": 1e9}}
 CASES = [(f, {}) for f in FAULTS] + [((f"stuck-encoder:at={AT_S},joint=2",), NO_MISMATCH_CHECK)]
+FAST = {(), (f"drop-feedback:at={AT_S},joint=2,count=2",)}  # the fast loop's share (-m "not slow"); the rest are slow
 
 
 def _session(profile, tmp_path, name, faults, compiled, controller="proposed"):
@@ -71,7 +72,10 @@ def _records(log, topic):
     return [repr({k: v for k, v in m.items() if k not in WALL_CLOCK_FIELDS}) for m in log.messages(topic)]
 
 
-@pytest.mark.parametrize("faults,overrides", CASES, ids=["+".join(f) + ("-torsion-bound" if o else "") or "no-fault" for f, o in CASES])
+@pytest.mark.parametrize("faults,overrides", [
+    pytest.param(f, o, id="+".join(f) + ("-torsion-bound" if o else "") or "no-fault",
+                 marks=() if f in FAST and not o else pytest.mark.slow)
+    for f, o in CASES])
 def test_compiled_step_logs_what_the_python_path_logs(mrm2, tmp_path, channel, faults, overrides):
     profile = mrm2.with_overrides(bus={"channel": channel}, **overrides)
     controller = "pd" if overrides else "proposed"  # the proposed one would stop first at its force limit

@@ -13,6 +13,7 @@ from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
 
 WALL_CLOCK_FIELDS = {"wake_lateness_ns", "compute_ns"}
+EXACT_TOPICS = (topics.TOPIC_CAN, topics.TOPIC_TRUTH, topics.TOPIC_EVENTS)
 
 
 def _run(tmp_path, name, seed):
@@ -32,7 +33,7 @@ def _records(log, topic, drop=()):
 @pytest.mark.slow
 def test_two_fresh_processes_give_identical_logs_and_seed_moves_only_the_human(tmp_path):
     a, b, c = _run(tmp_path, "a", 3), _run(tmp_path, "b", 3), _run(tmp_path, "c", 4)
-    for topic in (topics.TOPIC_CAN, topics.TOPIC_TRUTH, topics.TOPIC_EVENTS):
+    for topic in EXACT_TOPICS:
         ra, rb = _records(a, topic), _records(b, topic)
         assert len(ra) > 0 and ra == rb, topic
     ca, cb = _records(a, topics.TOPIC_CYCLE, WALL_CLOCK_FIELDS), _records(b, topics.TOPIC_CYCLE, WALL_CLOCK_FIELDS)
@@ -47,3 +48,24 @@ def test_two_fresh_processes_give_identical_logs_and_seed_moves_only_the_human(t
     assert a.metadata["mrm_hil"]["emulator_true_drives"] == c.metadata["mrm_hil"]["emulator_true_drives"]
     drives = json.loads(a.metadata["mrm_hil"]["emulator_true_drives"])
     assert drives[0]["k_f0_nm_per_rad"] != 1.9e4
+
+
+def test_two_lockstep_runs_in_one_process_give_identical_logs(mrm2, tmp_path, channel):
+    """The same in one process, short (the fast loop's check): two lock-step sessions with one seed
+    log the same frames, truth, events and cycles (wall-clock fields aside), record for record."""
+    from mrm_hil.runtime import Session, SessionOptions
+
+    logs = []
+    for name in ("a", "b"):
+        profile = mrm2.with_overrides(bus={"channel": channel})  # one after the other: the channel is logged
+        path = tmp_path / f"{name}.mcap"
+        result = Session(profile, SessionOptions(controller="pd", duration_s=0.3, lockstep=True, seed=3,
+                                                 log_path=path)).run()
+        assert result.exit_code == 0, result.reason
+        logs.append(open_log(path))
+    a, b = logs
+    for topic in EXACT_TOPICS:
+        ra, rb = _records(a, topic), _records(b, topic)
+        assert len(ra) > 0 and ra == rb, topic
+    ca, cb = _records(a, topics.TOPIC_CYCLE, WALL_CLOCK_FIELDS), _records(b, topics.TOPIC_CYCLE, WALL_CLOCK_FIELDS)
+    assert len(ca) == a.topic_counts[topics.TOPIC_CYCLE] > 300 and ca == cb

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import os
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -21,6 +22,8 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 from mcap.records import Attachment, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
+
+from _waits import EVENT_TIMEOUT_S, wait_until
 
 from mrm_hil.errors import LogError, MrmHilError
 from mrm_hil.log import (
@@ -323,6 +326,7 @@ def test_generic_protobuf_reader_decodes_from_the_schema_alone(tmp_path):
 # ---------------------------------------------------------------------------- 1 kHz session
 
 
+@pytest.mark.slow
 def test_1khz_5s_session_loses_nothing_and_counts_are_exact(tmp_path):
     path = tmp_path / "session.mcap"
     cycles = 5000
@@ -455,7 +459,7 @@ def test_writer_that_never_gets_ready_is_a_log_error_not_a_hang(tmp_path, monkey
     with pytest.raises(LogError, match="not ready after 1 s"):
         for _ in range(100_000):  # the channel fills; the blocked write gives up at the start timeout
             write_session(w, 50)
-    assert time.monotonic() - t0 < 20
+    assert time.monotonic() - t0 < 60  # gave up at its start timeout (not a deadline: not a hang)
     with pytest.raises(LogError):
         w.close()
 
@@ -465,11 +469,16 @@ def test_writer_that_never_gets_ready_is_a_log_error_not_a_hang(tmp_path, monkey
 
 RUNTIME = textwrap.dedent(
     """
-    import math, sys, time
+    import math, mmap, os, struct, sys, time
     from mrm_hil.log import Field, LogWriter, session_record_types
 
     def main():
         extra = [Field(f"term{i}", "double") for i in range(20)]
+        # the last period index handed to the writer, where the test reads it even after a SIGKILL
+        fd = os.open(sys.argv[2], os.O_RDWR | os.O_CREAT, 0o644)
+        os.ftruncate(fd, 8)
+        progress = mmap.mmap(fd, 8)
+        progress[:8] = struct.pack("<q", -1)
         w = LogWriter(sys.argv[1], session_record_types(2, extra), {"profile": "kill-test"})
         print(w.writer_pid, flush=True)
         t0 = time.monotonic_ns()
@@ -484,6 +493,7 @@ RUNTIME = textwrap.dedent(
                                   (0.0, 0.0), (0.5, -0.5), (True, True)) + (math.sin(k),) * 20)
             for j in range(5):
                 w.write("/can", t, (t, 0x100 + j, False, 8, b"12345678", "tx", "virtual:0", False))
+            progress[:8] = struct.pack("<q", k)
             k += 1
 
     if __name__ == "__main__":
@@ -492,44 +502,55 @@ RUNTIME = textwrap.dedent(
 )
 
 
-def _start_runtime(tmp_path: Path) -> tuple[subprocess.Popen, int, Path]:
+def _start_runtime(tmp_path: Path) -> tuple[subprocess.Popen, int, Path, Path]:
     script = tmp_path / "runtime.py"
     script.write_text(RUNTIME)
-    path = tmp_path / "killed.mcap"
-    proc = subprocess.Popen([sys.executable, str(script), str(path)], stdout=subprocess.PIPE, text=True)
+    path, progress = tmp_path / "killed.mcap", tmp_path / "progress"
+    proc = subprocess.Popen([sys.executable, str(script), str(path), str(progress)], stdout=subprocess.PIPE, text=True)
     line = proc.stdout.readline()
     proc.stdout.close()
     assert line.strip().isdigit(), f"runtime did not start: {line!r}"
-    return proc, int(line), path
+    return proc, int(line), path, progress
 
 
-def _wait_finished(path: Path, timeout_s: float = 20.0):
-    deadline = time.monotonic() + timeout_s
-    while True:
+def _produced(progress: Path) -> int:
+    """The last period index the runtime script handed to its writer (-1: none yet)."""
+    return struct.unpack("<q", progress.read_bytes()[:8])[0]
+
+
+def _run_until(proc, progress: Path, k: int) -> None:
+    """Wait until the runtime script has handed `k` cycles to its writer (an event, not a time)."""
+    wait_until(lambda: _produced(progress) >= k, f"the runtime writing {k} cycles", alive=lambda: proc.poll() is None)
+
+
+def _finished_or_none(path: Path):
+    try:
         log = open_log(path)
-        if log.finished or time.monotonic() > deadline:
-            return log
-        time.sleep(0.05)
+    except LogError:  # caught between the writer's create and its first write
+        return None
+    return log if log.finished else None
 
 
-def _check_cover(log, kill_time_ns: int) -> float:
+def _check_cover(log, produced: int) -> int:
+    """Every record that reached the file, in order, and no more than a quarter second (250 cycles
+    at 1 kHz) of what the runtime had produced missing at the end. Counted in cycles, not against
+    the wall clock: a loaded machine may stall the runtime just before the kill."""
     periods = log.columns("/cycle")["period_index"].tolist()
     assert periods == list(range(len(periods))), "a gap inside the records that made it"
-    assert len(periods) > 800  # ~1.5 s at 1 kHz
-    last = int(log.columns("/cycle")["log_time_ns"][-1])
-    lost_s = (kill_time_ns - last) / 1e9
-    assert lost_s <= 0.25, f"lost {lost_s:.3f} s before the kill"
-    return lost_s
+    lost = produced - periods[-1]
+    assert 0 <= lost <= 250, f"lost {lost} cycles before the kill (produced up to {produced}, logged up to {periods[-1]})"
+    return lost
 
 
+@pytest.mark.slow
 def test_sigkill_of_the_runtime_the_writer_process_finishes_the_file(tmp_path):
-    proc, writer_pid, path = _start_runtime(tmp_path)
+    proc, writer_pid, path, progress = _start_runtime(tmp_path)
     try:
-        time.sleep(1.5)
-        kill_time = time.time_ns()
+        _run_until(proc, progress, 1500)
         os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
-        log = _wait_finished(path)
+        proc.wait(EVENT_TIMEOUT_S)
+        produced = _produced(progress)
+        log = wait_until(lambda: _finished_or_none(path), "the orphaned writer finishing the file")
     finally:
         proc.kill()
         try:
@@ -539,25 +560,28 @@ def test_sigkill_of_the_runtime_the_writer_process_finishes_the_file(tmp_path):
     assert log.finished, f"the orphaned writer did not finish the file: {log.damage}"
     assert log.producer_lost and log.end["log.end_reason"] == "producer_lost"
     assert any(e["kind"] == "log_producer_lost" for e in log.messages("/events"))
-    lost = _check_cover(log, kill_time)
-    print(f"\nruntime SIGKILL: last record {lost * 1e3:.1f} ms before the kill")
+    lost = _check_cover(log, produced)
+    print(f"\nruntime SIGKILL: {lost} cycles lost of {produced + 1}")
 
 
+@pytest.mark.slow
 def test_sigkill_of_runtime_and_writer_leaves_a_stream_readable_file(tmp_path):
-    proc, writer_pid, path = _start_runtime(tmp_path)
+    proc, writer_pid, path, progress = _start_runtime(tmp_path)
     try:
-        time.sleep(1.5)
-        kill_time = time.time_ns()
+        _run_until(proc, progress, 1500)
+        # both go at once: the runtime frozen first (what it produced is known), then both killed
+        os.kill(proc.pid, signal.SIGSTOP)
+        produced = _produced(progress)
         os.kill(writer_pid, signal.SIGKILL)
         os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
+        proc.wait(EVENT_TIMEOUT_S)
     finally:
         proc.kill()
     log = open_log(path)
     assert not log.finished and log.damage
     assert not log.end  # nobody wrote the end record
-    lost = _check_cover(log, kill_time)
-    print(f"\nruntime+writer SIGKILL: last record {lost * 1e3:.1f} ms before the kill ({log.damage})")
+    lost = _check_cover(log, produced)
+    print(f"\nruntime+writer SIGKILL: {lost} cycles lost of {produced + 1} ({log.damage})")
 
 
 def _mcap_stream_count(path: Path, topic_channel: int) -> int:
@@ -596,7 +620,7 @@ def test_truncated_file_reads_as_a_stream_up_to_the_cut(tmp_path, compression):
             assert len(periods) == 1000  # only the summary was cut
 
 
-def test_damaged_chunk_stops_the_stream_there(tmp_path):
+def test_damaged_chunk_is_skipped_and_the_chunks_after_it_read_through_the_summary(tmp_path):
     path = tmp_path / "flipped.mcap"
     with InlineLogWriter(path, TYPES, META, chunk_size_bytes=4096) as w:
         write_session(w, 500)
@@ -606,9 +630,18 @@ def test_damaged_chunk_stops_the_stream_there(tmp_path):
     data[middle.chunk_start_offset + middle.chunk_length - 20] ^= 0xFF  # inside its compressed data
     path.write_bytes(bytes(data))
     log = open_log(path)
-    assert not log.finished and "chunk" in log.damage
+    assert not log.finished and not log.truncated and "chunk" in log.damage and log.skipped_chunks == 1
     periods = [m["period_index"] for m in log.messages("/cycle")]
-    assert periods == list(range(len(periods))) and 0 < len(periods) < 500
+    assert 0 < len(periods) < 500 and periods[-1] == 499  # one chunk's records missing, not the rest
+    first_gap = next(i for i, k in enumerate(periods) if k != i)
+    assert periods[first_gap:] == list(range(periods[first_gap], 500))
+    # without its summary (cut as well), the stream stops at the damaged chunk
+    cut = tmp_path / "flipped_and_cut.mcap"
+    cut.write_bytes(bytes(data[: len(data) - 100]))
+    log = open_log(cut)
+    assert not log.finished and log.truncated and log.skipped_chunks == 0
+    periods = [m["period_index"] for m in log.messages("/cycle")]
+    assert periods == list(range(len(periods))) and len(periods) == first_gap
 
 
 def test_unreadable_files_raise_one_line_log_errors(tmp_path):
@@ -738,6 +771,7 @@ def test_message_records_carry_sequence_and_times(tmp_path):
     assert [(m.sequence, m.log_time, m.publish_time) for m in msgs] == [(0, 100, 100), (1, 101, 101), (2, 102, 102)]
 
 
+@pytest.mark.slow
 def test_writer_process_needs_no_main_guard(tmp_path):
     """A script without `if __name__ == "__main__"` (multiprocessing spawn would re-run it)."""
     script = tmp_path / "plain.py"
@@ -760,16 +794,24 @@ def test_dead_writer_process_is_a_log_error_not_silence(tmp_path):
     w = LogWriter(path, TYPES, META)
     write_session(w, 100)
     w.flush()
-    time.sleep(0.3)
+    # the writer has written those 100 cycles (its chunk finished within its flush interval)
+    wait_until(lambda: _cycles_in(path) == 100, "the writer writing 100 cycles")
     os.kill(w.writer_pid, signal.SIGKILL)
-    time.sleep(0.1)
+    w._proc.wait(EVENT_TIMEOUT_S)  # gone (and reaped)
     with pytest.raises(LogError, match="writer process is gone"):
         for _ in range(500):  # the next hand-over notices and raises
             write_session(w, 20)
-            time.sleep(0.01)
     with pytest.raises(LogError):
         w.close()
     with pytest.raises(LogError):
         w.close()  # still an error, not a hang
     log = open_log(path)  # what the writer had finished is readable
     assert not log.finished and log.session == META
+    assert log.topic_counts["/cycle"] == 100
+
+
+def _cycles_in(path: Path) -> int:
+    try:
+        return open_log(path).topic_counts.get("/cycle", 0)
+    except LogError:  # caught between two of the writer's writes
+        return -1

@@ -29,13 +29,13 @@ def test_tracker_is_continuous_across_both_wraps_in_both_directions():
     tracker = JointTracker(SPEC)
     path = [3.0 + 0.001 * k for k in range(400)] + [3.4 - 0.001 * k for k in range(800)]
     tracker.update(*_raw(path[0] * 100.0, path[0], offset))
-    previous = None
+    previous = q_previous = None
     for q in path:
         theta_m, q_hat = tracker.update(*_raw(q * 100.0, q, offset))
         assert abs(q_hat - q) <= SPEC.link_rad_per_count
-        if previous is not None:
-            assert abs((theta_m - previous) / 100.0 - 0.001) < 1e-4 or abs((theta_m - previous) / 100.0 + 0.001) < 1e-4
-        previous = theta_m
+        if previous is not None:  # each step the path's own, +-1 mrad, the right way (no wrap shows)
+            assert abs((theta_m - previous) / 100.0 - (q - q_previous)) < 1e-4, (q, theta_m - previous)
+        previous, q_previous = theta_m, q
 
 
 def test_homing_makes_the_measured_torsion_the_true_one():

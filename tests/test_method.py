@@ -3,7 +3,8 @@ the interaction force, the intention's sign, the proposed controller in the hand
 dead zone with the intention frozen, and every controller on three joints.
 
 Cost: two calibrations (the default profile, and the profile without hysteresis), cached for the
-whole test process (tests/_method_support.py), and ~120 s of simulated sessions.
+whole test process (tests/_method_support.py), and ~120 s of simulated sessions: all marked slow
+but for the two tests on the gravity-model table (the fast loop's share, -m "not slow").
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from mrm_hil.model import nominal_geometry
 from mrm_hil.paper import make_paper_controller
 
 SEEDS = (0, 1, 2, 3, 4)
+# one xdist worker for the modules that share tests/_method_support.py's calibrations (cached per process)
+pytestmark = pytest.mark.xdist_group("calibration")
 
 
 @pytest.fixture(autouse=True)
@@ -85,6 +88,7 @@ def test_torque_estimate_with_the_true_drive_nominal_is_within_3_percent(tmp_pat
         assert not pk or max(pk) <= 2 * bound[i], (i, max(pk), bound[i])
 
 
+@pytest.mark.slow
 def test_torque_estimate_default_profile_after_calibration(handshakes):
     """Deviations (+-10 %) and 0.3 N*m hysteresis on, calibrated drive law and table: RMS error
     <= max(10 % of peak, 0.3 N*m); <= twice that in the 20 ms after each motor reversal."""
@@ -126,6 +130,7 @@ def _force_at(lg: ms.Logged, level_n: float, half_window: int = 150):
     return fh[sl].mean(axis=0), fe[sl].mean(axis=0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("pose", ["start", "pose2"])
 @pytest.mark.parametrize("direction", [(1.0, 0.0), (0.0, 1.0)], ids=["x", "y"])
 def test_constant_force_recovered_within_10_percent(monkeypatch, tmp_path, pose, direction):
@@ -144,6 +149,7 @@ def test_constant_force_recovered_within_10_percent(monkeypatch, tmp_path, pose,
         assert err <= 0.10 * np.linalg.norm(f_true), (level, f_true, f_est)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("direction", [(1.0, 0.0), (0.0, 1.0)], ids=["x", "y"])
 def test_constant_force_with_hysteresis_on(monkeypatch, tmp_path, direction, default_table):
     """The default profile (0.3 N*m hysteresis): the estimate lags a monotonic load by about the
@@ -159,6 +165,7 @@ def test_constant_force_with_hysteresis_on(monkeypatch, tmp_path, direction, def
 # ============================================================================ intention sign
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("direction", [(1.0, 0.0), (0.0, 1.0)], ids=["+x", "+y"])
 def test_steady_push_moves_the_intention_along_the_push(monkeypatch, tmp_path, direction, default_table):
     """A push along +x (+y) moves z_Hd_hat along +x (+y): the sign-corrected update law."""
@@ -181,6 +188,7 @@ def test_steady_push_moves_the_intention_along_the_push(monkeypatch, tmp_path, d
     assert z[-1] @ u > 0.5 * along[-1]
 
 
+@pytest.mark.slow
 def test_frozen_intention_yields_to_a_push_above_the_band(monkeypatch, tmp_path, default_table):
     """alpha = 0 (intention frozen at the start) and a push that would reach 16 N: the force
     dead-zone term e_tau = J^T (f_d - f) moves the hand along the push and brings the force back
@@ -215,6 +223,7 @@ def test_frozen_intention_yields_to_a_push_above_the_band(monkeypatch, tmp_path,
 # ============================================================================ the controller
 
 
+@pytest.mark.slow
 def test_proposed_keeps_the_force_in_the_safe_band_for_five_seeds(handshakes):
     """After the 1 s ramp-in the true |f_h| stays <= F_safe for >= 99 % of the time, every seed."""
     for seed, (_, m, p) in handshakes.items():
@@ -222,6 +231,7 @@ def test_proposed_keeps_the_force_in_the_safe_band_for_five_seeds(handshakes):
         assert m["force_above_safe_share"] <= 0.01, (seed, m["force_above_safe_share"], m["force_peak_n"])
 
 
+@pytest.mark.slow
 def test_proposed_tracking_error_does_not_grow_over_20_s(handshakes):
     lg, _, p = handshakes[0]
     e = lg.c("q_rad") - lg.c("q_hat_rad")
@@ -231,7 +241,8 @@ def test_proposed_tracking_error_does_not_grow_over_20_s(handshakes):
     assert np.all(ms.rms(e[late]) <= 1.2 * ms.rms(e[early])), (ms.rms(e[late]), ms.rms(e[early]))
 
 
-@pytest.mark.parametrize("name", ["proposed", "drc", "dismc"])
+@pytest.mark.parametrize("name", ["proposed", pytest.param("drc", marks=pytest.mark.slow),
+                                  pytest.param("dismc", marks=pytest.mark.slow)])
 def test_every_controller_runs_three_joints_without_instability(tmp_path, name):
     """mrm3 (shoulder, elbow, wrist; task space x, y, phi), gravity-model table: the handshake runs
     to its end, the tracking error stays bounded and does not grow, the force stays bounded."""

@@ -46,6 +46,7 @@ _HEADLESS = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_standard_figures_are_written_without_a_display(session_log, tmp_path):
     # no display, and a GUI backend asked for that is not even installed: Agg canvases need neither
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
@@ -84,6 +85,7 @@ def test_a_figure_with_nothing_to_draw_is_not_written(session_log, tmp_path):
     assert any(n.startswith("torque.png skipped") for n in r.notes)
 
 
+@pytest.mark.slow
 def test_fields_over_time_one_file_or_one_per_field(session_log, tmp_path):
     r = plot_fields(session_log, ["q_rad", "/truth.f_h_n[1]", "state"], tmp_path)
     assert len(r.files) == 1 and r.files[0].name.startswith("fields-cycle_q_rad0-cycle_q_rad1-truth_f_h_n1")
@@ -120,7 +122,9 @@ def test_cli_plot(session_log, tmp_path):
 def test_bad_arguments_are_one_line_errors(session_log, tmp_path, args, code, text):
     result = runner.invoke(app, ["plot", str(session_log), "--out", str(tmp_path), *args])
     assert result.exit_code == code, result.output
-    assert text in result.output and "Traceback" not in result.output
+    assert text in result.output
+    # an error the CLI reports, not an exception escaping it (the runner catches those: no traceback in the output)
+    assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
     assert len(result.output.strip().splitlines()) == 1
     assert not any(tmp_path.iterdir())
 
@@ -133,4 +137,5 @@ def test_unreadable_logs_exit_5(tmp_path):
     for path in (tmp_path / "missing.mcap", junk, empty):
         result = runner.invoke(app, ["plot", str(path)])
         assert result.exit_code == 5, result.output
-        assert result.output.startswith("mrm-hil: error: ") and "Traceback" not in result.output
+        assert result.output.startswith("mrm-hil: error: ")
+        assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)

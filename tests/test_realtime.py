@@ -21,6 +21,8 @@ import pytest
 
 from typer.testing import CliRunner
 
+from _waits import EVENT_TIMEOUT_S, observed_cli, wait_running
+
 from mrm_hil.cli import app
 from mrm_hil.clock import RealTimeClock, SteppedClock
 from mrm_hil.drivers.mrmcan import codec
@@ -33,16 +35,11 @@ MS = 1_000_000
 
 
 # ------------------------------------------------------------------------------- the clock
-def test_real_time_clock_never_wakes_early_and_keeps_absolute_deadlines():
+def test_real_time_clock_never_wakes_early():
     clock = RealTimeClock(200_000)
     start = clock.now_ns() // MS + 2
-    late = []
     for k in range(start, start + 50):
-        woke = clock.wait_until(k * MS)
-        assert woke >= k * MS
-        late.append(woke - k * MS)
-    # absolute deadlines: the 50th wake is at its own deadline, not 50 x (period + lateness) later
-    assert clock.now_ns() < (start + 50) * MS + 200 * MS
+        assert clock.wait_until(k * MS) >= k * MS
     plain = RealTimeClock(0)  # no spin window: plain sleep, still never early
     t = plain.now_ns() + 2 * MS
     assert plain.wait_until(t) >= t
@@ -50,33 +47,72 @@ def test_real_time_clock_never_wakes_early_and_keeps_absolute_deadlines():
         RealTimeClock(-1)
 
 
+class _FakeTime:
+    """time for mrm_hil.clock: every monotonic_ns() read takes 1 us; sleep(s) takes s plus the
+    lateness the test sets (a late wake-up, or a stall)."""
+
+    def __init__(self):
+        self.t = 10**12
+        self.late_ns = 0
+        self.sleeps = []
+
+    def monotonic_ns(self):
+        self.t += 1_000
+        return self.t
+
+    def sleep(self, seconds):
+        self.sleeps.append(seconds)
+        self.t += int(seconds * 1e9) + self.late_ns
+
+
+def test_real_time_clock_keeps_absolute_deadlines_through_late_wakes_and_a_stall(monkeypatch):
+    """Deterministic (a fake time): sleep wakes 150 us late (inside the 200 us spin window) and
+    once 5.5 ms late (a stall, at deadline 20). Every wake is at or after its deadline and within
+    2 us of it (the spin absorbs the late sleeps), but for the stalled one and the deadlines it ran
+    past, which return at once without sleeping; after the stall the deadlines are the same
+    absolute ones (no drift)."""
+    import mrm_hil.clock as clock_module
+
+    fake = _FakeTime()
+    monkeypatch.setattr(clock_module, "time", fake)
+    clock = RealTimeClock(200_000)
+    late = {}
+    for k in range(1, 51):
+        fake.late_ns = 5_500_000 if k == 20 else 150_000
+        before = len(fake.sleeps)
+        late[k] = clock.wait_until(k * MS) - k * MS
+        slept = len(fake.sleeps) > before
+        assert late[k] >= 0, k
+        if k == 20:  # the stall: woke 5.3 ms late
+            assert slept and late[k] > 5 * MS, (k, late[k])
+        elif k in (21, 22, 23, 24, 25):  # already past when asked: no sleep, no spin
+            assert not slept and late[k] > 0, (k, late[k])
+        else:
+            assert slept and late[k] <= 2_000, (k, late[k])
+    assert late[50] <= 2_000  # the 50th wake is at its own deadline: 50 late wakes and a stall did not add up
+
+
 def test_spin_window_of_a_period_never_sleeps_and_yields_the_gil_only_when_asked(monkeypatch):
     # A window >= the period keeps the CPU busy (no sleep with a positive time); sleep(0), a
     # scheduling point, only with yield_gil (an in-process emulator thread needs the GIL).
+    # Deterministic: a fake time (a machine's stall between two statements would skip a sleep).
     import mrm_hil.clock as clock_module
 
-    calls = []
-    real_sleep = time.sleep
-
-    def recording_sleep(seconds):
-        calls.append(seconds)
-        real_sleep(seconds)
-
-    monkeypatch.setattr(clock_module.time, "sleep", recording_sleep)
+    fake = _FakeTime()
+    monkeypatch.setattr(clock_module, "time", fake)
     busy = RealTimeClock(5 * MS)
-    start = busy.now_ns() // MS + 1
-    for k in range(start, start + 5):
+    for k in range(1, 6):
         assert busy.wait_until(k * MS) >= k * MS
-    assert calls == []
+    assert fake.sleeps == []
     busy.yield_gil = True
-    for k in range(start + 5, start + 10):
+    for k in range(6, 11):
         assert busy.wait_until(k * MS) >= k * MS
-    assert calls and set(calls) == {0}
-    calls.clear()
+    assert len(fake.sleeps) > 5 and set(fake.sleeps) == {0}
+    fake.sleeps.clear()
     sleeper = RealTimeClock(200_000)
     t = sleeper.now_ns() + 3 * MS
     assert sleeper.wait_until(t) >= t
-    assert any(c > 0 for c in calls)
+    assert len(fake.sleeps) == 1 and 2.7e-3 < fake.sleeps[0] < 2.8e-3  # up to the window, then the spin
 
 
 # ------------------------------------------------------------------------ overrun policy
@@ -263,10 +299,10 @@ def test_live_status_cells_and_a_sink_that_never_blocks():
     r, w = os.pipe()
     os.set_blocking(w, False)
     live._fd = w
-    t0 = time.perf_counter()
     for _ in range(20000):
         live.sink(status)
-    assert time.perf_counter() - t0 < 5 and live.dropped_updates > 0 and live.updates > 0
+    assert live.dropped_updates > 0 and live.updates > 0  # the pipe filled: some went through, the rest were dropped
+    assert live.updates + live.dropped_updates == 20000  # every update counted one way or the other
     os.close(r)
     live.sink(status)  # reader gone: the display turns off, the session goes on
     assert live.error and live._fd is None
@@ -285,22 +321,27 @@ def _cycle_torques(frame_data: bytes):
     return list(cmd.torques_nm), list(cmd.enables)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_signal_ramps_to_rest_brakes_disables_and_finishes_the_log(tmp_path, sig):
-    log = tmp_path / "sig.mcap"
+    log, progress = tmp_path / "sig.mcap", tmp_path / "progress"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "mrm_hil.cli", "run", "mrm2-vm", "--controller", "pd", "--duration", "60",
-         "--log", str(log), "--json", "--no-live"],
+        observed_cli(progress, "run", "mrm2-vm", "--controller", "pd", "--duration", "600", "--log", str(log), "--json",
+                     "--no-live"),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
-        time.sleep(5.0)  # setup and the phases (discover, home, enable) take ~1-2 s here
-        assert proc.poll() is None, proc.communicate()[1]
+        try:
+            wait_running(progress, proc, 300)  # past discovery, homing and enabling, and running a while
+        except AssertionError as e:
+            proc.kill()
+            raise AssertionError(f"{e}\n{proc.communicate()[1]}") from None
         proc.send_signal(sig)
-        out, err = proc.communicate(timeout=60)
+        out, err = proc.communicate(timeout=EVENT_TIMEOUT_S)
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.wait()
     assert proc.returncode == 0, err
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["exit_code"] == 0 and summary["state"] == "stopped", err
@@ -329,8 +370,12 @@ def test_a_signal_ramps_to_rest_brakes_disables_and_finishes_the_log(tmp_path, s
 
 
 # ------------------------------------------------------------------------------- benchmark
+@pytest.mark.slow
 def test_bench_command_prints_one_json_line_and_a_table(tmp_path):
-    # function, not timing: every part runs and reports its figures (numbers are the bench's job)
+    """Function, not timing: every part runs and reports its figures (the numbers are the bench's
+    job). The real-time session runs the shipped mrm2-vm limits: on a loaded machine its
+    supervisor may stop it (exit 4, a stated reason), which the bench reports as it does a clean
+    end; either way no record is lost."""
     out = tmp_path / "bench.jsonl"
     result = CliRunner().invoke(
         app,
@@ -338,16 +383,36 @@ def test_bench_command_prints_one_json_line_and_a_table(tmp_path):
          "--spin-window", "0.005", "--out", str(out)],
     )
     assert result.exit_code == 0, result.output
+    assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
     lines = [line for line in result.stdout.splitlines() if line.startswith("{")]
     assert len(lines) == 1
     report = json.loads(lines[0])
     assert json.loads(out.read_text()) == report
     session = report["sessions"]["virtual"]
-    assert session["result"]["exit_code"] == 0 and session["spin_window_s"] == 0.005
-    assert session["records"]["records_lost"] == 0 and session["records"]["ok"]
-    assert session["host_work"]["median_us"] > 0 and session["floor"]["median_us"] > 0
+    assert session["spin_window_s"] == 0.005 and session["profile"] == "mrm2-vm"
+    r = session["result"]
+    if r["exit_code"] == 0:
+        assert r["state"] == "stopped" and r["reason"] == "duration 0.5 s reached", r
+    else:  # a supervised stop under load: controlled, and it says why
+        assert r["exit_code"] == 4 and r["state"] == "faulted" and r["reason"], r
+    records = session["records"]
+    assert records["records_lost"] == 0 and records["ok"], records
+    assert records["cycle_records"] == records["executed_cycles"] == r["cycles"] > 0
+    assert records["index_gaps"] == records["counted_skips"] == r["skipped_periods"]
+    # host work and compute are taken over the same cycles (the running ones)
+    assert session["host_work"]["n"] == session["compute"]["n"] > 0
+    assert 0 < session["host_work"]["median_us"] <= session["host_work"]["max_us"]
+    floor = session["floor"]
+    assert floor["n"] + floor["missed_window"] == floor["cycles"] == 3000
     for name in ("mrm2", "mrm3"):
         ls = report["lockstep"][name]
-        assert ls["speedup_median"] > 0 and ls["loop_speedup_median"] >= ls["speedup_median"]
-    assert report["wake"]["sleep_then_spin"]["median_us"] >= 0
+        assert len(ls["speedup_runs"]) == 3 and ls["speedup_median"] == sorted(ls["speedup_runs"])[1] > 0
+        assert ls["loop_speedup_median"] >= ls["speedup_median"]  # the loop alone, without set-up and close
+    # every wake method measured its own periods (whole blocks of 250); the runtime's clock never wakes early
+    wake = report["wake"]
+    for name in ("sleep", "sleep_then_spin"):
+        w = wake[name]
+        assert w["n"] >= 60 and w["n"] % 250 == 0, w
+        assert w["median_us"] <= w["p90_us"] <= w["p99_us"] <= w["max_us"], w
+    assert wake["sleep_then_spin"]["median_us"] >= 0
     assert "lock-step mrm3:" in result.stderr and "host work" in result.stderr

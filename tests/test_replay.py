@@ -155,7 +155,9 @@ def test_cli_replay_exit_codes_and_json(lockstep_log):
 def test_bad_overrides_are_one_line_errors(lockstep_log, args, code, text):
     result = runner.invoke(app, ["replay", str(lockstep_log), *args])
     assert result.exit_code == code, result.output
-    assert text in result.output and "Traceback" not in result.output
+    assert text in result.output
+    # an error the CLI reports, not an exception escaping it (the runner catches those: no traceback in the output)
+    assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
     assert len(result.output.strip().splitlines()) == 1
 
 
@@ -165,7 +167,8 @@ def test_unreadable_logs_exit_5(tmp_path):
     for path in (tmp_path / "missing.mcap", junk):
         result = runner.invoke(app, ["replay", str(path)])
         assert result.exit_code == 5, result.output
-        assert "Traceback" not in result.output and len(result.output.strip().splitlines()) == 1
+        assert len(result.output.strip().splitlines()) == 1
+        assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
 
 
 def test_a_log_without_cycles_cannot_be_replayed(tmp_path):

@@ -79,6 +79,7 @@ def test_runtime_refuses_a_profile_above_full_bus_load_and_warns_above_70_percen
     assert any("above 70 %" in w for w in warnings)
 
 
+@pytest.mark.slow
 def test_a_loop_blackout_re_anchors_the_controller_instead_of_yanking_the_arm_back(tmp_path, channel):
     """Skipped periods (a stalled host) while the human moves the arm: afterwards the proposed
     controller continues from where the arm is (Controller.resync), instead of pulling it back to
@@ -113,6 +114,7 @@ def test_a_loop_blackout_re_anchors_the_controller_instead_of_yanking_the_arm_ba
     assert worst[0.0] > 0.05, worst  # the case the resync exists for
 
 
+@pytest.mark.slow
 def test_the_proposed_controller_stays_stable_when_a_third_of_the_periods_are_skipped(mrm2, tmp_path, channel):
     """A loaded host skips single periods at random (ros2_control's policy). The controller is
     told the time that passed (ControlInput.dt_s) and its filters step over it. Measured before
@@ -141,6 +143,7 @@ def test_the_proposed_controller_stays_stable_when_a_third_of_the_periods_are_sk
     assert float(np.sqrt(np.mean(err[1000:] ** 2))) < 2e-3
 
 
+@pytest.mark.slow
 def test_a_feedback_blackout_holds_the_command_instead_of_winding_the_controller_up(tmp_path, channel):
     """No new sample of any joint for 40 ms, three times (lost answers: a bus or module stall).
     The controller does not step on the samples it has seen; the last command goes out again and it
@@ -162,6 +165,7 @@ def test_a_feedback_blackout_holds_the_command_instead_of_winding_the_controller
     assert float(np.nanmax(np.abs(err))) < 0.01
 
 
+@pytest.mark.slow
 def test_lockstep_freezes_the_collector_only_for_its_loop(mrm2, channel):
     import gc
 

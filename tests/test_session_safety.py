@@ -513,3 +513,32 @@ def test_sigint_during_calibrate_exits_0_and_writes_no_table(tmp_path, monkeypat
     assert result.exit_code == 0, result.output
     assert "stop requested (SIGINT)" in result.output and "no table written" in result.output
     assert not table.exists()
+
+
+def test_a_backlog_whose_counter_comes_round_is_not_a_second_sender(mrm2, tmp_path, channel):
+    """A module (or an emulator) that stalled for 16 periods answers every command it missed, in
+    order: the answers to commands k and k + 16 both echo counter c, with the 15 other counters'
+    answers between them. That is one sender: the later same-counter answer is only counted."""
+    profile = mrm2.with_overrides(bus={"channel": channel})
+    holder = {}
+
+    def backlog(k):
+        s = holder["s"]
+        base = (s._cmd_counter + 1) % 16  # the counter of the command this cycle sends
+        frames = [_feedback_like(s, 0, counter=(base + j) % 16) for j in range(16)]
+        # the answer to the command 16 back (counter base, other data), then the 15 after it,
+        # then (from the real module) the answer to this cycle's command, also counter base
+        frames[0] = _feedback_like(s, 0, link_offset_counts=3, counter=base)
+        for f in frames:
+            holder["intruder"].send(f)
+
+    session = Session(profile, SessionOptions(controller="pd", duration_s=0.8, lockstep=True, log_path=tmp_path / "b.mcap"),
+                      core_hook=_at(AT_K, backlog))
+    holder["s"] = session
+    holder["intruder"] = Intruder(channel, session.clock.now_ns)
+    try:
+        result = session.run()
+    finally:
+        holder["intruder"].close()
+    assert result.exit_code == 0 and "duration" in result.reason, result.reason
+    assert result.stats["frames_rejected"][0] >= 16  # the backlog, counted

@@ -164,6 +164,7 @@ def test_literal_link_side_velocity_feedback_is_unstable(kappa):
     assert not bad.stable
 
 
+@pytest.mark.slow
 def test_full_torque_feedforward_has_less_margin_than_half():
     half = stability_report(proposed(kappa=0.5), POSES)
     full = stability_report(proposed(kappa=1.0), POSES)

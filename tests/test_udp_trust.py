@@ -2,7 +2,7 @@
 to the group and joined on loopback only, sends never leave the host, a unicast datagram to the
 port is refused, and opening the bus to the LAN is an explicit choice that the session warns about.
 
-Loopback only, group 239.74.163.42, ports 47740-47749 (no other test uses them). Nothing here opens
+Loopback only, group 239.74.163.42 and a free port per test (the udp_port fixture). Nothing here opens
 a LAN-scope socket (it would join the group on the LAN interface): the @lan tests replace python-can's
 bus with a virtual one and check what would have been opened.
 """
@@ -19,6 +19,8 @@ from pathlib import Path
 import can
 import pytest
 from can.interfaces.udp_multicast.utils import pack_message
+
+from _waits import EVENT_TIMEOUT_S
 
 from mrm_hil.config import load_profile
 from mrm_hil.errors import BusError, ConfigError
@@ -69,26 +71,28 @@ def _igmp_devices(group: str) -> set[str]:
 
 # ------------------------------------------------------------------------- the loopback socket
 @linux_only
-def test_the_socket_is_bound_to_the_group_and_joined_on_loopback_only():
-    port = 47740
-    with Transport("udp_multicast", f"{GROUP}:{port}", 1_000_000, clock) as t:
+def test_the_socket_is_bound_to_the_group_and_joined_on_loopback_only(udp_port):
+    port = udp_port
+    # a group of this test's own (from its port): no other test, worker or run is a member of it
+    group = f"239.75.{port >> 8}.{port & 0xFF}"
+    with Transport("udp_multicast", f"{group}:{port}", 1_000_000, clock) as t:
         assert t.warnings == []
         assert isinstance(t.bus, LoopbackUdpMulticastBus)
         sock = t.bus.udp_socket
         # bound to the group, not 0.0.0.0: only datagrams addressed to the group reach it
-        assert sock.getsockname() == (GROUP, port)
+        assert sock.getsockname() == (group, port)
         ip = socket.IPPROTO_IP
         assert sock.getsockopt(ip, socket.IP_MULTICAST_TTL) == 0  # never put on a device
         assert sock.getsockopt(ip, socket.IP_MULTICAST_LOOP) == 1  # the local copy is the session path
         assert socket.inet_ntoa(sock.getsockopt(ip, socket.IP_MULTICAST_IF, 4)) == LOOPBACK
         assert sock.getsockopt(ip, IP_MULTICAST_ALL) == 0  # another socket's membership opens nothing
         assert sock.getsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS) == 1  # kernel receive times, as before
-        assert _igmp_devices(GROUP) == {"lo"}
-    assert _igmp_devices(GROUP) == set()  # closed: the membership is gone
+        assert _igmp_devices(group) == {"lo"}
+    assert _igmp_devices(group) == set()  # closed: the membership is gone
 
 
-def test_a_datagram_to_the_group_from_another_loopback_socket_is_a_frame():
-    port = 47741
+def test_a_datagram_to_the_group_from_another_loopback_socket_is_a_frame(udp_port):
+    port = udp_port
     ch = f"{GROUP}:{port}"
     with Transport("udp_multicast", ch, 1_000_000, clock, receive_ids=[0x101]) as host, \
             Transport("udp_multicast", ch, 1_000_000, clock, receive_ids=[0x080]) as node:
@@ -108,18 +112,18 @@ def test_a_datagram_to_the_group_from_another_loopback_socket_is_a_frame():
         assert frame is not None and frame.arbitration_id == 0x080 and frame.data == b"\x04"
 
 
-def test_a_unicast_datagram_to_the_port_is_refused():
+def test_a_unicast_datagram_to_the_port_is_refused(udp_port):
     """python-can's own socket is bound to 0.0.0.0 and takes unicast to the port as frames (error
     frames included). Bound to the group, no socket here takes 127.0.0.1:port: the kernel answers
     port unreachable, which a connected UDP sender sees as ECONNREFUSED on its next call."""
-    port = 47742
+    port = udp_port
     with Transport("udp_multicast", f"{GROUP}:{port}", 1_000_000, clock) as t:
         u = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         u.connect((LOOPBACK, port))
         try:
             u.send(_datagram(0x040, bytes(8), error=True))  # a bus-off error frame
             refused = False
-            deadline = time.monotonic() + 1.0
+            deadline = time.monotonic() + 10.0  # the kernel's answer is immediate; generous for a loaded machine
             while not refused and time.monotonic() < deadline:
                 time.sleep(0.01)
                 try:
@@ -136,18 +140,18 @@ def test_a_unicast_datagram_to_the_port_is_refused():
     wide = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     u = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        wide.bind(("", 47747))
-        wide.settimeout(1.0)
-        u.sendto(_datagram(0x040, bytes(8), error=True), (LOOPBACK, 47747))
+        wide.bind(("", port))
+        wide.settimeout(EVENT_TIMEOUT_S)
+        u.sendto(_datagram(0x040, bytes(8), error=True), (LOOPBACK, port))
         assert wide.recv(4096) == _datagram(0x040, bytes(8), error=True)
     finally:
         wide.close()
         u.close()
 
 
-def test_sessions_on_another_group_of_the_same_port_do_not_hear_each_other():
+def test_sessions_on_another_group_of_the_same_port_do_not_hear_each_other(udp_port):
     # bound to its group (and IP_MULTICAST_ALL off): the port alone no longer joins two sessions
-    port = 47743
+    port = udp_port
     with Transport("udp_multicast", f"{GROUP}:{port}", 1_000_000, clock) as a, \
             Transport("udp_multicast", f"239.74.163.43:{port}", 1_000_000, clock) as b:
         a.send(0x101, b"\x01")

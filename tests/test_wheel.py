@@ -42,3 +42,28 @@ def test_wheel_installs_and_runs_from_outside_the_checkout(tmp_path):
     assert run.returncode == 0, run.stdout + run.stderr
     logs = list((outside / "logs").glob("mrm2-pd-*.mcap"))
     assert len(logs) == 1
+
+
+def test_the_package_data_a_wheel_carries_is_in_the_tree():
+    """What the wheel test installs, checked without building one: every package the setuptools
+    configuration names has its folder, and the data files it ships (the DBC, the protocol notes,
+    the shipped profiles) exist where its package-data patterns look."""
+    import tomllib
+
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    dirs = config["package-dir"]
+
+    def folder(package: str) -> Path:
+        for prefix in sorted(dirs, key=len, reverse=True):  # the longest mapped prefix wins
+            if package == prefix or package.startswith(prefix + "."):
+                rest = package[len(prefix):].lstrip(".")
+                return ROOT / dirs[prefix] / Path(*rest.split(".")) if rest else ROOT / dirs[prefix]
+        return ROOT / Path(*package.split("."))
+
+    for package in config["packages"]:
+        assert (folder(package) / "__init__.py").is_file(), package
+    for package, patterns in config["package-data"].items():
+        for pattern in patterns:
+            assert list(folder(package).glob(pattern)), (package, pattern)
+    assert (folder("mrm_hil.drivers.mrmcan") / "mrmcan.dbc").is_file()
+    assert {p.stem for p in folder("mrm_hil.profiles").glob("*.toml")} >= {"mrm2", "mrm3", "mrm2-vm"}

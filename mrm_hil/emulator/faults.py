@@ -6,9 +6,11 @@ Keys: at (s, session time the fault starts), joint (1-based), count (frames or c
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import Enum
 
+from mrm_hil.drivers.mrmcan.codec import FaultCode
 from mrm_hil.errors import ConfigError
 
 
@@ -28,6 +30,8 @@ class FaultKind(str, Enum):
 
 
 _KEYS = {"at": float, "joint": int, "count": int, "duration": float, "rate": float, "code": int, "size": float}
+# what a module can report (STATUS.fault_code), NONE being no fault
+_INJECTABLE_CODES = tuple(c for c in FaultCode if c is not FaultCode.NONE)
 
 
 @dataclass(frozen=True)
@@ -64,10 +68,15 @@ def parse_fault(text: str) -> FaultSpec:
             value = _KEYS[key](raw)
         except ValueError:
             raise ConfigError(f"--fault {text!r}: {key} must be a {_KEYS[key].__name__}, got {raw!r}") from None
-        if key in ("at", "duration", "rate", "size") and not value >= 0:
-            raise ConfigError(f"--fault {text!r}: {key} must be >= 0, got {raw!r}")
+        # inf would never end (duration), babble an infinite flood (rate) or jump an encoder by
+        # an infinite angle (size): every time and size is a finite number
+        if key in ("at", "duration", "rate", "size") and not (math.isfinite(value) and value >= 0):
+            raise ConfigError(f"--fault {text!r}: {key} must be a finite number >= 0, got {raw!r}")
         if key in ("joint", "count") and value < 1:
             raise ConfigError(f"--fault {text!r}: {key} must be >= 1, got {raw!r}")
+        if key == "code" and value not in _INJECTABLE_CODES:
+            known = ", ".join(f"{c.value} ({c.name})" for c in _INJECTABLE_CODES)
+            raise ConfigError(f"--fault {text!r}: code must be a module fault code of the protocol: {known}; got {raw!r}")
         values[{"at": "at_s", "duration": "duration_s", "rate": "rate_hz", "size": "size_rad"}.get(key, key)] = value
     if kind is FaultKind.never_appear:
         values.setdefault("at_s", 0.0)

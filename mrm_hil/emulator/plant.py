@@ -755,8 +755,9 @@ class Plant:
         for i in range(n):
             d = params.drive[i]
             tau_f = tau_g[i] - tau_h[i]
-            if abs(tau_f) >= params.drive_torque_cap_nm[i]:
-                raise ValueError(f"joint {i}: static torque {tau_f:.1f} N·m exceeds the drive's torque cap")
+            problem = static_torque_problem(params, i, tau_f)
+            if problem:
+                raise ValueError(f"joint {i}: {problem}")
             dth = compliance.torsion_from_torque(d, tau_f)
             # theta_m/gamma - q + e(theta_m) = dth: a contraction (|de/dtheta_m| * gamma << 1).
             th = d.gear_ratio * (q0[i] + dth)
@@ -977,3 +978,224 @@ class Plant:
             if values is not None:
                 self._x[offset : offset + n] = np.asarray(values, dtype=np.float64)
         self._evaluate()
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation: can the plant start, and do its sub-steps stay bounded (config.Profile asks)
+
+
+def static_torque_problem(params: PlantParams, i: int, tau_f_nm: float) -> str | None:
+    """Why joint i's drive cannot carry tau_f_nm at rest (beyond the torque cap the law is only a
+    fault's linear continuation, see the module doc), or None."""
+    cap = params.drive_torque_cap_nm[i]
+    if abs(tau_f_nm) < cap:
+        return None
+    return f"static torque {tau_f_nm:.1f} N·m exceeds the drive's torque cap ({cap:g} N·m)"
+
+
+def rk4_amplification(z):
+    """|R(z)| of classical RK4, R(z) = 1 + z + z^2/2 + z^3/6 + z^4/24: a linear mode lambda stays
+    bounded over sub-steps of h exactly when |R(h lambda)| <= 1 (1 on the boundary: a rigid-body
+    mode, lambda = 0)."""
+    z = np.asarray(z)
+    return np.abs(1.0 + z * (1.0 + z / 2.0 * (1.0 + z / 3.0 * (1.0 + z / 4.0))))
+
+
+#: |R(h lambda)| up to which a mode counts as bounded: rigid-body modes sit on 1 exactly, their
+#: computed eigenvalues ~1e-12 off zero
+_RK4_BOUNDED = 1.0 + 1e-9
+
+
+@dataclass(frozen=True)
+class IntegrationCheck:
+    """The least stable linear mode found (see integration_check)."""
+
+    amplification: float  # |R(h lambda)| per sub-step; > 1: grows without bound
+    joint: int  # the joint whose drive twists most in that mode
+    frequency_hz: float  # |lambda| / 2 pi
+    h_lambda: float  # |h lambda|
+    q_rad: tuple  # the pose
+    drive_torque_nm: tuple  # drive torque of each joint (its stiffness there)
+
+    @property
+    def bounded(self) -> bool:
+        return self.amplification <= _RK4_BOUNDED
+
+
+def integration_check(params: PlantParams, poses, drive_torques_nm, human_n_per_m: float = 0.0,
+                      human_ns_per_m: float = 0.0) -> IntegrationCheck:
+    """The plant linearized about rest at each pose, with each drive at its stiffness at each row of
+    drive_torques_nm (one torque per joint), and the RK4 amplification of its modes at the
+    sub-step params.substep_s; the worst case.
+
+    Linear model in (q, theta_m): the kinetic energy of the links and rotors (rotor i turns at
+    theta_m_d_i + (S q_d)_i, as _rhs), the drive springs k_i (torsion theta_m_i/gamma_i - q_i) with
+    the structural damping, link viscous friction, the rotors' viscous friction b_i/gamma_i and the
+    human's limb impedance at the hand (J^T G_H J, J^T C_H J). Left out as they cannot make a
+    sub-step diverge: gravity (slow, and where it destabilizes the arm really falls), Coulomb and
+    Stribeck friction (mode held per sub-step, stick relaxation checked by PlantParams), the
+    hysteresis (moved exactly, not by RK4), the kinematic error (a forcing).
+    """
+    n = params.n
+    geom = params.geometry
+    h = params.substep_s
+    im = np.asarray(params.motor_inertia_kgm2, dtype=float)
+    s = np.tril(np.ones((n, n)), -1)
+    gammas = np.array([d.gear_ratio for d in params.drive])
+    torsion = np.zeros((n, 2 * n))  # d(torsion_i)/d(q, theta_m)
+    torsion[np.arange(n), np.arange(n)] = -1.0
+    torsion[np.arange(n), n + np.arange(n)] = 1.0 / gammas
+    damping = np.diag(np.concatenate([np.asarray(params.link_viscous_nms_per_rad, float),
+                                      np.asarray(params.friction_b_nms_per_rad, float) / gammas]))
+    damping += torsion.T @ np.diag(np.asarray(params.structural_damping_nms_per_rad, float)) @ torsion
+    rows = [np.asarray(r, dtype=float) for r in drive_torques_nm]
+    stiffness_rows = [np.array([1.0 / compliance.torsion_torque_derivative(params.drive[i], min(abs(t[i]), cap))
+                                for i, cap in enumerate(params.drive_torque_cap_nm)]) for t in rows]
+    systems, cases = [], []
+    with np.errstate(all="ignore"):
+        for q in poses:
+            q = tuple(float(v) for v in q)
+            m = np.array(kinematics.mass_matrix(geom, q))
+            jac = np.array(kinematics.jacobian(geom, q))[:2]
+            mass = np.block([[m + s.T @ np.diag(im) @ s, s.T @ np.diag(im)], [np.diag(im) @ s, np.diag(im)]])
+            human_k = np.zeros((2 * n, 2 * n))
+            human_c = np.zeros((2 * n, 2 * n))
+            human_k[:n, :n] = human_n_per_m * jac.T @ jac
+            human_c[:n, :n] = human_ns_per_m * jac.T @ jac
+            try:
+                inverse = np.linalg.inv(mass)
+            except np.linalg.LinAlgError:
+                inverse = np.full_like(mass, np.inf)
+            for t, k in zip(rows, stiffness_rows):
+                stiff = torsion.T @ np.diag(k) @ torsion + human_k
+                a = np.zeros((4 * n, 4 * n))
+                a[: 2 * n, 2 * n:] = np.eye(2 * n)
+                a[2 * n:, : 2 * n] = -inverse @ stiff
+                a[2 * n:, 2 * n:] = -inverse @ (damping + human_c)
+                systems.append(a)
+                cases.append((q, tuple(float(v) for v in t), k))
+        stack = np.array(systems)
+        finite = np.isfinite(stack).all(axis=(1, 2))
+        stack[~finite] = 0.0
+        lam, vec = np.linalg.eig(stack)
+        gain = rk4_amplification(h * lam)
+        gain[~finite] = np.inf
+    worst = np.unravel_index(int(np.argmax(np.where(np.isfinite(gain), gain, np.inf))), gain.shape)
+    c, mode = int(worst[0]), int(worst[1])
+    q, t, k = cases[c]
+    v = vec[c][: 2 * n, mode]
+    twist = np.abs(torsion @ v) * np.sqrt(k)  # the drive that stores most of the mode's energy
+    joint = int(np.argmax(twist)) if finite[c] else 0
+    return IntegrationCheck(float(gain[worst]), joint, float(abs(lam[worst]) / (2 * math.pi)),
+                            float(abs(h * lam[worst])), q, t)
+
+
+def profile_plant_problem(profile) -> str | None:
+    """Why the emulated arm of a profile (config.Profile) cannot be integrated, as "field: reason",
+    or None. Checked with the stiffest drives the profile's deviations allow (the truth is drawn
+    within +-emulator.drive_deviation_rel of nominal, all four law parameters stiffen the drive)
+    so that no emulator.seed decides, at the poses the joint limits span (start pose, limits,
+    middle, 0 and pi where inside) and with the drives from rest up to the largest torque a drive
+    carries for more than a moment: its link's load, gravity (all outboard mass at the joint's
+    reach) plus the largest hand force the supervision lets stand (safety.force_hard_limit_n) at
+    that reach, and never more than the motor holds (gear_ratio * torque_limit_nm; a larger load
+    backdrives it). Beyond that a drive twists only for moments (a brake catching a swinging
+    link), and such a transient through a stiffer range decays as the stiffness falls with the
+    torque: measured, drives twisted far beyond it and let go stay finite."""
+    try:
+        with np.errstate(all="ignore"):  # an overflow is reported below, as a value, not warned about
+            return _plant_problem(profile)
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError) as e:  # values too extreme to even build it
+        return f"emulator: the emulated arm cannot be built from these values: {e}"
+
+
+def _plant_problem(profile) -> str | None:
+    from dataclasses import replace as _replace
+
+    from mrm_hil.emulator.build import true_plant_params
+
+    params = true_plant_params(profile)
+    n = params.n
+    q0 = tuple(profile.arm.start_pose_rad)
+    gravity = kinematics.gravity_torque(params.geometry, q0)
+    for i, j in enumerate(profile.joints):
+        problem = static_torque_problem(params, i, gravity[i])
+        if problem:
+            return (f"arm: the emulated arm cannot hang at start_pose_rad: joint {j.name}'s {problem} "
+                    f"(link_length_m {list(profile.arm.link_length_m)}, link_mass_kg {list(profile.arm.link_mass_kg)})")
+    r = profile.emulator.drive_deviation_rel
+    stiffest = tuple(_stiffened_drive(j, 1.0 + r) for j in profile.joints)
+    rf = profile.emulator.friction_deviation_rel
+    params = _replace(params, drive=stiffest,
+                      friction_b_nms_per_rad=tuple(j.friction.viscous_nm_s_per_rad * (1 + rf) for j in profile.joints))
+    poses = _poses(profile)
+    human = profile.human
+    g_h = human.stiffness_n_per_m * (1 + human.impedance_variation_rel) if human.present else 0.0
+    c_h = human.damping_ns_per_m * (1 + human.impedance_variation_rel) if human.present else 0.0
+
+    geom = params.geometry
+    g_norm = math.hypot(*geom.gravity_mps2)
+    load = []
+    for i in range(n):
+        reach = sum(geom.link_length_m[i:])
+        outboard = sum(geom.link_mass_kg[i:]) + sum(geom.tip_mass_kg[i:])
+        load.append(reach * (g_norm * outboard + profile.safety.force_hard_limit_n))
+
+    def check(gear_ratios) -> IntegrationCheck:
+        p = _replace(params, drive=tuple(_replace(d, gear_ratio=g) for d, g in zip(params.drive, gear_ratios)))
+        top = [min(g * j.torque_limit_nm, w) for g, j, w in zip(gear_ratios, profile.joints, load)]
+        rows = [[f * t for t in top] for f in (0.0, 0.25, 0.5, 0.75, 1.0)]
+        return integration_check(p, poses, rows, g_h, c_h)
+
+    gears = [j.gear_ratio for j in profile.joints]
+    result = check(gears)
+    if result.bounded:
+        return None
+    i = result.joint
+    j = profile.joints[i]
+    why = (f"the emulated drive diverges: its fastest mode ({result.frequency_hz:.3g} Hz, at a drive torque of "
+           f"{result.drive_torque_nm[i]:.3g} N·m) grows {result.amplification:.3g}x per RK4 sub-step of "
+           f"emulator.substep_s = {params.substep_s:g} s (|h lambda| {result.h_lambda:.3g})")
+    least = _least_gear_ratio(check, gears)
+    if least is not None and least > j.gear_ratio:
+        return (f"joints.{i}.gear_ratio: {j.gear_ratio:g} is too low for joint {j.name}: {why}; "
+                f"gear ratios >= {least:.3g} integrate (or a shorter emulator.substep_s)")
+    return (f"joints.{i}: joint {j.name}: {why}: shorten emulator.substep_s or change the values that make the "
+            f"mode fast (motor_inertia_kg_m2, drive stiffness, damping, the link's length and mass, the human's impedance)")
+
+
+def _stiffened_drive(joint, factor: float) -> DriveParams:
+    d = joint.drive
+    return DriveParams(joint.gear_ratio, d.k_f0_nm_per_rad * factor, d.c_f_per_nm * factor,
+                       d.k_w0_nm_per_rad * factor, d.c_w_per_nm * factor)
+
+
+def _poses(profile) -> list[tuple]:
+    # M(q) depends on q_2..q_n only, and J^T J of an isotropic impedance too: q_1 stays at the start
+    candidates = [[profile.arm.start_pose_rad[0]]]
+    for q0, j in zip(profile.arm.start_pose_rad[1:], profile.joints[1:]):
+        lo, hi = j.position_min_rad, j.position_max_rad
+        inside = [v for v in (0.0, math.pi, -math.pi) if lo < v < hi]
+        candidates.append(sorted({q0, lo, hi, 0.5 * (lo + hi), *inside}))
+    poses = [()]
+    for values in candidates:
+        poses = [p + (v,) for p in poses for v in values]
+    return poses
+
+
+def _least_gear_ratio(check, gears, top: float = 1000.0) -> float | None:
+    """The smallest gear ratio from which check() is bounded when every joint's is at least that
+    (the larger ones as given), to ~1 %, if raising them helps at all (up to `top`)."""
+    def bounded(g: float) -> bool:
+        return check([max(g, v) for v in gears]).bounded
+
+    lo = min(gears)
+    hi = lo
+    while not bounded(hi):
+        lo, hi = hi, hi * 2.0
+        if hi > top:
+            return None
+    while hi - lo > 0.01 * hi:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if bounded(mid) else (mid, hi)
+    return hi

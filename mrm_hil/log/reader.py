@@ -3,9 +3,14 @@
 ``open_log(path)`` scans the file once, record by record, as a stream: it checks every chunk
 (decompression and CRC), counts messages, and collects metadata, attachments, schemas and
 channels. A file whose writer was killed, or that was cut, is read up to its last complete
-chunk; ``.finished`` says whether the footer and summary are there (and nothing was damaged),
-``.damage`` says where reading stopped and why. Messages are decoded with the schemas stored in
-the file (FileDescriptorSet), not with this package's record definitions, so older logs read.
+chunk. Where the stream stops at a damaged record and the file still has its summary, the
+chunks (and metadata, attachments) after that record are read through the summary's indexes,
+so one bad chunk hides only its own records. ``.finished`` says whether the footer and summary
+are there and nothing was damaged; ``.truncated`` whether the file ends before its summary (cut,
+or its writer stopped first); ``.damage`` is one line saying what is wrong and how far the file
+reads; ``.skipped_chunks`` and ``.skipped_records`` count what a damage hid. Messages are
+decoded with the schemas stored in the file (FileDescriptorSet), not with this package's record
+definitions, so older logs read.
 
 Errors: LogError with a one-line message for a missing, empty, non-MCAP or corrupt file, and for a
 file that is not an mrm-hil log (no "mrm_hil" metadata record).
@@ -29,7 +34,18 @@ from google.protobuf.descriptor import FieldDescriptor
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Header, Metadata, Schema
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    ChunkIndex,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+)
 
 from mrm_hil.errors import LogError
 from mrm_hil.log.schema import RecordType, record_type_from_json
@@ -53,6 +69,13 @@ _DTYPES = {  # numpy dtype names (numpy is imported when columns() is first used
 
 class _Damage(Exception):
     pass
+
+
+class _Truncated(_Damage):
+    """The file ends before its summary."""
+
+
+_FOOTER_RECORD_BYTES = 9 + 8 + 8 + 4
 
 
 @dataclass(frozen=True)
@@ -128,7 +151,11 @@ class LogFile:
         self.attachments: dict[str, bytes] = {}
         self.attachment_media_types: dict[str, str] = {}
         self.finished = False
+        self.truncated = False
         self.damage: str | None = None
+        self.skipped_chunks = 0
+        self.skipped_records: int | None = 0  # None: unknown (no summary statistics to count against)
+        self.chunks_read = 0
         self.header: Header | None = None
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
@@ -149,39 +176,151 @@ class LogFile:
             if f.read(8) != MCAP_MAGIC:
                 raise LogError(f"{self.path}: not an MCAP file (bad magic)")
             pos = 8
-            footer = False
+            footer: Footer | None = None
+            why: str | None = None
+            ran_out = False  # the stream stopped because the file ends, not at a damaged record
             try:
                 while True:
                     head = f.read(9)
                     if len(head) < 9:
                         if head:
-                            raise _Damage(f"truncated at byte {pos} (inside a record header)")
-                        raise _Damage(f"ends at byte {pos} without a footer")
+                            raise _Truncated(f"ends inside a record header at byte {pos}")
+                        raise _Truncated(f"ends at byte {pos} without a footer")
                     op, length = _HEAD.unpack(head)
                     if length > size - pos - 9:
-                        raise _Damage(f"truncated at byte {pos}: a record of {length} bytes does not fit")
+                        raise _Truncated(f"the record at byte {pos} ({length} bytes) runs past the end of the file")
                     body = f.read(length)
                     if self.header is None and op != Opcode.HEADER:
                         raise LogError(f"{self.path}: corrupt MCAP: first record is not a header")
+                    if op == Opcode.FOOTER:
+                        footer = Footer.read(ReadDataStream(io.BytesIO(body)))
+                        break
                     self._record(op, body, pos + 9)
                     pos += 9 + length
-                    self.valid_bytes = pos
-                    if op == Opcode.FOOTER:
-                        footer = True
-                        break
+                    if op != Opcode.DATA_END:
+                        self.valid_bytes = pos
                 if f.read(8) != MCAP_MAGIC:
                     raise _Damage("footer not followed by the closing magic")
-                self.finished = footer
+                if footer.summary_start == 0:
+                    # what the writer leaves after every chunk until it finishes (writer.py)
+                    self.truncated = True
+                    raise _Damage(f"no summary after byte {self.valid_bytes} (the writer stopped before finishing the file)")
             except _Damage as e:
-                self.damage = str(e)
+                why = str(e)
+                ran_out = isinstance(e, _Truncated)
             except (struct.error, UnicodeDecodeError, ValueError, IndexError, McapError) as e:
-                self.damage = f"corrupt record at byte {pos} ({type(e).__name__}: {e})"
+                why = f"corrupt record at byte {pos} ({type(e).__name__}: {e})"
+            if why is None:
+                self.finished = True
+            elif footer is not None:  # nothing after the footer to read
+                self.damage = f"{'truncated: ' if self.truncated else ''}{why}; {self._extent()}"
+            else:
+                self.damage = self._read_past(f, size, pos, why, ran_out)
         if self.header is None:
             raise LogError(f"{self.path}: corrupt MCAP: {self.damage or 'no header'}")
         if SESSION_METADATA not in self.metadata:
             if self.damage:
                 raise LogError(f"{self.path}: corrupt or truncated before its session metadata: {self.damage}")
             raise LogError(f"{self.path}: not an mrm-hil log (no {SESSION_METADATA!r} metadata record)")
+
+    def _extent(self) -> str:
+        t = self._last_log_time
+        span = f", log time up to {t / 1e9:.3f} s" if t is not None else ""
+        return (f"reads {self.valid_bytes} of {self.size_bytes} bytes: {self.chunks_read} chunks, "
+                f"{sum(self._counts.values())} records{span}")
+
+    def _read_past(self, f: Any, size: int, stop: int, why: str, ran_out: bool) -> str:
+        """The stream stopped at byte stop (the file ends there, or a damaged record): read the
+        chunks, metadata and attachments after it through the summary's indexes, if the file
+        still has its summary. Returns the one-line damage report."""
+        summary = self._summary(f, size, stop)
+        if isinstance(summary, str):
+            if ran_out:
+                return f"truncated: {why}; {self._extent()}"
+            if self.truncated:
+                return f"{why}; and truncated ({summary}): nothing after the damage is read; {self._extent()}"
+            return f"{why}; nothing after it is read ({summary}); {self._extent()}"
+        chunk_indexes, other_indexes, stats = summary
+        for ci in chunk_indexes:
+            if ci.chunk_start_offset < stop:
+                continue  # read by the stream already
+            try:
+                self._read_indexed(f, ci.chunk_start_offset, ci.chunk_length, Opcode.CHUNK)
+            except (_Damage, struct.error, UnicodeDecodeError, ValueError, IndexError, McapError):
+                self.skipped_chunks += 1
+        for offset, length, op in other_indexes:
+            if offset >= stop:
+                try:
+                    self._read_indexed(f, offset, length, op)
+                except (_Damage, struct.error, UnicodeDecodeError, ValueError, IndexError, McapError):
+                    pass  # a damaged metadata record or attachment: not there, as if never written
+        read = sum(self._counts.values())
+        self.skipped_records = max(0, stats.message_count - read) if stats is not None else None
+        records = f"{self.skipped_records} records" if self.skipped_records is not None else "records not counted"
+        after = sum(1 for ci in chunk_indexes if ci.chunk_start_offset >= stop) - self.skipped_chunks
+        return (f"{why}; skipped {self.skipped_chunks} of {len(chunk_indexes)} chunks ({records}); read the {after} "
+                f"after it through the summary's chunk index ({read} records in all)")
+
+    def _summary(self, f: Any, size: int, stop: int) -> Any:
+        """(chunk indexes, [(offset, length, opcode)] of metadata and attachments, statistics)
+        from the file's summary, or a string saying why there is none to use."""
+        tail = _FOOTER_RECORD_BYTES + len(MCAP_MAGIC)
+        f.seek(max(0, size - tail))
+        data = f.read(tail)
+        if len(data) < tail or data[-len(MCAP_MAGIC):] != MCAP_MAGIC or _HEAD.unpack_from(data, 0) != (
+            Opcode.FOOTER, _FOOTER_RECORD_BYTES - 9
+        ):
+            self.truncated = True  # the file ends before its footer
+            return "no footer"
+        summary_start, offsets_start, crc = struct.unpack_from("<QQI", data, 9)
+        length = _FOOTER_RECORD_BYTES - 9
+        if summary_start == 0:
+            self.truncated = True  # a writer's stream end: it stopped before the summary
+            return "no summary"
+        if not stop < summary_start <= size - tail:
+            return "the summary starts before the damage"
+        f.seek(summary_start)
+        section = f.read(size - tail - summary_start)
+        footer_head = struct.pack("<BQQQ", Opcode.FOOTER, length, summary_start, offsets_start)
+        if crc and zlib.crc32(footer_head, zlib.crc32(section)) != crc:  # as MCAP defines it (writer.py)
+            return "the summary is damaged too (CRC mismatch)"
+        chunks: list[ChunkIndex] = []
+        others: list[tuple[int, int, int]] = []
+        stats: Statistics | None = None
+        try:
+            for rop, start, end in _inner_records(section):
+                stream = ReadDataStream(io.BytesIO(section[start:end]))
+                if rop == Opcode.CHUNK_INDEX:
+                    chunks.append(ChunkIndex.read(stream))
+                elif rop == Opcode.METADATA_INDEX:
+                    m = MetadataIndex.read(stream)
+                    others.append((m.offset, m.length, Opcode.METADATA))
+                elif rop == Opcode.ATTACHMENT_INDEX:
+                    a = AttachmentIndex.read(stream)
+                    others.append((a.offset, a.length, Opcode.ATTACHMENT))
+                elif rop == Opcode.STATISTICS:
+                    stats = Statistics.read(stream)
+                elif rop == Opcode.SCHEMA:
+                    sch = Schema.read(stream)
+                    self._schemas.setdefault(sch.id, sch)
+                elif rop == Opcode.CHANNEL:
+                    ch = Channel.read(stream)
+                    self._channels.setdefault(ch.id, ch)
+        except (_Damage, struct.error, UnicodeDecodeError, ValueError, IndexError, McapError) as e:
+            return f"the summary does not parse ({e})"
+        chunks.sort(key=lambda ci: ci.chunk_start_offset)
+        return chunks, sorted(others), stats
+
+    def _read_indexed(self, f: Any, offset: int, length: int, want: int) -> None:
+        """Read the record an index points at (offset and length of the whole record)."""
+        f.seek(offset)
+        head = f.read(9)
+        if len(head) < 9:
+            raise _Damage(f"indexed record at byte {offset} is past the end")
+        op, body_length = _HEAD.unpack(head)
+        if op != want or 9 + body_length != length:
+            raise _Damage(f"indexed record at byte {offset} is not what the index says")
+        self._record(op, f.read(body_length), offset + 9)
 
     def _record(self, op: int, body: bytes, body_offset: int) -> None:
         if op == Opcode.HEADER:
@@ -211,21 +350,32 @@ class LogFile:
                 data = _chunk_records(body)
             except _Damage as e:
                 raise _Damage(f"chunk at byte {body_offset - 9}: {e}") from None
-            seen: set[int] = set()
-            for iop, start, end in _inner_records(data):
-                if iop == Opcode.MESSAGE:
-                    if end - start < _MSG_DATA:
-                        raise _Damage(f"chunk at byte {body_offset - 9}: short message record")
-                    cid, _seq, t = _MSG.unpack_from(data, start)
-                    self._count(cid, t)
-                    seen.add(cid)
-                elif iop == Opcode.SCHEMA:
-                    s = Schema.read(ReadDataStream(io.BytesIO(data[start:end])))
-                    self._schemas.setdefault(s.id, s)
-                elif iop == Opcode.CHANNEL:
-                    c = Channel.read(ReadDataStream(io.BytesIO(data[start:end])))
-                    self._channels.setdefault(c.id, c)
-            self._segments.append(_Segment(body_offset, len(body), True, frozenset(seen)))
+            # the whole chunk is checked before anything of it counts: a damaged chunk is skipped whole
+            stamps: list[tuple[int, int]] = []
+            schemas: list[Schema] = []
+            channels: list[Channel] = []
+            try:
+                for iop, start, end in _inner_records(data):
+                    if iop == Opcode.MESSAGE:
+                        if end - start < _MSG_DATA:
+                            raise _Damage("short message record")
+                        cid, _seq, t = _MSG.unpack_from(data, start)
+                        stamps.append((cid, t))
+                    elif iop == Opcode.SCHEMA:
+                        schemas.append(Schema.read(ReadDataStream(io.BytesIO(data[start:end]))))
+                    elif iop == Opcode.CHANNEL:
+                        channels.append(Channel.read(ReadDataStream(io.BytesIO(data[start:end]))))
+            except _Damage as e:
+                raise _Damage(f"chunk at byte {body_offset - 9}: {e}") from None
+            for cid, t in stamps:
+                self._count(cid, t)
+            for sch in schemas:
+                self._schemas.setdefault(sch.id, sch)
+            for ch in channels:
+                self._channels.setdefault(ch.id, ch)
+            seen = frozenset(cid for cid, _t in stamps)
+            self._segments.append(_Segment(body_offset, len(body), True, seen))
+            self.chunks_read += 1
         # indexes, statistics, summary offsets, data end: nothing to keep (the scan recounts)
 
     def _count(self, cid: int, t: int) -> None:
@@ -253,8 +403,14 @@ class LogFile:
 
     @property
     def dropped_records(self) -> int | None:
-        v = self.end.get(RESERVED_PREFIX + "dropped_records")
-        return None if v is None else int(v)
+        key = RESERVED_PREFIX + "dropped_records"
+        v = self.end.get(key)
+        if v is None:
+            return None
+        try:
+            return int(v)
+        except ValueError:
+            raise LogError(f"{self.path}: end metadata {key} is not an integer ({v[:40]!r})") from None
 
     @property
     def topics(self) -> list[str]:

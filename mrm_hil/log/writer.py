@@ -28,6 +28,14 @@ record descriptions and units as JSON), the attachments, the schemas (protobuf
 FileDescriptorSets) and channels, then chunks with their message indexes, then Metadata
 "mrm_hil.end" (counts, end reason, the caller's final keys), then the summary (schemas,
 channels, statistics, chunk/attachment/metadata indexes), summary offsets and the footer.
+
+The file is created exclusively (create_log_file: an existing path is refused, never
+truncated; the writer process writes the descriptor its parent created and never opens the path).
+Until it is finished the file ends, after every chunk, in a data end and a footer without a
+summary, which the next chunk overwrites (one write each): a writer killed at any moment outside
+that write leaves a valid MCAP file that any MCAP reader reads up to its last chunk
+(mrm_hil.log.reader reports it as truncated). A finish that fails is cut back to the last chunk,
+so an "mrm_hil.end" record is only ever followed by its summary.
 """
 
 from __future__ import annotations
@@ -238,6 +246,43 @@ def _os_reason(e: OSError) -> str:
     return e.strerror or str(e)
 
 
+def _close_quietly(fd: int) -> None:
+    try:
+        os.close(fd)
+    except OSError:
+        pass
+
+
+def create_log_file(path: str | os.PathLike[str]) -> int:
+    """Create a new log file and return its descriptor (write-only, close-on-exec). Never opens a
+    file that exists, of any kind: a log is never overwritten, and two sessions given one path
+    must not both write into one file (the second would destroy the first's log while both
+    end normally). LogError, one line naming the path, otherwise."""
+    shown = os.fspath(path)
+    try:
+        return os.open(shown, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666)
+    except FileExistsError:
+        raise LogError(
+            f"cannot create log {shown}: it exists (a log is never overwritten: give another path, "
+            "or move that file away first)"
+        ) from None
+    except OSError as e:
+        raise LogError(f"cannot create log {shown}: {_os_reason(e)}") from e
+
+
+def discard_created_log(fd: int, path: str) -> None:
+    """Close and remove a log file create_log_file made that holds no record (a writer that could
+    not start): it must not block the path. Removed only while the path still names that file."""
+    try:
+        mine = os.fstat(fd)
+        there = os.stat(path, follow_symlinks=False)
+        if (mine.st_dev, mine.st_ino) == (there.st_dev, there.st_ino):
+            os.unlink(path)
+    except OSError:
+        pass
+    _close_quietly(fd)
+
+
 # --------------------------------------------------------------------------------------------
 # a small chunked MCAP writer. mcap.writer.Writer spends ~4 us of Python per message (a record
 # builder call per field); here a message is one struct.pack into the open chunk, and the other
@@ -263,14 +308,39 @@ def _compressor(name: str) -> Any:
     return None
 
 
-class _McapFile:
-    """Writes one chunked, indexed MCAP file to a binary file object (data section first,
-    summary and footer at finish()). Only finished chunks reach the file object."""
+def _write_at(fd: int, data: bytes | bytearray, offset: int) -> None:
+    """pwrite all of data at offset (a regular file takes it in one call; loop for the rest)."""
+    view = memoryview(data)
+    while view:
+        done = os.pwrite(fd, view, offset)
+        view = view[done:]
+        offset += done
 
-    def __init__(self, f: Any, compression: str, library: str) -> None:
-        self._f = f
+
+def _stream_end() -> bytes:
+    """Data end, a footer without summary, the closing magic: what every commit leaves after the
+    last complete record, so a file whose writer is killed is still a valid MCAP file (mcap's own
+    readers read it to its last chunk). The next commit writes over it."""
+    rb = RecordBuilder()
+    DataEnd(data_section_crc=0).write(rb)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(rb)
+    return rb.end() + MCAP_MAGIC
+
+
+_STREAM_END = _stream_end()
+
+
+class _McapFile:
+    """Writes one chunked, indexed MCAP file to a file descriptor (data section first, summary
+    and footer at finish()). Records collect in memory and reach the file at commits (the
+    preamble, every finished chunk, the finish), each one pwrite that ends in _STREAM_END."""
+
+    def __init__(self, fd: int, compression: str, library: str) -> None:
+        self._fd = fd
         self._rb = RecordBuilder()
-        self._pos = 0
+        self._pos = 0  # offset of the next record (pending bytes included)
+        self._pending = bytearray()
+        self.committed_bytes = 0  # bytes of real records in the file (the stream end follows them)
         self._compression = "" if compression == "none" else compression
         self._compress = _compressor(compression)
         self._schemas: list[Schema] = []
@@ -292,8 +362,26 @@ class _McapFile:
         self._emit()
 
     def _raw(self, data: bytes | bytearray | memoryview) -> None:
-        self._f.write(data)
+        self._pending += data
         self._pos += len(data)
+
+    def commit(self) -> None:
+        """Hand everything pending to the OS, followed by the stream end (OSError as it comes)."""
+        _write_at(self._fd, self._pending + _STREAM_END, self.committed_bytes)
+        self.committed_bytes = self._pos
+        self._pending = bytearray()
+
+    def rollback(self) -> None:
+        """After a failed commit: drop what was pending and cut the file back to the last commit
+        (a half-written end record must not claim how the session ended). Best effort: the
+        failure itself has been raised already."""
+        self._pending = bytearray()
+        self._pos = self.committed_bytes
+        try:
+            os.ftruncate(self._fd, self.committed_bytes)
+            _write_at(self._fd, _STREAM_END, self.committed_bytes)
+        except OSError:
+            pass
 
     def _emit(self) -> int:
         data = self._rb.end()
@@ -421,7 +509,7 @@ class _McapFile:
         self._t_end = max(self._t_end, self._c_max)
         self.chunk_count += 1
         self._chunk = bytearray()
-        self._f.flush()
+        self.commit()
         return True
 
     def finish(self) -> None:
@@ -472,7 +560,10 @@ class _McapFile:
         Footer(summary_start=summary_start, summary_offset_start=offsets_start, summary_crc=crc).write(self._rb)
         self._emit()
         self._raw(MCAP_MAGIC)
-        self._f.flush()
+        _write_at(self._fd, self._pending, self.committed_bytes)
+        self.committed_bytes = self._pos
+        self._pending = bytearray()
+        os.ftruncate(self._fd, self._pos)  # nothing of an earlier stream end may follow the magic
 
 
 # --------------------------------------------------------------------------------------------
@@ -516,14 +607,13 @@ class _Encoder:
 class _Sink:
     """Writes one MCAP file. Not thread-safe; raises LogError on I/O errors."""
 
-    def __init__(self, spec: _Spec) -> None:
+    def __init__(self, spec: _Spec, fd: int | None = None) -> None:
+        """fd: the log file as create_log_file made it (the writer process gets it from its
+        parent); None: create spec.path here."""
         self.spec = spec
+        self._fd = create_log_file(spec.path) if fd is None else fd
         try:
-            self._file = open(spec.path, "wb")  # noqa: SIM115 - closed in finish()
-        except OSError as e:
-            raise LogError(f"cannot create log {spec.path}: {_os_reason(e)}") from e
-        try:
-            self._w = _McapFile(self._file, spec.compression, f"mrm-hil/{_version()}")
+            self._w = _McapFile(self._fd, spec.compression, f"mrm-hil/{_version()}")
             self._w.metadata(SESSION_METADATA, dict(spec.metadata))  # first record after the header
             for name, media, data in spec.attachments:
                 self._w.attachment(name, media, data)
@@ -531,9 +621,9 @@ class _Sink:
             for topic, rt in zip(spec.topics, spec.types):
                 sid = self._w.schema(rt.full_name, "protobuf", file_descriptor_set(rt))
                 self._encoders.append(_Encoder(topic, rt, self._w.channel(topic, "protobuf", sid)))
-            self._file.flush()  # header, metadata, attachments, schemas, channels: on disk at once
+            self._w.commit()  # header, metadata, attachments, schemas, channels: on disk at once
         except OSError as e:
-            self._file.close()
+            discard_created_log(self._fd, spec.path)  # holds no record yet
             raise LogError(f"cannot write log {spec.path}: {_os_reason(e)}") from e
         self._events_ti = spec.topics.index(TOPIC_EVENTS)
         self._counts = [0] * len(spec.topics)
@@ -651,16 +741,20 @@ class _Sink:
             }
             end.update(final_metadata or {})
             self._w.metadata(END_METADATA, end)
-            self._w.finish()
             try:
-                os.fsync(self._file.fileno())
+                self._w.finish()
+            except OSError:
+                self._w.rollback()  # no end record without the summary after it: see rollback()
+                raise
+            try:
+                os.fsync(self._fd)
             except OSError:
                 pass
-            size = self._file.tell()
+            size = self._w.committed_bytes
         except OSError as e:
             raise LogError(f"cannot finish log {self.spec.path}: {_os_reason(e)}") from e
         finally:
-            self._file.close()
+            _close_quietly(self._fd)
         return LogSummary(
             path=self.spec.path,
             records_written=counts,
@@ -676,10 +770,7 @@ class _Sink:
         """Close the file without a summary (it stays readable as a stream)."""
         if not self._finished:
             self._finished = True
-            try:
-                self._file.close()
-            except OSError:
-                pass
+            _close_quietly(self._fd)
 
 
 def _version() -> str:
@@ -739,6 +830,20 @@ class InlineLogWriter:
 
     def flush(self) -> None:
         self._sink.flush()
+
+    def drain(self, timeout_s: float = 60.0) -> None:
+        """Every record written so far into the file (LogError if it cannot be), so that a
+        failure shows before the caller writes how its session ended (see LogWriter.drain).
+        timeout_s: for parity with LogWriter.drain."""
+        if not self._closed:
+            self._sink.flush()
+
+    def tick(self) -> None:
+        """Finish the open chunk once it has been open for flush_interval_ns of wall time. write()
+        does this itself; a caller whose records may stop coming calls it from a timer, so that
+        what it wrote reaches the file within the flush interval even then."""
+        if not self._closed:
+            self._sink.tick(time.monotonic_ns())
 
     @property
     def dropped_records(self) -> int:
@@ -803,10 +908,11 @@ _F_SETPIPE_SZ = 1031
 _F_GETPIPE_SZ = 1032
 _WANTED_PIPE_BYTES = 1 << 20
 
-# The writer process is a fresh interpreter started with subprocess, given exactly its three
-# file descriptors. Unlike multiprocessing's spawn it does not re-run the parent's __main__
-# module (no `if __name__ == "__main__"` guard needed, no CLI imports repeated), and unlike fork
-# it is safe with threads and inherits no other descriptor, so EOF on its pipe means what it says.
+# The writer process is a fresh interpreter started with subprocess, given exactly its four file
+# descriptors (its two pipe ends, the shared counters, the log file its parent created). Unlike
+# multiprocessing's spawn it does not re-run the parent's __main__ module (no `if __name__ ==
+# "__main__"` guard needed, no CLI imports repeated), and unlike fork it is safe with threads and
+# inherits no other descriptor, so EOF on its pipe means what it says.
 _CHILD_CODE = (
     "import sys, json; sys.path[:0] = json.loads(sys.stdin.buffer.readline()); "
     "from mrm_hil.log.writer import _child_main; _child_main()"
@@ -869,12 +975,9 @@ class LogWriter:
         if on_full not in ("drop", "block"):
             raise LogError(f"log writer: on_full must be 'drop' or 'block', got {on_full!r}")
         self._block = on_full == "block"
-        # fail at construction if the file cannot be created (the writer process recreates it)
-        try:
-            with open(spec.path, "wb"):
-                pass
-        except OSError as e:
-            raise LogError(f"cannot create log {self.path}: {_os_reason(e)}") from e
+        # created here, so that construction fails at once if it cannot be (or exists); the writer
+        # process gets this descriptor and never opens the path itself
+        log_fd = create_log_file(self.path)
 
         self._topics = spec.topics
         self._topic_info = {t: (i, len(rt.fields)) for i, (t, rt) in enumerate(zip(spec.topics, spec.types))}
@@ -899,7 +1002,12 @@ class LogWriter:
         self._ready = False
         self._start_timeout_s = start_timeout_s
         self._start_deadline = time.monotonic() + start_timeout_s
-        self._start_child(spec, start_timeout_s if wait_ready else None)
+        try:
+            self._start_child(spec, log_fd, start_timeout_s if wait_ready else None)
+        except BaseException:
+            discard_created_log(log_fd, spec.path)  # the writer process never got to write it
+            raise
+        os.close(log_fd)  # the writer process holds it now
         capacity = _grow_pipe(self._fd)
         os.set_blocking(self._fd, False)
         # a write into a pipe can waste up to a page per write; keep that much room spare
@@ -907,7 +1015,7 @@ class LogWriter:
         self._budget = capacity - (self._max_inflight + 2) * _PAGE
         _LIVE.add(self)
 
-    def _start_child(self, spec: _Spec, timeout_s: float | None) -> None:
+    def _start_child(self, spec: _Spec, log_fd: int, timeout_s: float | None) -> None:
         if not sys.executable:
             raise LogError(f"log {self.path}: no Python executable to start the writer process")
         data_r, data_w = os.pipe()
@@ -918,13 +1026,14 @@ class LogWriter:
             self._counters_map = mmap.mmap(counters.fileno(), _PAGE)
             self._consumed = (ctypes.c_uint64 * 2).from_buffer(self._counters_map)
             boot = pickle.dumps(
-                {"spec": spec, "data": data_r, "result": res_w, "counters": counters.fileno(), "parent": os.getpid()}
+                {"spec": spec, "data": data_r, "result": res_w, "counters": counters.fileno(), "parent": os.getpid(),
+                 "file": log_fd}
             )
             paths = [os.path.abspath(p) if p else os.getcwd() for p in sys.path]
             self._proc = subprocess.Popen(
                 [sys.executable, "-c", _CHILD_CODE],
                 stdin=subprocess.PIPE,
-                pass_fds=(data_r, res_w, counters.fileno()),
+                pass_fds=(data_r, res_w, counters.fileno(), log_fd),
                 close_fds=True,
             )
             assert self._proc.stdin is not None
@@ -1024,6 +1133,26 @@ class LogWriter:
         counts, as always)."""
         if not self._closed:
             self._hand_over(self._batch_t0)
+
+    def drain(self, timeout_s: float = 60.0) -> None:
+        """Send every record written so far to the writer process, waiting up to timeout_s for
+        room (blocks: not for the control loop). close() after it only adds the end record, so a
+        LogError here (the writer process gone) comes before the caller composes the end record
+        and the record can state the outcome the caller then reports (a close that loses records
+        after the end record was written could not)."""
+        if self._closed:
+            return
+        deadline = time.monotonic() + timeout_s
+        with self._send_lock:
+            if self._failed is not None:
+                raise self._failed
+            try:
+                if not self._ready:
+                    self._check_ready(0.0)
+                self._drain(deadline)
+            except LogError as e:
+                self._failed = e
+                raise
 
     @property
     def dropped_records(self) -> int:
@@ -1221,6 +1350,14 @@ class LogWriter:
                 raise LogError(f"log {self.path}: the writer process did not take the close request")
             self._check_ready(max(0.0, deadline - time.monotonic()))
             msg = self._recv_result(max(0.0, deadline - time.monotonic()))
+            if msg is None and self._proc is not None and self._proc.poll() is None:
+                # out of time: stop it before judging, so that what it reported last is final (a
+                # file it finished meanwhile is a finished log whose end record states the outcome;
+                # one it did not finish gets no end record after this error)
+                self._kill_child()
+                msg = self._recv_result(0.0)
+                if msg is None:
+                    raise LogError(f"log {self.path}: the writer process did not finish within {timeout_s:g} s (stopped)")
             if msg is None:
                 raise LogError(f"log {self.path}: the writer process did not finish ({self._child_reason()})")
             if msg[0] != "done":
@@ -1342,7 +1479,7 @@ def _child_main() -> None:
     os.close(boot["counters"])
     consumed = (ctypes.c_uint64 * 2).from_buffer(counters_map)
     try:
-        sink = _Sink(spec)
+        sink = _Sink(spec, boot["file"])
     except LogError as e:
         _send_quietly(result, ("error", str(e)))
         raise SystemExit(1) from None
