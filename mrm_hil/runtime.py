@@ -1329,7 +1329,7 @@ class Session:
         # stalls after sending reads, next cycle, samples from before its stall). The newest
         # sample: one joint's lost answer must not hold the time base back (its next sample
         # would then count two periods for one)
-        sample_ns = int(self.joint_state.sample_t_ns.max())
+        sample_ns = max(self.joint_state.sample_t_ns.tolist())  # a list's max: numpy's costs ~2 us a call
         self._control_sample_ns = sample_ns
         if self._last_control_k is None:
             gap = 1
