@@ -1,4 +1,4 @@
-"""Worst-case CAN bus load of a profile's control cycle (TARGETS.md: warn > 70 %, refuse > 100 %)."""
+"""Worst-case CAN bus load of a profile's control cycle (warn > 70 %, refuse > 100 %)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """The mrm-hil command line: thin typer commands over the package.
 
 Every command maps the project's errors to a one-line message on stderr and the exit codes of
-TARGETS.md (2 arguments/profile, 3 bus/driver, 4 safety stop, 5 log); --debug shows tracebacks.
+README's "Exit codes" (2 arguments/profile, 3 bus/driver, 4 safety stop, 5 log); --debug shows tracebacks.
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ def test_sigkill_of_a_running_session_loses_at_most_a_quarter_second(tmp_path, m
     machine may stall the process just before the kill, and a stalled loop produces nothing."""
     log = tmp_path / "killed.mcap"
     progress = tmp_path / "progress"
-    # real time on a shared VM: loss limits sized to its stalls (TARGETS.md), not hardware-grade
+    # real time on a shared VM: loss limits sized to its stalls (README, mrm2-vm), not hardware-grade
     relaxed = mrm2.with_overrides(
         safety={"feedback_loss_limit": 500, "overrun_limit": 5000},
         joints=[{**j.model_dump(mode="json"), "command_timeout_s": 1.0} for j in mrm2.joints],
