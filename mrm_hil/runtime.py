@@ -166,7 +166,7 @@ class Session:
         # TORQUE_CMD groups and, in each, (slot, joint index) of its nodes: node 4g + s + 1
         slots_of_group: dict[int, list[tuple[int, int]]] = {}
         for i, j in enumerate(profile.joints):
-            group, slot = divmod(j.node_id - 1, 4)
+            group, slot = codec.command_slot(j.node_id)
             slots_of_group.setdefault(group, []).append((slot, i))
         self._command_groups = tuple((g, tuple(sorted(v))) for g, v in sorted(slots_of_group.items()))
         self._next_heartbeat_ns = 0
@@ -232,7 +232,7 @@ class Session:
         self._hold: HoldController | None = None
         self._stop_k0 = 0
         self._stop_target_state = SessionState.stopped
-        self._stop_bounds = None  # (speed limits, position bounds) a controlled stop must stay inside
+        self._stop_bounds: StopBounds | None = None  # what a controlled stop must stay inside
         self._stop_cause: tuple = ()  # the Decision.cause that began the stop
         self._category0 = False  # brakes engaged and torque off at once (no hold, no ramp)
         self._brake_release_sent = False  # from then on the arm may be free: a stop needs the hold law

@@ -52,6 +52,7 @@ from can.interfaces.udp_multicast.bus import SO_TIMESTAMPNS, GeneralPurposeUdpMu
 from can.interfaces.udp_multicast.utils import is_msgpack_installed
 from can.interfaces.virtual import VirtualBus
 
+from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.errors import BusError
 
 UDP_DEFAULT_PORT = 43113  # python-can's UdpMulticastBus default
@@ -440,7 +441,7 @@ def host_receive_ids(profile) -> list[int]:
 def module_receive_ids(profile) -> list[int]:
     """The ids the modules of a profile listen to: TORQUE_CMD groups, CONTROL, HOST_HEARTBEAT."""
     nodes = [j.node_id for j in profile.joints]
-    groups = sorted({(n - 1) // 4 for n in nodes})
+    groups = sorted({codec.command_slot(n)[0] for n in nodes})
     return [0x080 + g for g in groups] + [0x200 + n for n in nodes] + [0x700]
 
 

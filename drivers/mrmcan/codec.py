@@ -223,6 +223,11 @@ class Frame:
     data: bytes
 
 
+def command_slot(node: int) -> tuple[int, int]:
+    """(TORQUE_CMD group, slot) that carry `node`'s torque: slot s of group g is node 4g + s + 1."""
+    return divmod(node - MIN_NODE, JOINTS_PER_GROUP)
+
+
 @dataclass(frozen=True, slots=True)
 class TorqueCommand:
     """TORQUE_CMD (host -> modules), 0x080 + group; slot s is node 4 * group + s + 1."""
@@ -234,7 +239,7 @@ class TorqueCommand:
 
     def for_node(self, node: int) -> tuple[float, bool]:
         """(torque_nm, enabled) of `node`; ProtocolError when the node is not in this group."""
-        group, slot = divmod(node - MIN_NODE, JOINTS_PER_GROUP)
+        group, slot = command_slot(node)
         if group != self.group or node < MIN_NODE:
             raise ProtocolError(
                 f"TORQUE_CMD group {self.group} carries nodes {self.group * 4 + 1}.."

@@ -91,7 +91,7 @@ class EmulatedArm:
         self._st_registers = crc_registers(codec.STATUS_BASE_ID, nodes)
         self._cmd_registers = {  # TORQUE_CMD id -> (group, CRC register after the id)
             codec.TORQUE_CMD_BASE_ID + g: (g, int(crc_registers(codec.TORQUE_CMD_BASE_ID, [g])[0]))
-            for g in sorted({(node - 1) // 4 for node in nodes})
+            for g in sorted({codec.command_slot(node)[0] for node in nodes})
         }
         self._out = np.zeros((self.n, 3), dtype=np.int64)  # the compiled paths' frames: (node, payload, CRC)
         self._x, self._aux = self.plant.state_arrays()
@@ -218,7 +218,8 @@ class EmulatedArm:
         plant = self.plant
         thetas, qs, brakes = plant.theta_m_rad, plant.q_rad, plant.brake_engaged
         for i, m in enumerate(self.modules):
-            if (m.node_id - 1) // 4 != cmd.group:
+            group, slot = codec.command_slot(m.node_id)
+            if group != cmd.group:
                 continue
             if self._silent(i, t_s) or self._take(FaultKind.drop_command, i, t_s):
                 continue
@@ -230,7 +231,6 @@ class EmulatedArm:
                 m.last_cmd_payload = payload
                 m.last_cmd_ns = m.accepted_cmd_ns = now_ns
                 if m.state is ModuleState.ENABLED:
-                    slot = (m.node_id - 1) % 4
                     requested = cmd.torques_nm[slot]
                     m.torque_limited = abs(requested) > m.limit_nm
                     m.torque_nm = max(-m.limit_nm, min(m.limit_nm, requested))
