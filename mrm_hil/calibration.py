@@ -29,9 +29,10 @@ The result is one :class:`~mrm_hil.core.estimator.TorqueDatabase` tagged with th
 ``plant_hash`` and carrying the identified drives, the torsion offsets and a JSON report; the
 runtime refuses it for any other plant hash. Default file: ``profile.calibration_path`` if the
 profile names one (``{name}`` and ``{plant_hash}`` are substituted; a relative path is relative
-to the working directory), else ``$MRM_HIL_CALIBRATION_DIR/<name>-<plant_hash>.npz`` with
-``./calibration`` as the default directory (shipped profiles live inside the package, which may
-be read-only: the table never goes there).
+to the working directory), else ``$MRM_HIL_CALIBRATION_DIR/<name>-<plant_hash>.npz`` with the
+user's cache folder (platformdirs: ``~/.cache/mrm-hil/calibration`` on Linux) as the default
+directory: the same table whatever folder a command runs from (shipped profiles live inside the
+package, which may be read-only: the table never goes there).
 """
 
 from __future__ import annotations
@@ -107,7 +108,11 @@ class CalibrationStopped(CalibrationError):
 
 
 def calibration_dir() -> Path:
-    return Path(os.environ.get("MRM_HIL_CALIBRATION_DIR", "calibration"))
+    """$MRM_HIL_CALIBRATION_DIR, else <the user's cache folder>/calibration (~/.cache/mrm-hil/
+    calibration on Linux): the same tables whatever folder a command runs from."""
+    from mrm_hil.kernels import user_cache_dir
+
+    return Path(os.environ.get("MRM_HIL_CALIBRATION_DIR") or user_cache_dir() / "calibration")
 
 
 def calibration_path(profile: Profile) -> Path:
@@ -539,6 +544,11 @@ class CalibrationResult:
         return lines
 
 
+def planned_duration_s(profile: Profile, plan: CalibrationPlan | None = None) -> float:
+    """Session time of the calibration run_calibration would make (for progress and estimates)."""
+    return _build_trajectory(profile, plan or default_plan(profile)).duration_s
+
+
 def _announce(progress, message):
     if progress is not None:
         progress(message)
@@ -552,8 +562,12 @@ def run_calibration(
     log_path: Path | None = None,
     seed: int = 0,
     bus: str | None = None,
+    on_step: Callable[[float, float, str], None] | None = None,
 ) -> CalibrationResult:
-    """Run the calibration session and fit; see the module docstring. Raises CalibrationError."""
+    """Run the calibration session and fit; see the module docstring. Raises CalibrationError.
+
+    ``on_step(t_s, total_s, what)``: where the trajectory is, every 100 running cycles (the
+    CLI's progress bar): the session time, the trajectory's length and e.g. "hold 3 of 12"."""
     from mrm_hil.runtime import Session, SessionOptions
 
     plan = plan or default_plan(profile)
@@ -570,7 +584,16 @@ def run_calibration(
         controller="pd", duration_s=traj.duration_s + 0.05, lockstep=True, human=False, seed=seed,
         log_path=log_path, bus=bus,
     )
-    result = Session(profile, options, controller=rec).run()
+    sink = None
+    if on_step is not None:
+        holds = sum(1 for _, _, label in traj.segments if label.startswith("hold"))
+        rate_hz = profile.control.rate_hz
+
+        def sink(status: dict) -> None:
+            t_s = status["cycles"] / rate_hz
+            on_step(t_s, traj.duration_s, _segment_text(traj.segment_at(t_s)[1], holds))
+
+    result = Session(profile, options, controller=rec, status_sink=sink, status_every=100).run()
     wall = time.perf_counter() - t_wall
     if result.exit_code == 0 and result.reason.startswith("stop requested") and not rec.done():
         raise CalibrationStopped(f"calibration of {profile.name}: {result.reason}; the arm is at rest, no table written")
@@ -579,6 +602,16 @@ def run_calibration(
     if not rec.done():
         raise CalibrationError(f"calibration of {profile.name}: the trajectory did not finish ({result.reason})")
     return _fit(profile, plan, traj, rec, wall, log_path)
+
+
+def _segment_text(label: str, holds: int) -> str:
+    """A trajectory segment's label for people: hold3 -> "hold 4 of 12", move:sweep -> "to the sweep"."""
+    moving, _, target = label.rpartition(":")
+    if target.startswith("hold") and target[4:].isdigit():
+        text = f"hold {int(target[4:]) + 1} of {holds}"
+    else:
+        text = {"settle": "settling", "sweep": "workspace sweep", "home": "the start pose", "end": "at rest"}.get(target, target)
+    return f"moving to {text}" if moving else text
 
 
 def _fit(profile: Profile, plan: CalibrationPlan, traj: PiecewiseTrajectory, rec: _Recorder, wall: float,

@@ -29,6 +29,16 @@ app.add_typer(profile_app, name="profile")
 _DEBUG = {"on": False}
 
 
+def _profile_help() -> str:
+    from mrm_hil.profiles import shipped_names
+
+    return f"A profile: a .toml file, or a shipped one by name ({', '.join(shipped_names())})."
+
+
+#: The PROFILE argument's help text of every command.
+PROFILE_HELP = _profile_help()
+
+
 def _fail(message: str, code: int) -> None:
     typer.echo(f"mrm-hil: error: {message}", err=True)
     raise typer.Exit(code)
@@ -71,13 +81,13 @@ def _default_log_path(profile_name: str, controller: str) -> Path:
 @app.command()
 @handles_errors
 def run(
-    profile: str = typer.Argument(..., help="Profile path or shipped name (mrm2, mrm3)."),
+    profile: str = typer.Argument(..., help=PROFILE_HELP),
     controller: Optional[str] = typer.Option(None, "--controller", "-c", help="proposed | drc | dismc | pd"),
     duration: Optional[float] = typer.Option(None, "--duration", "-d", help="Run time in s (after enabling)."),
     rate: Optional[float] = typer.Option(None, "--rate", help="Control rate in Hz (default: the profile's control.rate_hz)."),
     spin_window: Optional[float] = typer.Option(
         None, "--spin-window", help="Seconds the loop spins before each deadline instead of sleeping (default: the "
-        "profile's control.spin_window_s; >= the period: it never sleeps, see README 'Busy wait').",
+        "profile's control.spin_window_s; >= the period: it never sleeps, see docs/TARGETS.md 'Busy wait').",
     ),
     lockstep: bool = typer.Option(False, "--lockstep/--realtime", help="Deterministic lock-step or real time."),
     bus: Optional[str] = typer.Option(None, "--bus", help="INTERFACE[:CHANNEL], e.g. udp_multicast or socketcan:can0."),
@@ -132,6 +142,9 @@ def run(
         live_status=live,
         realtime=RealtimeOptions(fifo_priority=fifo, lock_memory=mlock, cpu=cpu, timer_slack_1ns=timer_slack),
     )
+    from mrm_hil.runtime import session_emulates
+
+    table = prepare_session(prof, name, session_emulates(prof, options))
     from mrm_hil.live import live_status
 
     title = f"{prof.name} / {name} / {bus or prof.bus.interface}"
@@ -140,6 +153,7 @@ def run(
     from mrm_hil.summary import session_summary
 
     summary = session_summary(result)
+    summary["calibration"] = str(table) if table is not None else None
     if json_out:
         typer.echo(json.dumps(summary))
     else:
@@ -148,6 +162,37 @@ def run(
         print_summary(summary)
     if result.exit_code != 0:
         _fail(result.reason, result.exit_code)
+
+
+def prepare_session(prof, controller: str, emulated: bool) -> Path | None:
+    """What a session needs before its loop may start, with progress instead of a silent wait:
+    the compiled kernels (once per install) and, for the model-based controllers, the torque
+    table (calibrated here on an emulated arm when there is none, as the session would).
+    Returns the table's path (None for pd)."""
+    from mrm_hil.kernels import prepare_with_progress
+
+    if controller != "pd":
+        from mrm_hil.paper import check_controller
+
+        check_controller(controller, prof)  # what the session would refuse, before a calibration
+    prepare_with_progress()
+    if controller == "pd":
+        return None
+    from mrm_hil.calibration import calibration_path, find_table
+
+    found = find_table(prof)
+    if found is not None:
+        return found
+    from mrm_hil import paper
+    from mrm_hil.progress import progress
+
+    with progress(f"calibrating {prof.name} (once per plant)", total=1.0, done="calibrated") as update:
+        paper.calibration_step = lambda t, total, what: update(min(t / total, 1.0), f"calibrating {prof.name}: {what}")
+        try:
+            paper.resolve_calibration(prof, required=True, emulated=emulated)
+        finally:
+            paper.calibration_step = None
+    return calibration_path(prof)
 
 
 @app.command()
@@ -171,7 +216,7 @@ def inspect(
 
 @app.command()
 @handles_errors
-def busload(profile: str = typer.Argument(..., help="Profile path or shipped name.")) -> None:
+def busload(profile: str = typer.Argument(..., help=PROFILE_HELP)) -> None:
     """Worst-case CAN bus load of a profile's cycle, every frame counted."""
     from mrm_hil.busload import profile_busload, render_busload
 
@@ -180,27 +225,66 @@ def busload(profile: str = typer.Argument(..., help="Profile path or shipped nam
 
 @profile_app.command("check")
 @handles_errors
-def profile_check(profile: str = typer.Argument(..., help="Profile path or shipped name.")) -> None:
-    """Validate a profile and print it resolved (every default filled in) with its hash."""
+def profile_check(profile: str = typer.Argument(..., help=PROFILE_HELP)) -> None:
+    """Validate a profile as `run` would and print it resolved: every default filled in, the
+    gains every controller runs with (in its controllers table), then the protocol and bus load,
+    the controller in use, where each gain comes from, the calibration table, and its hash."""
+    from mrm_hil import calibration as cal
+    from mrm_hil.busload import busload_of, check_busload
     from mrm_hil.config import load_profile
+    from mrm_hil.drivers import load_protocol
+    from mrm_hil.paper import auto_calibration_allowed
+    from mrm_hil.reference import gains_table
 
-    prof = load_profile(profile)
-    _check_gains(prof)
-    typer.echo(json.dumps(prof.model_dump(mode="json"), indent=2))
+    prof = load_profile(profile)  # an unknown protocol, a node id it cannot carry: ConfigError (exit 2)
+    protocol = load_protocol(prof.bus.protocol)  # a plugin that fails to load: ProtocolError (exit 3), as run
+    warning = check_busload(prof)  # above 100 %: refused, as run refuses it
+    gains = _check_gains(prof)
+    data = prof.model_dump(mode="json")
+    data["controllers"] = {name: gains_table(rows) for name, rows in gains.items()}
+    typer.echo(json.dumps(data, indent=2))
+    if prof.extends:
+        typer.echo(f"extends: {prof.extends}")
+    load = busload_of(prof).load_fraction
+    typer.echo(f"protocol: {protocol.name} v{getattr(protocol, 'version', '?')}, worst-case bus load {load:.1%}"
+               + (f" ({warning})" if warning else ""))
+    name = prof.control.controller
+    typer.echo(f"controller in use: {name} (control.controller; `run --controller` overrides it)")
+    for controller, rows in gains.items():
+        given = [g.key for g in rows if g.source == "profile"]
+        follows = [f"{g.key} = {g.source}" for g in rows if g.source not in ("profile", "default")]
+        automatic = [g.key for g in rows if g.value is None]
+        rest = len(rows) - len(given) - len(follows) - len(automatic)
+        parts = [f"from the profile: {', '.join(given) if given else 'none'}"] + follows
+        parts += [f"{key} automatic" for key in automatic] + [f"defaults: {'the other ' if given or follows else 'all '}{rest}"]
+        typer.echo(f"gains of {controller}: {'; '.join(parts)}")
+    path, found = cal.calibration_path(prof), cal.find_table(prof)
+    if found is not None:
+        if name != "pd":
+            cal.load_calibration(prof, found)  # a table run would refuse (another plant, unreadable)
+        state = "exists" if found == path else f"missing; {found}, of the same plant, is used"
+    elif name == "pd":
+        state = "missing (pd needs none)"
+    elif auto_calibration_allowed(prof, None):
+        state = f"missing: the first session on the emulated arm calibrates it (or `mrm-hil calibrate {prof.name}`)"
+    else:
+        state = f"missing: `mrm-hil run` refuses to start without it; run `mrm-hil calibrate {prof.name}` first"
+    typer.echo(f"calibration table: {path} ({state})")
     typer.echo(f"profile {prof.name}: valid, {prof.n_joints} joints, hash {prof.hash}, plant hash {prof.plant_hash}")
 
 
-def _check_gains(prof) -> None:
-    """Refuse every [controllers.NAME] table that `run --controller NAME` would refuse, by the
-    check run makes (the names are the model's; keys and values are the controller's)."""
-    from mrm_hil.control import make_controller
-    from mrm_hil.paper import resolve_gains
+def _check_gains(prof):
+    """Every controller's gains as `run --controller NAME` resolves them (reference.controller_gains),
+    refusing what run refuses: a bad [controllers.NAME] table, and the controller in use on an
+    arm it cannot drive (make_paper_controller's check)."""
+    from mrm_hil.reference import controller_gains
 
-    for name in prof.controllers:
-        if name == "pd":
-            make_controller("pd", prof)  # run's pd is control.JointPdController, with its own two gains
-        else:
-            resolve_gains(prof, name)
+    from mrm_hil.paper import check_controller
+
+    gains = controller_gains(prof)  # the ConfigError of run for a table it refuses
+    if prof.control.controller != "pd":
+        check_controller(prof.control.controller, prof)
+    return gains
 
 
 from mrm_hil.cli_realtime import register as _register_rt; _register_rt(app)

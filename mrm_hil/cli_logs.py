@@ -26,14 +26,14 @@ def register(app: typer.Typer) -> None:
     def plot(
         log: Path = typer.Argument(..., help="An mrm-hil MCAP log."),
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder for the PNG files (default <log>-plots/ next to the log)."),
-        topic: Optional[str] = typer.Option(None, "--topic", help="Plot the fields of this topic over time (/cycle, /truth, /can, /events)."),
-        field: List[str] = typer.Option([], "--field", "-f", help="Field to plot over time (repeatable): FIELD, FIELD[INDEX] or /TOPIC.FIELD[INDEX], e.g. q_rad, tau_cmd_nm[0], /truth.f_h_n."),
+        topic: Optional[str] = typer.Option(None, "--topic", help="Plot the numeric fields of this topic over time (/cycle, /truth, /can); text and bytes fields are left out with a note."),
+        field: List[str] = typer.Option([], "--field", "-f", help="Numeric field to plot over time (repeatable): FIELD, FIELD[INDEX] or /TOPIC.FIELD[INDEX], e.g. q_rad, tau_cmd_nm[0], /truth.f_h_n. A text or bytes field (state, /can.data) is refused: export it instead."),
         truth: Optional[Path] = typer.Option(None, "--truth", help="Truth log of a separate emulator process (its /truth)."),
         figure: List[str] = typer.Option([], "--figure", help="Only these standard figures (repeatable): position, tracking_error, torque, force, control_torque, hand_path, timing."),
     ) -> None:
         """PNG figures of a session: position vs intention, tracking error, torque vs estimate, force
-        with the safe band, control torque, hand path, loop timing. With --topic/--field: any
-        field(s) over time. Drawn headless (no display needed)."""
+        with the safe band, control torque, hand path (equal scale in x and y), loop timing. With
+        --topic/--field: numeric field(s) over time. Drawn headless (no display needed)."""
         from mrm_hil.plot import FIGURES, plot_fields, plot_session
 
         if field or topic:
@@ -60,14 +60,21 @@ def register(app: typer.Typer) -> None:
         direction: str = typer.Option("both", "--direction", help="CAN formats: both | rx | tx frames."),
         channel: Optional[str] = typer.Option(None, "--channel", help="candump: interface name (default the logged bus channel); asc/blf: channel number (default 1)."),
         time_base: str = typer.Option("session", "--time", help="session (s since the session start) | wall (adds the logged wall-clock start; real-time logs)."),
-        units_row: bool = typer.Option(True, "--units-row/--no-units-row", help="CSV: a second header row with the units."),
+        units_row: bool = typer.Option(False, "--units-row/--no-units-row", help="CSV: add a second header row with the units (rad, N*m). Off by default: the column names already carry them (q_rad, tau_cmd_nm), and one header row is what pandas.read_csv and spreadsheets expect."),
     ) -> None:
-        """Export a log: /cycle (or --topic) as CSV, /can as a candump log, Vector ASC or BLF."""
+        """Export a log: /cycle (or --topic) as CSV, /can as a candump log, Vector ASC or BLF.
+        CSV: one header row (names with their units: q_rad[0], tau_cmd_nm[1], t_ns), then one
+        row per record (numbers, bools as 1/0; a text field such as state stays text). An export
+        that takes more than a second shows a progress bar on stderr when stderr is a terminal."""
         from mrm_hil.export import STDOUT, export_log
+        from mrm_hil.progress import progress
 
-        result = export_log(
-            log, format, out, topic=topic, units_row=units_row, direction=direction, channel=channel, time_base=time_base
-        )
+        # the bar never redirects stdout: it may be the export itself (--out -)
+        with progress(f"export {log.name}", show_after_s=1.0, redirect_stdout=False, unit="records") as update:
+            result = export_log(
+                log, format, out, topic=topic, units_row=units_row, direction=direction, channel=channel,
+                time_base=time_base, progress=lambda done, total: update(done, total=total),
+            )
         if result.path != STDOUT:
             what = "rows" if result.format == "csv" else "frames"
             typer.echo(
@@ -91,8 +98,10 @@ def register(app: typer.Typer) -> None:
         controller) and compare every recomputed /cycle record and sent frame with the log.
         Exit 0: identical (a lock-step log replays bit for bit); 1: the replay differs (the first
         differing cycle and field are reported); 2: bad --set; 5: unreadable log."""
+        from mrm_hil.kernels import prepare_with_progress
         from mrm_hil.replay import render_report, replay_log
 
+        prepare_with_progress()
         report = replay_log(log, set_)
         if json_out:
             typer.echo(json.dumps(report.to_dict(), allow_nan=False))

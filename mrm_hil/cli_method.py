@@ -19,16 +19,16 @@ __all__ = ["register"]
 
 def register(app: typer.Typer) -> None:
     """Add the calibrate and experiment commands to the mrm-hil typer app."""
-    from mrm_hil.cli import handles_errors
+    from mrm_hil.cli import PROFILE_HELP, handles_errors
 
     @app.command()
     @handles_errors
     def calibrate(
-        profile: str = typer.Argument(..., help="Profile path or shipped name (mrm2, mrm3)."),
+        profile: str = typer.Argument(..., help=PROFILE_HELP),
         out: Optional[Path] = typer.Option(
             None, "--out", "-o",
             help="Table file (default: the profile's calibration_path, else "
-            "$MRM_HIL_CALIBRATION_DIR or ./calibration, as <profile>-<plant_hash>.npz).",
+            "$MRM_HIL_CALIBRATION_DIR or ~/.cache/mrm-hil/calibration, as <profile>-<plant_hash>.npz).",
         ),
         bus: Optional[str] = typer.Option(None, "--bus", help="INTERFACE[:CHANNEL] (default: the profile's bus)."),
         log: Optional[Path] = typer.Option(None, "--log", help="Also keep the calibration session's MCAP log here."),
@@ -50,8 +50,16 @@ def register(app: typer.Typer) -> None:
 
             output_folder(log.parent, f"log {log}")
         progress = (lambda m: typer.echo(f"mrm-hil: {m}", err=True)) if json_out else (lambda m: typer.echo(m))
+        from mrm_hil.kernels import prepare_with_progress
+        from mrm_hil.progress import progress as progress_bar
+
+        prepare_with_progress()
         try:
-            result = run_calibration(prof, progress=progress, log_path=log, bus=bus)
+            with progress_bar(f"calibrating {prof.name}", total=1.0) as update:
+                result = run_calibration(
+                    prof, progress=progress, log_path=log, bus=bus,
+                    on_step=lambda t, total, what: update(min(t / total, 1.0), f"calibrating {prof.name}: {what}"),
+                )
         except CalibrationStopped as e:  # a requested stop: exit 0, one line, nothing written
             typer.echo(f"mrm-hil: {e}", err=True)
             return
@@ -68,7 +76,7 @@ def register(app: typer.Typer) -> None:
     @app.command()
     @handles_errors
     def experiment(
-        profile: str = typer.Argument(..., help="Profile path or shipped name."),
+        profile: str = typer.Argument(..., help=PROFILE_HELP),
         out: Path = typer.Option(Path("experiment"), "--out", "-o", help="Output folder (table, figures, logs)."),
         seed: int = typer.Option(0, "--seed", help="Seed of the human (the same for every controller)."),
         duration: Optional[float] = typer.Option(None, "--duration", "-d", help="Run time per controller in s (default: the profile's)."),
@@ -94,10 +102,16 @@ def register(app: typer.Typer) -> None:
         for name in names:
             if name not in ("proposed", "drc", "dismc", "pd"):
                 raise ConfigError(f"--controller {name!r}: choose proposed, drc, dismc or pd")
-        result = run_experiment(
-            prof, out, seed=seed, duration_s=duration, controllers=names, recalibrate=recalibrate,
-            progress=lambda m: typer.echo(m), bus=bus,
-        )
+        from mrm_hil.kernels import prepare_with_progress
+        from mrm_hil.progress import progress as progress_bar
+
+        prepare_with_progress()
+        with progress_bar(f"experiment on {prof.name}: {', '.join(names)}", total=1.0) as update:
+            result = run_experiment(
+                prof, out, seed=seed, duration_s=duration, controllers=names, recalibrate=recalibrate,
+                progress=lambda m: typer.echo(m), bus=bus,
+                on_step=lambda done, total, what: update(min(done / total, 1.0), f"experiment: {what}"),
+            )
         typer.echo("")
         typer.echo(result.markdown_table())
         typer.echo(f"\nwritten: {', '.join(str(p) for p in result.files)}")

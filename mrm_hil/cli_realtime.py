@@ -14,12 +14,12 @@ import typer
 
 
 def register(app: typer.Typer) -> None:
-    from mrm_hil.cli import _fail, handles_errors
+    from mrm_hil.cli import PROFILE_HELP, _fail, handles_errors
 
     @app.command()
     @handles_errors
     def emulate(
-        profile: str = typer.Argument(..., help="Profile path or shipped name (mrm2, mrm3, mrm2-vm)."),
+        profile: str = typer.Argument(..., help=PROFILE_HELP),
         bus: Optional[str] = typer.Option(
             None, "--bus", help="INTERFACE[:CHANNEL]: udp_multicast[:GROUP[:PORT]], socketcan:vcan0, ... (default: the profile's)."
         ),
@@ -63,6 +63,9 @@ def register(app: typer.Typer) -> None:
             human=False if no_human else None,
             realtime=RealtimeOptions(fifo_priority=fifo, cpu=cpu, timer_slack_1ns=timer_slack),
         )
+        from mrm_hil.kernels import prepare_with_progress
+
+        prepare_with_progress()  # before the modules answer: no real-time cycle compiles
         result = Emulator(prof, options).run()
         if json_out:
             typer.echo(json.dumps(result.as_dict()))
@@ -99,6 +102,9 @@ def register(app: typer.Typer) -> None:
             if out.is_dir():
                 raise LogError(f"--out {out}: is a folder; give the file to append the JSON line to")
             output_folder(out.parent, f"--out {out}")
+        from mrm_hil.kernels import prepare_with_progress
+
+        prepare_with_progress()  # a cold cache's compile time is not the benchmark's
         report = run_benchmark(
             duration_s=duration, buses=names, controller=controller, lockstep_s=lockstep_s,
             wake_cycles=wake_cycles, soak_s=soak, soak_profile=soak_profile, port=port, soak_controller=soak_controller,

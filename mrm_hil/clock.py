@@ -55,7 +55,7 @@ class RealTimeClock:
         if now < sleep_until:
             time.sleep((sleep_until - now) * 1e-9)
         # Busy the rest of the way, syscall-free for sub-microsecond wake precision: on these VMs
-        # a vCPU that idled ran the next cycle's work ~2x slower (README, "Busy wait"). With
+        # a vCPU that idled ran the next cycle's work ~2x slower (docs/TARGETS.md, "Busy wait"). With
         # yield_gil (an emulator thread in this process), sleep(0) hands it the GIL until the
         # last stretch: a pure spin keeps it for up to the 5 ms switch interval. (sleep(0) is a
         # scheduling point: without another thread it only let other processes in, 5x the skips.)

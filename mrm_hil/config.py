@@ -8,10 +8,12 @@ names the field.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
 import operator
+import os
 import re
 import tomllib
 from enum import Enum
@@ -21,7 +23,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from mrm_hil.errors import ConfigError
+from mrm_hil.errors import ConfigError, ProtocolError
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegativeFloat = Annotated[float, Field(ge=0)]
@@ -55,14 +57,52 @@ def check_seed(value, option: str) -> int:
     return seed
 
 
+#: Node ids a profile may give (joints and the force sensor): those of the protocol mrmcan
+#: (drivers/mrmcan/codec.py MIN_NODE..MAX_NODE). Its per-node frames are base + node with bases
+#: 0x80 apart (FEEDBACK 0x100, FT_FEEDBACK 0x180, CONTROL 0x200, CONTROL_ACK 0x280, STATUS 0x300)
+#: and TORQUE_CMD 0x080 + (node - 1) // 4, so node 0x80 would be the next base's first id. A joint
+#: sends FEEDBACK, CONTROL_ACK and STATUS, the force sensor only FT_FEEDBACK: no id of a joint can
+#: equal an id of the sensor, whatever their two node numbers (tests/test_profiles.py checks
+#: every pair), so a joint and the sensor may share a node number. What a protocol refuses
+#: beyond this range (e.g. its schedule's limits) is checked at load time by the protocol itself
+#: (Profile._protocol_takes_the_nodes).
+NODE_ID_MIN = 1
+NODE_ID_MAX = 0x7F
+
+
+@functools.cache
+def _installed_protocols() -> tuple[str, ...]:
+    # one scan of the entry points per process (~6 ms each): profiles are validated often
+    from mrm_hil.drivers import available_protocols
+
+    return tuple(available_protocols())
+
+
+@functools.cache
+def _protocol(name: str):
+    from mrm_hil.drivers import load_protocol
+
+    return load_protocol(name)
+
+
 class BusConfig(_Model):
-    interface: str = Field("virtual", description="python-can interface: virtual, udp_multicast, socketcan, pcan, ...")
-    # udp_multicast: GROUP[:PORT], a symbolic name meaning the default group; kept on this machine
-    # (loopback) unless it ends in "@lan", which opens the bus to every host on the LAN
-    channel: str = "mrm-hil"
-    bitrate_bps: Annotated[int, Field(ge=10_000, le=1_000_000)] = 1_000_000
-    protocol: str = "mrmcan"
-    receive_window_s: Annotated[float, Field(gt=0, le=0.01)] = 0.0007
+    """The CAN bus the host and the modules talk on, and the protocol they speak."""
+
+    interface: str = Field("virtual", description="python-can interface: virtual (in-process, the emulator's "
+                           "default), udp_multicast (between processes or hosts), socketcan, pcan, ... "
+                           "(`run --bus` overrides it)")
+    # udp_multicast stays on loopback unless "@lan" asks for more: a LAN is shared with other hosts
+    channel: str = Field("mrm-hil", description="python-can channel, e.g. can0 for socketcan. On udp_multicast "
+                         "GROUP[:PORT] or a symbolic name meaning the default group; kept on this machine (loopback) "
+                         "unless it ends in \"@lan\", which opens the bus to every host on the LAN")
+    bitrate_bps: Annotated[int, Field(ge=10_000, le=1_000_000)] = Field(
+        1_000_000, description="bus bit rate; sets the worst-case bus load (`mrm-hil busload`: refused above 100 %)")
+    protocol: str = Field("mrmcan", description="joint-module protocol: the name of an installed protocol (the "
+                          "entry-point group mrm_hil.protocols; mrmcan ships with mrm-hil); an unknown name is refused "
+                          "when the profile is loaded")
+    receive_window_s: Annotated[float, Field(gt=0, le=0.01)] = Field(
+        0.0007, description="real time: how long after a TORQUE_CMD the host waits for its answers when some have "
+        "not arrived by the next period (normally they arrived while the loop slept)")
     # Polling halves the udp_multicast round trip on an idle 2-vCPU VM (410 -> 171 us, `mrm-hil
     # bench` floor) but on a loaded one the polling host starves the emulator process of CPU
     # (feedback lost in 17 % of cycles instead of 2.5 %, 15 s PD sessions): off unless asked for.
@@ -78,16 +118,35 @@ class BusConfig(_Model):
                 raise ValueError(f"udp_multicast scope {scope!r} is neither loopback nor lan")
         return channel
 
+    @field_validator("protocol")
+    @classmethod
+    def _protocol_installed(cls, name: str) -> str:
+        # `run` would fail opening it (exit 3) after the profile passed `profile check`: a name
+        # nobody installed is the profile's mistake, refused with it (exit 2)
+        known = _installed_protocols()
+        if name not in known:
+            raise ValueError(f"unknown protocol {name!r}; installed protocols: {', '.join(known) or 'none'}")
+        return name
+
 
 class ControlConfig(_Model):
-    rate_hz: Annotated[float, Field(ge=10, le=4000)] = 1000.0
-    controller: Literal["proposed", "drc", "dismc", "pd"] = "proposed"
-    duration_s: Annotated[float, Field(gt=0, le=MAX_DURATION_S)] = 10.0
-    spin_window_s: Annotated[float, Field(ge=0, le=0.005)] = 0.0002
-    # a loop blackout (skipped periods or feedback lost from any joint) longer than this makes the
-    # controller continue from the measured state instead of pulling back to where its reference
-    # stopped (Controller.resync); 0 never
-    resync_gap_s: Annotated[float, Field(ge=0, le=10)] = 0.02
+    """The control loop: its rate, the controller a session runs, and how the loop waits."""
+
+    rate_hz: Annotated[float, Field(ge=10, le=4000)] = Field(
+        1000.0, description="control rate: one TORQUE_CMD and one answer per joint every period (`--rate` overrides it)")
+    controller: Literal["proposed", "drc", "dismc", "pd"] = Field(
+        "proposed", description="controller a session runs unless `--controller` says otherwise: proposed (the "
+        "paper's torque-sensorless pHRI controller), drc, dismc (its baselines), pd (joint PD holding the start pose); "
+        "gains in [controllers.NAME]")
+    duration_s: Annotated[float, Field(gt=0, le=MAX_DURATION_S)] = Field(
+        10.0, description="run time of a session after enabling, at most a week (`--duration` overrides it)")
+    spin_window_s: Annotated[float, Field(ge=0, le=0.005)] = Field(
+        0.0002, description="real time: the loop sleeps until this long before each deadline, then spins; a window "
+        "of a period or more never sleeps (docs/TARGETS.md \"Busy wait\"; `--spin-window` overrides it)")
+    resync_gap_s: Annotated[float, Field(ge=0, le=10)] = Field(
+        0.02, description="a loop blackout (skipped periods or feedback lost from any joint) longer than this makes "
+        "the controller continue from the measured state instead of pulling back to where its reference stopped "
+        "(Controller.resync); 0: never")
 
 
 class Plane(str, Enum):
@@ -96,12 +155,19 @@ class Plane(str, Enum):
 
 
 class ArmConfig(_Model):
-    plane: Plane = Plane.vertical
-    link_length_m: tuple[PositiveFloat, ...]
-    link_mass_kg: tuple[PositiveFloat, ...]
-    tip_mass_kg: tuple[NonNegativeFloat, ...] | None = None
-    start_pose_rad: tuple[float, ...]
-    link_viscous_nm_s_per_rad: NonNegativeFloat = 0.05
+    """The planar arm's geometry and masses (the controller's nominal model and the emulator's truth)."""
+
+    plane: Plane = Field(Plane.vertical, description="plane the arm moves in: vertical (gravity 9.81 m/s² in the "
+                         "plane) or horizontal (no gravity load)")
+    link_length_m: tuple[PositiveFloat, ...] = Field(description="length of each link, base first: 1 to 3 links, "
+                                                     "one joint each")
+    link_mass_kg: tuple[PositiveFloat, ...] = Field(description="mass of each link (one value per link)")
+    tip_mass_kg: tuple[NonNegativeFloat, ...] | None = Field(
+        None, description="point mass at the end of each link (one value per link); absent: none")
+    start_pose_rad: tuple[float, ...] = Field(description="joint angles the arm rests at on power-up and a session "
+                                              "starts from (one per joint), within each joint's position limits")
+    link_viscous_nm_s_per_rad: NonNegativeFloat = Field(
+        0.05, description="link-side viscous damping of every joint (bearings), the emulator's truth and the model's")
 
     @model_validator(mode="after")
     def _lengths_match(self) -> "ArmConfig":
@@ -125,52 +191,74 @@ class ArmConfig(_Model):
 
 
 class DriveConfig(_Model):
-    """Harmonic-drive compliance law of METHOD.md section 2 (nominal values)."""
+    """Harmonic-drive compliance law of METHOD.md section 2 (nominal values): link-side torsion
+    arctan(c_f tau_f) / (c_f k_f0) of the flexspline plus (1 - exp(-c_w |tau_w|)) / (gamma c_w k_w0) of
+    the wave generator (tau_w = tau_f / gamma, motor side)."""
 
-    k_f0_nm_per_rad: PositiveFloat = 1.9e4
-    c_f_per_nm: PositiveFloat = 0.027
-    k_w0_nm_per_rad: PositiveFloat = 20.0
-    c_w_per_nm: PositiveFloat = 4.0
+    k_f0_nm_per_rad: PositiveFloat = Field(1.9e4, description="flexspline stiffness at zero torque (link side)")
+    c_f_per_nm: PositiveFloat = Field(0.027, description="flexspline shape c_f, per N·m of link-side torque (METHOD.md eq. 9)")
+    k_w0_nm_per_rad: PositiveFloat = Field(20.0, description="wave-generator stiffness at zero torque (motor side)")
+    c_w_per_nm: PositiveFloat = Field(4.0, description="wave-generator shape c_w, per N·m of motor-side torque (eq. 11)")
 
 
 class FrictionConfig(_Model):
-    """Motor-side Stribeck friction (eq. 19) in the link-referred velocity v = theta_m_d/gamma."""
+    """Motor-side Stribeck friction (eq. 19) in the link-referred velocity v = theta_m_d/gamma:
+    f = b v + (f_c + f_s exp(-f_tau v²)) sgn(v), nominal values (the controller's model)."""
 
-    viscous_nm_s_per_rad: NonNegativeFloat = 0.01
-    coulomb_nm: NonNegativeFloat = 0.02
-    stribeck_nm: NonNegativeFloat = 0.008
-    stribeck_s2_per_rad2: NonNegativeFloat = 400.0
+    viscous_nm_s_per_rad: NonNegativeFloat = Field(0.01, description="viscous coefficient b (motor-side torque per "
+                                                   "link-referred velocity)")
+    coulomb_nm: NonNegativeFloat = Field(0.02, description="Coulomb friction f_c (motor side)")
+    stribeck_nm: NonNegativeFloat = Field(0.008, description="Stribeck excess f_s at rest over Coulomb (motor side)")
+    stribeck_s2_per_rad2: NonNegativeFloat = Field(400.0, description="Stribeck decay f_tau (in exp(-f_tau v²))")
 
 
 class JointConfig(_Model):
-    name: str
-    node_id: Annotated[int, Field(ge=1, le=15)]
-    gear_ratio: Annotated[float, Field(ge=1)] = 100.0
-    motor_inertia_kg_m2: PositiveFloat = 2.5e-5
-    motor_encoder_counts_per_rev: Annotated[int, Field(ge=64, le=1 << 22)] = 16384
-    link_encoder_bits: Annotated[int, Field(ge=10, le=20)] = 19
-    link_encoder_zero_count: Annotated[int, Field(ge=0)] = 0
-    torque_limit_nm: Annotated[float, Field(gt=0, le=1.0)] = 0.4
-    position_min_rad: float = -math.pi
-    position_max_rad: float = math.pi
-    speed_limit_rad_s: PositiveFloat = 3.0
-    # module firmware, link side: a drive's own speed limit, above the host's speed_limit_rad_s so
-    # that the host's supervision (a controlled stop) acts first; the module's is the backstop
-    # when the host does not (category 0: brake, torque off, fault OVERSPEED)
-    module_speed_limit_rad_s: PositiveFloat = 4.5
-    command_timeout_s: Annotated[float, Field(gt=0, le=1.0)] = 0.02
-    # module firmware: ENABLE needs a HOST_HEARTBEAT (100 ms period) at most this old, and an
-    # ENABLED module faults (HOST_LOST) when the last one gets older. At least 2 periods, so that
-    # one lost heartbeat frame is no fault; at most 1 s, as long as a third party could keep an
-    # enabled module going with torque commands after its host is gone. 0.3 s = 3 periods.
-    heartbeat_timeout_s: Annotated[float, Field(ge=0.2, le=1.0)] = 0.3
-    # module firmware: after this long without a command (lost frames, a stalled host) the module
-    # adds link-side viscous damping to the last torque until commands return or the timeout trips,
-    # so that a torque meant for a moving arm does not keep accelerating it (0: no damping)
-    silence_damping_after_s: Annotated[float, Field(gt=0, le=1.0)] = 0.003
-    silence_damping_nm_s_per_rad: NonNegativeFloat = 10.0
-    drive: DriveConfig = DriveConfig()
-    friction: FrictionConfig = FrictionConfig()
+    """One joint module: drive, encoders, limits and its firmware's timeouts (one [[joints]] table per link,
+    base first)."""
+
+    name: str = Field(description="the joint's name in messages and logs; with `extends`, a [[joints]] table of "
+                      "the child overrides the parent's joint of this name")
+    node_id: Annotated[int, Field(ge=NODE_ID_MIN, le=NODE_ID_MAX)] = Field(
+        description="the module's node id on the bus, unique among the joints (mrmcan: FEEDBACK 0x100 + node, "
+        "TORQUE_CMD group (node - 1) // 4)")
+    gear_ratio: Annotated[float, Field(ge=1)] = Field(100.0, description="harmonic-drive reduction gamma (motor "
+                                                      "turns per link turn; dimensionless)")
+    motor_inertia_kg_m2: PositiveFloat = Field(2.5e-5, description="rotor inertia (motor side)")
+    motor_encoder_counts_per_rev: Annotated[int, Field(ge=64, le=1 << 22)] = Field(
+        16384, description="motor encoder resolution, per motor revolution")
+    link_encoder_bits: Annotated[int, Field(ge=10, le=20)] = Field(
+        19, description="absolute link encoder resolution: 2**bits counts per link revolution")
+    link_encoder_zero_count: Annotated[int, Field(ge=0)] = Field(
+        0, description="link encoder count at link angle 0 (its mounting offset), below 2**link_encoder_bits")
+    torque_limit_nm: Annotated[float, Field(gt=0, le=1.0)] = Field(
+        0.4, description="motor-side torque limit the module clamps to (link side: times gear_ratio)")
+    position_min_rad: float = Field(-math.pi, description="lowest link angle the host's supervision allows")
+    position_max_rad: float = Field(math.pi, description="highest link angle the host's supervision allows "
+                                    "(above position_min_rad)")
+    speed_limit_rad_s: PositiveFloat = Field(3.0, description="link speed above which the host's supervision "
+                                             "makes a controlled stop")
+    # the module's is the backstop when the host does not act (category 0 stop)
+    module_speed_limit_rad_s: PositiveFloat = Field(
+        4.5, description="module firmware, link side: the drive's own speed limit, at least speed_limit_rad_s so that "
+        "the host's supervision (a controlled stop) acts first; above it the module brakes, turns the torque off and "
+        "faults OVERSPEED")
+    command_timeout_s: Annotated[float, Field(gt=0, le=1.0)] = Field(
+        0.02, description="module firmware: an enabled module without a TORQUE_CMD for this long brakes and faults; "
+        "at least two control periods")
+    # At least 2 heartbeat periods, so that one lost heartbeat frame is no fault; at most 1 s, as
+    # long as a third party could keep an enabled module going with torque commands after its
+    # host is gone. 0.3 s = 3 periods.
+    heartbeat_timeout_s: Annotated[float, Field(ge=0.2, le=1.0)] = Field(
+        0.3, description="module firmware: ENABLE needs a HOST_HEARTBEAT (sent every 100 ms) at most this old, and an "
+        "enabled module faults (HOST_LOST) when the last one gets older")
+    # so that a torque meant for a moving arm does not keep accelerating it after the host went quiet
+    silence_damping_after_s: Annotated[float, Field(gt=0, le=1.0)] = Field(
+        0.003, description="module firmware: after this long without a command (lost frames, a stalled host) the "
+        "module adds link-side viscous damping to the last torque until commands return or the timeout trips")
+    silence_damping_nm_s_per_rad: NonNegativeFloat = Field(
+        10.0, description="module firmware: that damping, link side (0: none)")
+    drive: DriveConfig = Field(DriveConfig(), description="the drive's compliance law: [joints.drive]")
+    friction: FrictionConfig = Field(FrictionConfig(), description="the motor's friction: [joints.friction]")
 
     @model_validator(mode="after")
     def _check(self) -> "JointConfig":
@@ -185,30 +273,49 @@ class JointConfig(_Model):
 
 
 class ForceSensorConfig(_Model):
-    present: bool = True
-    node_id: Annotated[int, Field(ge=1, le=0x7F)] = 0x20
-    noise_n: NonNegativeFloat = 0.1
-    bias_drift_n: NonNegativeFloat = 0.2
-    bias_period_s: PositiveFloat = 20.0
-    delay_cycles: Annotated[int, Field(ge=0, le=10)] = 1
+    """The six-axis force/torque sensor at the hand (emulated: the human's force plus bias and noise)."""
+
+    present: bool = Field(True, description="the arm has the sensor (drc and dismc use its force; it is logged "
+                          "for every controller)")
+    node_id: Annotated[int, Field(ge=NODE_ID_MIN, le=NODE_ID_MAX)] = Field(
+        0x20, description="the sensor's node id (mrmcan: FT_FEEDBACK 0x180 + node); may equal a joint's, whose frames "
+        "use other ids")
+    noise_n: NonNegativeFloat = Field(0.1, description="emulated: standard deviation of the white noise on each force axis")
+    bias_drift_n: NonNegativeFloat = Field(0.2, description="emulated: amplitude of the slow sinusoidal bias drift on "
+                                           "each force axis")
+    bias_period_s: PositiveFloat = Field(20.0, description="emulated: period of that bias drift")
+    delay_cycles: Annotated[int, Field(ge=0, le=10)] = Field(
+        1, description="emulated: the force a frame carries is this many control periods old")
 
 
 class EmulatorConfig(_Model):
     """The emulated modules' truth: how they deviate from the nominal values above."""
 
-    seed: int = Field(7, ge=0, description="seeds the drive's deviations from nominal (not --seed)")
-    drive_deviation_rel: Annotated[float, Field(ge=0, le=0.5)] = 0.10
-    friction_deviation_rel: Annotated[float, Field(ge=0, le=0.5)] = 0.20
-    structural_damping_nm_s_per_rad: NonNegativeFloat = 1.0
-    hysteresis_nm: NonNegativeFloat = 0.3
-    hysteresis_slope_nm_per_rad: PositiveFloat = 1.0e4
-    kinematic_error_rad: NonNegativeFloat = 0.0
-    substep_s: Annotated[float, Field(gt=0, le=0.0005)] = 0.0002
-    brake_engage_s: Annotated[float, Field(ge=0, le=0.2)] = 0.015
-    brake_release_s: Annotated[float, Field(ge=0, le=0.2)] = 0.015
-    brake_holding_torque_nm: PositiveFloat = 1.0
-    force_sensor: ForceSensorConfig = ForceSensorConfig()
-    faults: tuple[str, ...] = Field((), description="fault specs as for --fault, e.g. 'drop-feedback:at=2,joint=1'")
+    seed: int = Field(7, ge=0, description="seeds the drive's and friction's deviations from nominal (not --seed, "
+                      "which seeds the human and the noise: a calibration stays valid across session seeds)")
+    drive_deviation_rel: Annotated[float, Field(ge=0, le=0.5)] = Field(
+        0.10, description="each true drive parameter is nominal x (1 + d), d uniform in +-this (a fraction)")
+    friction_deviation_rel: Annotated[float, Field(ge=0, le=0.5)] = Field(
+        0.20, description="the same for the viscous, Coulomb and Stribeck friction (a fraction)")
+    structural_damping_nm_s_per_rad: NonNegativeFloat = Field(
+        1.0, description="damping of the drive's torsion rate (link side)")
+    hysteresis_nm: NonNegativeFloat = Field(0.3, description="the drive's Dahl hysteresis torque bound H (link side)")
+    hysteresis_slope_nm_per_rad: PositiveFloat = Field(
+        1.0e4, description="rate constant sigma of the Dahl hysteresis (its torque per torsion near zero)")
+    kinematic_error_rad: NonNegativeFloat = Field(
+        0.0, description="amplitude of the drive's kinematic error at twice the wave-generator angle (link side; "
+        "excites the drive resonance at some rotor speeds)")
+    substep_s: Annotated[float, Field(gt=0, le=0.0005)] = Field(
+        0.0002, description="integration step of the emulated plant (RK4 sub-steps within each control period)")
+    brake_engage_s: Annotated[float, Field(ge=0, le=0.2)] = Field(
+        0.015, description="delay from the BRAKE_ENGAGE command to the brake holding")
+    brake_release_s: Annotated[float, Field(ge=0, le=0.2)] = Field(
+        0.015, description="delay from the BRAKE_RELEASE command to the brake letting go")
+    brake_holding_torque_nm: PositiveFloat = Field(1.0, description="the brake's holding torque on the motor shaft "
+                                                   "(motor side; it slips above)")
+    force_sensor: ForceSensorConfig = Field(ForceSensorConfig(), description="the force sensor: [emulator.force_sensor]")
+    faults: tuple[str, ...] = Field((), description="fault specs as for --fault, e.g. 'drop-feedback:at=2,joint=1' "
+                                    "(added to those of --fault)")
 
     @field_validator("faults")
     @classmethod
@@ -224,15 +331,21 @@ class EmulatorConfig(_Model):
 
 
 class HumanConfig(_Model):
-    present: bool = True
-    stiffness_n_per_m: PositiveFloat = 300.0
-    damping_ns_per_m: NonNegativeFloat = 12.0
-    impedance_variation_rel: Annotated[float, Field(ge=0, le=0.5)] = 0.2
-    amplitude_m: Annotated[float, Field(ge=0, le=0.2)] = 0.05
-    frequency_hz: Annotated[float, Field(gt=0, le=5)] = 1.0
-    ramp_in_s: NonNegativeFloat = 1.0
-    tilt_max_rad: NonNegativeFloat = 0.3
-    drift_rel: Annotated[float, Field(ge=0, le=0.5)] = 0.1
+    """The emulated human (METHOD.md section 3): a limb impedance at the hand pulled towards a hidden,
+    slowly drifting handshake intention. Seeded by --seed."""
+
+    present: bool = Field(True, description="a human holds the hand (`--no-human` overrides it)")
+    stiffness_n_per_m: PositiveFloat = Field(300.0, description="the limb's stiffness G_H at the hand")
+    damping_ns_per_m: NonNegativeFloat = Field(12.0, description="the limb's damping C_H at the hand")
+    impedance_variation_rel: Annotated[float, Field(ge=0, le=0.5)] = Field(
+        0.2, description="slow variation of G_H and C_H around their values (a fraction)")
+    amplitude_m: Annotated[float, Field(ge=0, le=0.2)] = Field(0.05, description="handshake amplitude of the intention")
+    frequency_hz: Annotated[float, Field(gt=0, le=5)] = Field(1.0, description="handshake frequency")
+    ramp_in_s: NonNegativeFloat = Field(1.0, description="the intention ramps in over this long (smoothly from the "
+                                        "start pose)")
+    tilt_max_rad: NonNegativeFloat = Field(0.3, description="the handshake's direction is tilted from vertical by a "
+                                           "seeded angle of up to about this")
+    drift_rel: Annotated[float, Field(ge=0, le=0.5)] = Field(0.1, description="slow drift of the amplitude (a fraction)")
 
 
 class ForceReaction(str, Enum):
@@ -241,19 +354,39 @@ class ForceReaction(str, Enum):
 
 
 class SafetyConfig(_Model):
-    feedback_loss_limit: Annotated[int, Field(ge=0, le=1000)] = 3
-    crc_error_limit: Annotated[int, Field(ge=0, le=1000)] = 5
-    encoder_jump_limit: Annotated[int, Field(ge=0, le=1000)] = 2
-    overrun_limit: Annotated[int, Field(ge=1, le=10000)] = 10
-    discovery_timeout_s: PositiveFloat = 0.5
-    ack_timeout_s: Annotated[float, Field(gt=0, le=5)] = 0.1
-    force_safe_n: PositiveFloat = 7.5
-    force_hard_limit_n: PositiveFloat = 40.0
-    force_reaction: ForceReaction = ForceReaction.stop
-    stop_ramp_s: PositiveFloat = 0.2
-    stuck_torsion_margin: Annotated[float, Field(gt=1)] = 3.0
-    torque_mismatch_limit_nm: PositiveFloat = 20.0
-    torque_mismatch_cycles: Annotated[int, Field(ge=1, le=1000)] = 10
+    """The host's supervision: what ends a session with a controlled stop (exit 4) or a safe hold."""
+
+    feedback_loss_limit: Annotated[int, Field(ge=0, le=1000)] = Field(
+        3, description="control cycles in a row without a valid FEEDBACK from a joint before a controlled stop")
+    crc_error_limit: Annotated[int, Field(ge=0, le=1000)] = Field(
+        5, description="corrupted frames (bad CRC) of a joint, counted over the session, before a controlled stop")
+    encoder_jump_limit: Annotated[int, Field(ge=0, le=1000)] = Field(
+        2, description="implausible encoder samples in a row (a step faster than 4x the speed limit) before a "
+        "controlled stop; below it the sample is dropped")
+    overrun_limit: Annotated[int, Field(ge=1, le=10000)] = Field(
+        10, description="consecutive control cycles with skipped periods before a safe hold; twice as many: a "
+        "controlled stop")
+    discovery_timeout_s: PositiveFloat = Field(0.5, description="every module and the sensor must answer within "
+                                               "this long after the session starts, else it refuses to enable")
+    ack_timeout_s: Annotated[float, Field(gt=0, le=5)] = Field(
+        0.1, description="wait for each CONTROL_ACK (homing, enabling, braking) before the phase fails")
+    force_safe_n: PositiveFloat = Field(7.5, description="interaction force the controllers keep below (F_safe; "
+                                        "the default of the gains' f_safe_n); time above it is reported")
+    force_hard_limit_n: PositiveFloat = Field(40.0, description="interaction force above which force_reaction "
+                                              "acts (above force_safe_n)")
+    force_reaction: ForceReaction = Field(ForceReaction.stop, description="above force_hard_limit_n: stop (a "
+                                          "controlled stop, exit 4) or compliant_hold (hold, exit 0)")
+    stop_ramp_s: PositiveFloat = Field(0.2, description="a controlled stop holds the arm at most this long before "
+                                       "the brakes engage (sooner once it is at rest)")
+    stuck_torsion_margin: Annotated[float, Field(gt=1)] = Field(
+        3.0, description="the encoders may disagree by up to this times the torsion of the torque limit before a "
+        "stuck or slipped encoder is declared (a factor)")
+    torque_mismatch_limit_nm: PositiveFloat = Field(
+        20.0, description="the drive torque the torsion shows may differ this much from the motor's (link side, "
+        "low-passed over 20 ms) for torque_mismatch_cycles before a stuck or slipped encoder is declared")
+    torque_mismatch_cycles: Annotated[int, Field(ge=1, le=1000)] = Field(
+        10, description="control cycles in a row above torque_mismatch_limit_nm before a stuck or slipped encoder "
+        "is declared (a controlled stop)")
 
     @model_validator(mode="after")
     def _force_band(self) -> "SafetyConfig":
@@ -265,18 +398,42 @@ class SafetyConfig(_Model):
         return self
 
 
+#: What `extends` means (Profile.extends's description and docs/PROFILE.md).
+EXTENDS_RULES = (
+    "a profile to start from: a shipped profile's name (mrm2) or a path relative to this file "
+    "(base.toml, ../x.toml). That file is read as raw data (it need not be a whole profile, and may "
+    "extend another) and this file's keys are merged over it: tables key by key, nested tables too; "
+    "arrays replace the parent's whole, except [[joints]]: each [[joints]] table here names a joint of "
+    "the parent (name = ...) and is merged over that joint, key by key; the other joints stay as they "
+    "are, in the parent's order; a name the parent has no joint of is refused (to change the number of "
+    "joints, write the profile without extends). name and description are this file's (not inherited).")
+
+
 class Profile(_Model):
-    name: str
-    description: str = ""
-    bus: BusConfig = BusConfig()
-    control: ControlConfig = ControlConfig()
-    arm: ArmConfig
-    joints: tuple[JointConfig, ...]
-    emulator: EmulatorConfig = EmulatorConfig()
-    human: HumanConfig = HumanConfig()
-    safety: SafetyConfig = SafetyConfig()
-    controllers: dict[str, dict[str, float]] = Field(default_factory=dict)
-    calibration_path: str | None = None
+    """The top level of a profile file."""
+
+    name: str = Field(description="the profile's name: 1 to 64 letters, digits, '.', '_' or '-', starting with a "
+                      "letter or digit (it makes the log and calibration file names)")
+    description: str = Field("", description="one line for people: what the profile is for")
+    # consumed by load_profile before validation; excluded from the dump, so from both hashes: a
+    # profile that extends another hashes the same as the same values written out in full
+    extends: str | None = Field(None, exclude=True, description=EXTENDS_RULES)
+    bus: BusConfig = Field(BusConfig(), description="the CAN bus and its protocol")
+    control: ControlConfig = Field(ControlConfig(), description="the control loop and the controller it runs")
+    arm: ArmConfig = Field(description="the arm's geometry, masses and start pose")
+    joints: tuple[JointConfig, ...] = Field(description="the joint modules: one [[joints]] table per link, base first")
+    emulator: EmulatorConfig = Field(EmulatorConfig(), description="the emulated modules' truth and force sensor")
+    human: HumanConfig = Field(HumanConfig(), description="the emulated human")
+    safety: SafetyConfig = Field(SafetyConfig(), description="the host's supervision limits")
+    controllers: dict[str, dict[str, float]] = Field(
+        default_factory=dict, description="gains of the controllers: a [controllers.NAME] table gives those of the "
+        "controller NAME over its defaults (booleans as 0/1); `mrm-hil profile check` prints every controller's "
+        "gains in use")
+    calibration_path: str | None = Field(
+        None, description="where the calibration table of this profile is read and written; {name} and {plant_hash} "
+        "are substituted, a relative path is relative to the working directory; absent: "
+        "<folder>/<name>-<plant_hash>.npz, the folder being $MRM_HIL_CALIBRATION_DIR or else the user's cache "
+        "folder (~/.cache/mrm-hil/calibration on Linux), whatever folder a command runs from")
 
     @field_validator("name")
     @classmethod
@@ -314,6 +471,17 @@ class Profile(_Model):
             if j.command_timeout_s < 2 * period_s:
                 raise ValueError(f"joints: {j.name}.command_timeout_s = {j.command_timeout_s} s is shorter than two "
                                  f"control periods ({2 * period_s:g} s at {self.control.rate_hz:g} Hz)")
+        return self
+
+    @model_validator(mode="after")
+    def _protocol_takes_the_nodes(self) -> "Profile":
+        # what the protocol's bus schedule refuses (run's bus-load check) is the profile's error
+        # too; a plugin that fails to import stays a ProtocolError (exit 3), as in run
+        ids = [j.node_id for j in self.joints]
+        try:
+            _protocol(self.bus.protocol).cycle_frames(self.n_joints, self.emulator.force_sensor.present, ids)
+        except ProtocolError as e:
+            raise ValueError(f"joints: protocol {self.bus.protocol} refuses node ids {ids}: {e}") from None
         return self
 
     @model_validator(mode="after")
@@ -409,7 +577,17 @@ def resolve_profile_path(name_or_path: str | Path) -> tuple[str, bytes]:
 
 
 def load_profile(name_or_path: str | Path) -> Profile:
+    """The validated profile of a file or a shipped profile's name, its `extends` chain resolved."""
     label, raw = resolve_profile_path(name_or_path)
+    data = _resolve_extends(label, _parse(label, raw), _origin(label, name_or_path), ())
+    return _validate(data, f"profile {label}")
+
+
+#: Profiles one `extends` chain may pass through, the first included.
+MAX_EXTENDS_DEPTH = 8
+
+
+def _parse(label: str, raw: bytes) -> dict:
     try:
         if label.endswith(".json"):  # what `profile check --json` or a test writes
             data = json.loads(raw.decode("utf-8"))
@@ -423,7 +601,99 @@ def load_profile(name_or_path: str | Path) -> Profile:
     if not isinstance(data, dict):
         raise ConfigError(f"profile {label}: (top level): must be a table of keys, got {type(data).__name__}")
     _reject_non_finite(data, label, "", 0)
-    return _validate(data, f"profile {label}")
+    return data
+
+
+def _origin(label: str, name_or_path) -> tuple[str, object]:
+    """(identity of the file for cycle detection, the folder its relative `extends` start from)."""
+    path = Path(name_or_path)
+    if label == str(name_or_path) and (path.suffix in (".toml", ".json") or path.exists() or "/" in label) \
+            and path.is_file():
+        return os.path.realpath(path), path.parent
+    folder = resources.files("mrm_hil.profiles")
+    return os.path.realpath(str(folder / f"{name_or_path}.toml")), folder
+
+
+def _resolve_extends(label: str, data: dict, origin: tuple[str, object], chain: tuple[tuple[str, str], ...]) -> dict:
+    """The raw data of `label` merged over what its `extends` names (recursively)."""
+    chain = chain + ((origin[0], label),)
+    if "extends" not in data:
+        return data
+    spec = data["extends"]
+    if not isinstance(spec, str) or not spec.strip():
+        raise ConfigError(f"profile {label}: extends: must be a shipped profile's name or a path relative to "
+                          f"this file, got {spec!r}")
+    parent_label, raw, parent_origin = _locate_parent(spec, label, origin[1])
+    names = [text for _, text in chain]
+    if parent_origin[0] in (key for key, _ in chain):
+        raise ConfigError(f"profile {names[0]}: extends makes a cycle: {' -> '.join(names + [parent_label])}")
+    if len(chain) >= MAX_EXTENDS_DEPTH:
+        raise ConfigError(f"profile {names[0]}: extends chain longer than {MAX_EXTENDS_DEPTH} profiles: "
+                          f"{' -> '.join(names + [parent_label])}")
+    parent = _resolve_extends(parent_label, _parse(parent_label, raw), parent_origin, chain)
+    merged = _merge_profile(parent, data, label, parent_label)
+    merged["extends"] = spec
+    return merged
+
+
+def _locate_parent(spec: str, child_label: str, folder) -> tuple[str, bytes, tuple[str, object]]:
+    """(label, bytes, origin) of the profile `spec` names: a path (it ends in .toml or .json or
+    has a "/") relative to the extending file's folder, else a shipped profile's name."""
+    if Path(spec).suffix in (".toml", ".json") or "/" in spec:
+        path = Path(spec).expanduser()
+        target = path if path.is_absolute() else folder / spec
+        if not target.is_file():
+            raise ConfigError(f"profile {child_label}: extends {spec!r}: no such file {target}")
+        return str(target), target.read_bytes(), (os.path.realpath(str(target)), Path(str(target)).parent)
+    shipped = resources.files("mrm_hil.profiles")
+    resource = shipped / f"{spec}.toml"
+    if not resource.is_file():
+        raise ConfigError(f"profile {child_label}: extends {spec!r}: not a shipped profile (shipped: "
+                          f"{', '.join(shipped_profiles())}; a file's path ends in .toml)")
+    return spec, resource.read_bytes(), (os.path.realpath(str(resource)), shipped)
+
+
+def _merge_profile(parent: dict, child: dict, label: str, parent_label: str) -> dict:
+    """The child's keys over the parent's (see EXTENDS_RULES); name and description are the child's."""
+    merged = {k: v for k, v in parent.items() if k not in ("name", "description", "extends")}
+    for key, value in child.items():
+        if key == "extends":
+            continue
+        if key == "joints" and isinstance(merged.get("joints"), list):
+            merged[key] = _merge_joints(merged["joints"], value, label, parent_label)
+        else:
+            merged[key] = _merge_value(merged.get(key), value)
+    return merged
+
+
+def _merge_value(base, value):
+    if isinstance(value, dict) and isinstance(base, dict):
+        out = dict(base)
+        for key, v in value.items():
+            out[key] = _merge_value(base.get(key), v)
+        return out
+    return value  # a scalar, or an array: replaces the parent's whole
+
+
+def _merge_joints(parent: list, child, label: str, parent_label: str) -> list:
+    """Each child [[joints]] table over the parent's joint of its name; the parent's order."""
+    theirs = [j.get("name") if isinstance(j, dict) else None for j in parent]
+    if not isinstance(child, list):
+        raise ConfigError(f"profile {label}: joints: must be an array of [[joints]] tables, got {type(child).__name__}")
+    overrides: dict[str, dict] = {}
+    for i, table in enumerate(child):
+        name = table.get("name") if isinstance(table, dict) else None
+        if not isinstance(name, str):
+            raise ConfigError(f"profile {label}: joints.{i}.name: with extends, each [[joints]] table names the "
+                              f"joint of {parent_label} it overrides (its joints: {', '.join(map(str, theirs))})")
+        if name not in theirs:
+            raise ConfigError(f"profile {label}: joints.{i}.name: {name!r} is not a joint of {parent_label} (its "
+                              f"joints: {', '.join(map(str, theirs))}); with extends, [[joints]] tables override the "
+                              "parent's joints by name")
+        if name in overrides:
+            raise ConfigError(f"profile {label}: joints.{i}.name: joint {name!r} is overridden twice")
+        overrides[name] = table
+    return [_merge_value(j, overrides[n]) if n in overrides else j for j, n in zip(parent, theirs)]
 
 
 #: Levels of tables and arrays in a profile: joints -> [i] -> drive -> key is 4; more is a mistake

@@ -95,13 +95,22 @@ def _estimate_fields(n: int) -> list[Field]:
     ]
 
 
+#: run's pd (JointPdController): its two gains and their defaults, N*m/rad and N*m*s/rad
+PD_GAIN_DEFAULTS = {"stiffness_nm_per_rad": 200.0, "damping_nm_s_per_rad": 10.0}
+
+
+def pd_gains(profile: Profile) -> dict[str, float]:
+    """run's pd gains: [controllers.pd] over PD_GAIN_DEFAULTS (unknown keys refused)."""
+    return _gains(profile, "pd", PD_GAIN_DEFAULTS)
+
+
 def make_controller(name: str, profile: Profile, calibration=None, *, emulated: bool | None = None):
     """emulated: whether the session drives the emulated arm (only then may a missing
     calibration table be made automatically, on the emulator)."""
     if name not in CONTROLLERS:
         raise ConfigError(f"controller {name!r}: choose one of {', '.join(CONTROLLERS)}")
     if name == "pd":
-        g = _gains(profile, "pd", {"stiffness_nm_per_rad": 200.0, "damping_nm_s_per_rad": 10.0})
+        g = pd_gains(profile)
         for key, value in g.items():
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"profile {profile.name}: controllers.pd.{key}: must be a finite number >= 0")

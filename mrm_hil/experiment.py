@@ -178,7 +178,10 @@ def run_experiment(
     progress: Callable[[str], None] | None = None,
     figures: bool = True,
     bus: str | None = None,
+    on_step: Callable[[float, float, str], None] | None = None,
 ) -> ExperimentResult:
+    """The experiment (module doc). ``progress`` gets its lines; ``on_step(done_s, total_s, what)``
+    how far it is in session time, calibration included (the CLI's progress bar)."""
     from mrm_hil import calibration as cal
     from mrm_hil.metrics import inspect_log
     from mrm_hil.outputs import output_folder
@@ -196,6 +199,10 @@ def run_experiment(
         raise LogError(f"cannot write the experiment's logs: {existing[0]} exists (a log is never overwritten: "
                        f"give another --out, or move {out_dir} away first)")
     duration = float(duration_s if duration_s is not None else profile.control.duration_s)
+    step = on_step or (lambda done_s, total_s, what: None)
+    calibrating = calibration is None and (recalibrate or cal.find_table(profile) is None)
+    calibration_s = cal.planned_duration_s(profile) if calibrating else 0.0
+    total_s = calibration_s + len(controllers) * duration
     # 1. the table
     if calibration is not None:
         from mrm_hil.paper import resolve_calibration
@@ -209,7 +216,8 @@ def run_experiment(
             db = cal.load_calibration(profile, found)
             say(f"calibration: {found} (plant hash {profile.plant_hash})")
         else:
-            result = cal.run_calibration(profile, progress=say, bus=bus)
+            result = cal.run_calibration(profile, progress=say, bus=bus,
+                                         on_step=lambda t, _, what: step(t, total_s, f"calibration: {what}"))
             for line in result.report_lines():
                 say(line)
             cal.save_calibration(result.database, path)
@@ -219,12 +227,18 @@ def run_experiment(
     metrics: dict[str, dict] = {}
     failed: list[str] = []
     logs: dict[str, Path] = {}
-    for name in controllers:
+    for i, name in enumerate(controllers):
         log_path = out_dir / "logs" / f"{name}.mcap"
         t0 = time.perf_counter()
         opts = SessionOptions(controller=name, duration_s=duration, lockstep=True, seed=seed, log_path=log_path,
                               calibration=db, bus=bus)
-        res = Session(profile, opts).run()
+        start_s, what = calibration_s + i * duration, f"{name} ({i + 1} of {len(controllers)})"
+        step(start_s, total_s, what)
+
+        def sink(status: dict, start_s=start_s, what=what) -> None:
+            step(start_s + status["cycles"] / profile.control.rate_hz, total_s, what)
+
+        res = Session(profile, opts, status_sink=sink).run()
         wall = time.perf_counter() - t0
         say(f"{name}: {res.state.value} ({res.reason}), {res.cycles} cycles, {duration:.1f} s in {wall:.1f} s")
         if res.exit_code != 0:
@@ -257,6 +271,7 @@ def run_experiment(
     result.files.append(st)
     # 4. figures
     if figures:
+        step(total_s, total_s, "figures")
         result.files += write_figures(profile, logs, out_dir / "figures", seed=seed)
     return result
 
@@ -310,14 +325,20 @@ def _load_run(name: str, path: Path, ramp_s: float) -> _Run:
     return run
 
 
-def _figure(rows: int, cols: int, width: float = 12.0, height: float = 2.4, sharex=True, sharey=False):
+def _figure(rows: int, cols: int, width: float = 12.0, height: float = 2.4, sharex=True, sharey=False,
+            height_ratios: Sequence[float] | None = None):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width, 0.9 + height * rows), dpi=DPI, layout="constrained")
+    total = sum(height_ratios) if height_ratios else rows
+    fig = Figure(figsize=(width, 0.9 + height * total), dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
-    axes = fig.subplots(rows, cols, sharex=sharex, sharey=sharey, squeeze=False)
+    kw = {"gridspec_kw": {"height_ratios": list(height_ratios)}} if height_ratios else {}
+    axes = fig.subplots(rows, cols, sharex=sharex, sharey=sharey, squeeze=False, **kw)
     return fig, axes
+
+
+_LEGEND_COLS = 4
 
 
 def _finish(ax, ylabel=None, xlabel=None, legend=True):
@@ -329,8 +350,16 @@ def _finish(ax, ylabel=None, xlabel=None, legend=True):
     ax.margins(x=0)
     if legend:
         handles, labels = ax.get_legend_handles_labels()
-        if handles:
-            ax.legend(fontsize=7, loc="upper right", framealpha=0.8, ncols=min(3, len(handles)))
+        if handles:  # above the panel, left-aligned: a legend never hides data
+            ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), fontsize=7, frameon=False,
+                      ncols=min(_LEGEND_COLS, len(handles)), borderaxespad=0.1, handlelength=1.8, columnspacing=1.0)
+
+
+def _title(ax, text: str, fontsize: float = 9) -> None:
+    """A panel title above its legend (call after _finish): raised by the legend's rows."""
+    leg = ax.get_legend()
+    rows = math.ceil(len(leg.get_texts()) / _LEGEND_COLS) if leg is not None and leg.get_bbox_to_anchor() else 0
+    ax.set_title(text, fontsize=fontsize, pad=4 + 11 * rows)
 
 
 def _save(fig, path: Path, title: str) -> Path:
@@ -343,6 +372,39 @@ def _save(fig, path: Path, title: str) -> Path:
     except OSError as e:
         raise LogError(f"cannot write {path}: {e.strerror or e}") from e
     return path
+
+
+SMOOTH_S = 0.025  # the moving mean drawn over a fast trace
+
+
+def _smoothed(t: np.ndarray, y: np.ndarray, window_s: float = SMOOTH_S) -> tuple[np.ndarray, np.ndarray]:
+    """A fast trace's slow part: its moving mean over window_s (NaN-aware, centred), one point
+    per fifth of the window. Drawn over the raw trace made faint, so that several controllers'
+    1 kHz traces in one panel stay apart."""
+    t, y = np.asarray(t, dtype=float), np.asarray(y, dtype=float)
+    if len(t) < 3:
+        return t, y
+    dt = float(np.median(np.diff(t)))
+    k = max(1, int(round(window_s / dt))) if dt > 0 else 1
+    ok = np.isfinite(y)
+    c = np.concatenate([[0.0], np.cumsum(np.where(ok, y, 0.0))])
+    n = np.concatenate([[0], np.cumsum(ok)])
+    lo = np.clip(np.arange(len(y)) - k // 2, 0, len(y))
+    hi = np.clip(lo + k, 0, len(y))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = (c[hi] - c[lo]) / (n[hi] - n[lo])
+    step = max(1, k // 5)
+    return t[::step], mean[::step]
+
+
+def _fast_traces(ax, traces: Sequence[tuple[np.ndarray, np.ndarray, str, str]], window_s: float = SMOOTH_S) -> None:
+    """Overlapping fast traces (t, y, colour, label): every raw trace faint and thin underneath,
+    then each one's moving mean (_smoothed) as a solid line on top, carrying the label."""
+    for t, y, color, _label in traces:
+        ax.plot(t, y, color=color, lw=0.4, alpha=0.18, zorder=1, rasterized=True)
+    for t, y, color, label in traces:
+        ts, ys = _smoothed(t, y, window_s)
+        ax.plot(ts, ys, color=color, lw=1.5, alpha=1.0, zorder=3, label=label)
 
 
 def _reversals(v: np.ndarray, min_speed: float = 0.01, gap: int = 20) -> list[int]:
@@ -359,6 +421,8 @@ def _reversals(v: np.ndarray, min_speed: float = 0.01, gap: int = 20) -> list[in
 
 
 def write_figures(profile: Profile, logs: dict[str, Path], out: Path, seed: int = 0) -> list[Path]:
+    from mrm_hil.plot import path_window, set_equal_window
+
     ramp = profile.human.ramp_in_s
     runs = [_load_run(name, path, ramp) for name, path in logs.items()]
     n = profile.n_joints
@@ -366,6 +430,7 @@ def write_figures(profile: Profile, logs: dict[str, Path], out: Path, seed: int 
     sub = f"{profile.name}, seed {seed}, lock-step emulation; truth from the emulator"
     files = []
     jn = [j.name for j in profile.joints]
+    t_label = "time in the running phase, s"
 
     # --- joint torque vs its estimate
     ref = runs[0]
@@ -377,15 +442,18 @@ def write_figures(profile: Profile, logs: dict[str, Path], out: Path, seed: int 
                label=f"tau_f_hat ({ref.name})")
         _finish(a, f"{jn[i]}: N·m")
         b = ax[i][1]
+        traces = []
         for r in runs:
             e = r.c("tau_f_hat_nm")[:, i] - r.tr("tau_f_nm")[:, i]
             rms = float(np.sqrt(np.nanmean(e[r.window] ** 2)))
-            b.plot(r.t, e, color=COLORS.get(r.name), lw=0.6, alpha=0.8, label=f"{r.name}: RMS {rms:.3f} N·m")
+            traces.append((r.t, e, COLORS.get(r.name), f"{r.name}: RMS {rms:.3f} N·m"))
+        _fast_traces(b, traces)
+        b.axhline(0.0, color="k", lw=0.5, zorder=2)
         _finish(b, f"{jn[i]}: error, N·m")
-    ax[-1][0].set_xlabel("time in the running phase, s")
-    ax[-1][1].set_xlabel("time in the running phase, s")
-    ax[0][0].set_title("joint torque and its estimate (eq. 13, calibrated drive law)", fontsize=9)
-    ax[0][1].set_title("estimation error tau_f_hat - tau_f in each controller's run", fontsize=9)
+    ax[-1][0].set_xlabel(t_label)
+    ax[-1][1].set_xlabel(t_label)
+    _title(ax[0][0], "joint torque and its estimate (eq. 13, calibrated drive law)")
+    _title(ax[0][1], f"estimation error tau_f_hat - tau_f per run: faint every cycle, line its {SMOOTH_S * 1e3:g} ms mean")
     files.append(_save(fig, out / "torque_estimate.png", f"Joint torque estimate vs truth - {sub}"))
 
     # --- zoom on motor reversals (first joint with reversals in the proposed run)
@@ -404,21 +472,23 @@ def write_figures(profile: Profile, logs: dict[str, Path], out: Path, seed: int 
         tt = ref.t[lo:hi]
         a.plot(tt, ref.tr("tau_f_nm")[lo:hi, i], color=TRUTH_COLOR, lw=1.3, label="true tau_f")
         a.plot(tt, ref.c("tau_f_hat_nm")[lo:hi, i], color=COLORS[ref.name], lw=1.0, ls="--", label="tau_f_hat")
-        for k in revs:
-            if lo <= k < hi:
-                a.axvline(ref.t[k], color="#9467bd", lw=0.8, alpha=0.7)
+        for j, k in enumerate(k for k in revs if lo <= k < hi):
+            a.axvline(ref.t[k], color="#9467bd", lw=0.8, alpha=0.7, label="motor reversal" if j == 0 else None)
         a2 = a.twinx()
         a2.plot(tt, v[lo:hi, i], color="#9467bd", lw=0.6, alpha=0.6)
         a2.set_ylabel("motor speed (link side), rad/s", color="#9467bd", fontsize=8)
+        a.plot([], [], color="#9467bd", lw=0.6, alpha=0.6, label="motor speed (right axis)")
         peaks = [float(np.max(np.abs(ref.c("tau_f_hat_nm")[k:k + 20, i] - ref.tr("tau_f_nm")[k:k + 20, i]))) for k in revs]
         note = (f"{len(revs)} motor reversals after the ramp-in; peak |error| in the 20 ms after each: max "
                 f"{max(peaks):.3f}, median {np.median(peaks):.3f} N·m") if peaks else "no motor reversal in this run"
-        a.set_title(f"{jn[i]}: {note} (violet lines: reversals)", fontsize=8)
-        _finish(a, "N·m", "time in the running phase, s")
+        _finish(a, "N·m", t_label)
+        _title(a, f"{jn[i]}: {note}", fontsize=8)
     files.append(_save(fig, out / "torque_reversal.png", f"Estimate at motor reversals ({ref.name} run) - {sub}"))
 
     # --- intention and the hand's path
-    fig, ax = _figure(3, len(runs), width=4.6 * len(runs), height=2.6, sharex=False)
+    fig, ax = _figure(3, len(runs), width=4.6 * len(runs), height=2.6, sharex=False, height_ratios=(1, 1, 1.7))
+    paths = [(r.tr(key)[:, 0] * 1e3, r.tr(key)[:, 1] * 1e3) for r in runs for key in ("z_hd_m", "z_m")]
+    window = path_window(paths)  # one window for every run: their paths compare at a glance
     for c, r in enumerate(runs):
         zt = r.tr("z_hd_m")
         zh = r.c("z_hd_hat_m")
@@ -430,13 +500,15 @@ def write_figures(profile: Profile, logs: dict[str, Path], out: Path, seed: int 
             a.plot(r.t, zt[:, k] * 1e3, color=TRUTH_COLOR, lw=1.2, label=f"z_Hd {lab} (true)")
             a.plot(r.t, zh[:, k] * 1e3, color=COLORS.get(r.name), lw=0.9, ls="--", label=f"z_Hd_hat {lab}")
             a.plot(r.t, z[:, k] * 1e3, color="#999999", lw=0.7, label=f"hand {lab}")
-            _finish(a, f"{lab}, mm", "s")
-        ax[0][c].set_title(f"{LABELS.get(r.name, r.name)}: |z_Hd_hat - z_Hd| RMS {rms:.1f} mm", fontsize=9)
+            _finish(a, f"{lab}, mm", t_label if row == 1 else None)
+        _title(ax[0][c], f"{LABELS.get(r.name, r.name)}: |z_Hd_hat - z_Hd| RMS {rms:.1f} mm")
         a = ax[2][c]
         a.plot(zt[:, 0] * 1e3, zt[:, 1] * 1e3, color=TRUTH_COLOR, lw=1.0, label="intention z_Hd")
         a.plot(z[:, 0] * 1e3, z[:, 1] * 1e3, color=COLORS.get(r.name), lw=0.6, alpha=0.8, label="hand z")
-        a.set_aspect("equal", adjustable="datalim")
-        _finish(a, "y, mm", "x, mm")
+        set_equal_window(a, window)
+        _finish(a, "y, mm", "x, mm", legend=False)
+        a.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7, frameon=False,
+                 title="path in the plane\n(equal scale)", title_fontsize=7, alignment="left")
     files.append(_save(fig, out / "intention.png", f"Human intention vs its estimate, and the hand's path - {sub}"))
 
     # --- tracking
@@ -454,8 +526,8 @@ def write_figures(profile: Profile, logs: dict[str, Path], out: Path, seed: int 
             b = ax[2 * i + 1][c]
             b.plot(r.t, e, color=COLORS.get(r.name), lw=0.6, label=f"e_q RMS {rms:.2f} mrad")
             _finish(b, f"{jn[i]} e_q, mrad")
-        ax[0][c].set_title(LABELS.get(r.name, r.name), fontsize=9)
-        ax[-1][c].set_xlabel("time in the running phase, s")
+        _title(ax[0][c], LABELS.get(r.name, r.name))
+        ax[-1][c].set_xlabel(t_label)
     files.append(_save(fig, out / "tracking.png", f"Joint tracking q vs q_hat and error e_q - {sub}"))
 
     # --- control torque
@@ -472,10 +544,10 @@ def write_figures(profile: Profile, logs: dict[str, Path], out: Path, seed: int 
             b = ax[2 * i + 1][c]
             du = np.mean(np.abs(np.diff(u[r.window, i]))) * 1e3
             b.plot(r.t[lo:hi], u[lo:hi, i] * 1e3, color=COLORS.get(r.name), lw=0.8, marker=".", ms=1.5,
-                   label=f"chattering {du:.2f} mN·m/cycle")
+                   label=f"0.3 s zoom; chattering {du:.2f} mN·m/cycle")
             _finish(b, "zoom, mN·m")
-        ax[0][c].set_title(f"{LABELS.get(r.name, r.name)} (limit +-{1e3 * lim[0]:.0f} mN·m)", fontsize=9)
-        ax[-1][c].set_xlabel("time in the running phase, s")
+        _title(ax[0][c], f"{LABELS.get(r.name, r.name)} (limit ±{1e3 * lim[0]:.0f} mN·m)")
+        ax[-1][c].set_xlabel(t_label)
     files.append(_save(fig, out / "control_torque.png", f"Motor torque command (motor side) - {sub}"))
 
     # --- interaction force with the safe band
@@ -485,12 +557,12 @@ def write_figures(profile: Profile, logs: dict[str, Path], out: Path, seed: int 
         fh = np.linalg.norm(r.tr("f_h_n")[:, :2], axis=1)
         fe = np.linalg.norm(r.c("f_ext_hat_n")[:, :2], axis=1)
         a.axhspan(0, f_safe, color="#d8ecd8", zorder=0, label=f"safe band |f| <= {f_safe:g} N")
-        a.plot(r.t, fh, color=TRUTH_COLOR, lw=1.0, label="|f_h| true")
+        a.plot(r.t, fh, color=TRUTH_COLOR, lw=1.0, label="|f_h| true", zorder=3)
         src = "sensor" if r.name in ("drc", "dismc") else "estimate"
-        a.plot(r.t, fe, color=COLORS.get(r.name), lw=0.7, alpha=0.8, label=f"|f_ext| used ({src})")
+        a.plot(r.t, fe, color=COLORS.get(r.name), lw=0.7, alpha=0.8, label=f"|f_ext| used ({src})", zorder=2)
         above = float(np.mean(fh[r.window] > f_safe)) * 100
-        a.set_title(f"{LABELS.get(r.name, r.name)}: peak {np.max(fh[r.window]):.2f} N, {above:.2f} % above", fontsize=9)
-        _finish(a, "N" if c == 0 else None, "time in the running phase, s")
+        _finish(a, "N" if c == 0 else None, t_label)
+        _title(a, f"{LABELS.get(r.name, r.name)}: peak {np.max(fh[r.window]):.2f} N, {above:.2f} % above")
     files.append(_save(fig, out / "force.png", f"Interaction force and the safe band - {sub}"))
     return files
 

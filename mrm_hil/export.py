@@ -1,8 +1,12 @@
 """Export a session log to other tools' formats: CSV tables, candump logs, Vector ASC and BLF.
 
     export_log(path, "csv")        /cycle as CSV (any topic with topic=): one column per field,
-                                   repeated fields expanded (q_rad[0], q_rad[1], ...); row 1 the
-                                   column names, row 2 their units (units_row=False leaves it out)
+                                   repeated fields expanded (q_rad[0], q_rad[1], ...); one header
+                                   row of column names, then one row per record, so that
+                                   pandas.read_csv, spreadsheets and the csv module read numbers.
+                                   The names carry the units (q_rad, tau_cmd_nm, t_ns);
+                                   units_row=True (--units-row) adds a second header row with
+                                   the units spelled out ("rad", "N*m"), for readers that skip it
     export_log(path, "candump")    /can as a candump -L log: "(seconds) channel ID#DATA" lines, read
                                    by can-utils (canplayer, log2asc) and by python-can's LogReader
     export_log(path, "asc"|"blf")  /can through python-can's ASCWriter / BLFWriter
@@ -21,6 +25,10 @@ rewrites its header at the end, refuses a FIFO or a socket. A log that is not fi
 its writer killed, a damaged chunk) exports what it holds, and ExportResult.log_damage says
 what is missing (the reader's one line).
 
+Progress: progress=callable(done, total) is called about every PROGRESS_EVERY records (total:
+the records to read, None if the log cannot say); the CLI draws it with mrm_hil.progress (a
+bar on stderr when it is a terminal, once an export has run a second; never in a pipe or a test).
+
 Errors: LogError (exit 5) for an unreadable log or an output that cannot be written; ConfigError
 (exit 2) for an unknown format, topic, direction or time base.
 """
@@ -37,7 +45,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, Callable, TextIO
 
 from mrm_hil.errors import ConfigError, LogError
 from mrm_hil.log import TOPIC_CAN, TOPIC_CYCLE, open_log
@@ -50,6 +58,10 @@ _SUFFIX = {"csv": ".csv", "candump": ".log", "asc": ".asc", "blf": ".blf"}
 STDOUT = "-"
 _DIRECTIONS = ("both", "rx", "tx")
 _TIME_BASES = ("session", "wall")
+PROGRESS_EVERY = 4096  # records between two progress calls (a call costs far less than the records)
+
+#: progress(done, total): records read so far, and the records to read (None: unknown)
+Progress = Callable[[int, "int | None"], None]
 
 
 @dataclass(frozen=True)
@@ -87,15 +99,18 @@ def export_log(
     out: str | os.PathLike[str] | None = None,
     *,
     topic: str | None = None,
-    units_row: bool = True,
+    units_row: bool = False,
     direction: str = "both",
     channel: str | None = None,
     time_base: str = "session",
+    progress: Progress | None = None,
 ) -> ExportResult:
     """Write one export; see the module doc. out None: next to the log (default_output);
     "-": standard output (text formats only). topic: CSV only (default /cycle); the CAN formats
-    always read /can. channel: the candump interface name (default: the logged bus's channel,
-    e.g. "mrm2" of "virtual:mrm2") or the ASC/BLF channel number (default 1)."""
+    always read /can. units_row: CSV only, a second header row with the units (default: none,
+    the column names carry them). channel: the candump interface name (default: the logged bus's
+    channel, e.g. "mrm2" of "virtual:mrm2") or the ASC/BLF channel number (default 1).
+    progress: called as progress(records read, records to read) while the log is read."""
     _check_choice("--format", fmt, FORMATS)
     _check_choice("--direction", direction, _DIRECTIONS)
     _check_choice("--time", time_base, _TIME_BASES)
@@ -119,15 +134,16 @@ def export_log(
             raise ConfigError(f"--out {target}: is a directory; give a file path")
     t0 = time.perf_counter()
     complete = True
+    records = _counted(log, topic, progress)
     try:
         if fmt == "csv":
             with _text_out(target, fmt) as f:
-                rows = _write_csv(log, topic, f, units_row, offset_ns)
+                rows = _write_csv(log, topic, f, units_row, offset_ns, records)
         elif fmt == "candump":
             with _text_out(target, fmt) as f:
-                rows = _write_candump(log, f, direction, channel, offset_ns)
+                rows = _write_candump(log, f, direction, channel, offset_ns, records)
         else:
-            rows = _write_python_can(log, fmt, target, direction, channel, offset_ns)
+            rows = _write_python_can(log, fmt, target, direction, channel, offset_ns, records)
     except BrokenPipeError as e:
         if target is not None:
             raise LogError(f"cannot write {target}: {e.strerror or e}") from e
@@ -141,6 +157,23 @@ def export_log(
         str(target) if target is not None else STDOUT, fmt, topic, rows, time.perf_counter() - t0, complete,
         None if log.finished else (log.damage or "not finished"),
     )
+
+
+def _counted(log: LogFile, topic: str, progress: Progress | None) -> Iterator[dict[str, Any]]:
+    """The topic's records, calling progress(done, total) every PROGRESS_EVERY of them and once
+    at the end."""
+    if progress is None:
+        yield from log.messages(topic)
+        return
+    total = log.topic_counts.get(topic) or None
+    done = 0
+    progress(0, total)
+    for rec in log.messages(topic):
+        yield rec
+        done += 1
+        if not done % PROGRESS_EVERY:
+            progress(done, total)
+    progress(done, total)
 
 
 def _time_offset(log: LogFile, time_base: str) -> int:
@@ -233,7 +266,8 @@ def _cell(v: Any) -> Any:
     return v
 
 
-def _write_csv(log: LogFile, topic: str, f: TextIO, units_row: bool, offset_ns: int) -> int:
+def _write_csv(log: LogFile, topic: str, f: TextIO, units_row: bool, offset_ns: int,
+               records: Iterator[dict[str, Any]]) -> int:
     cols = csv_columns(log, topic)
     rt = log.record_type(topic)
     time_fields = {fd.name for fd in rt.fields if fd.unit == "ns" and fd.name in ("t_ns", "timestamp_ns")}
@@ -243,7 +277,7 @@ def _write_csv(log: LogFile, topic: str, f: TextIO, units_row: bool, offset_ns: 
         w.writerow([c[1] for c in cols])
     rows = 0
     getters = [(name, rep, i) for _c, _u, name, rep, i in cols]
-    for rec in log.messages(topic):
+    for rec in records:
         row = []
         for name, rep, i in getters:
             v = rec.get(name)
@@ -270,18 +304,19 @@ def _candump_channel(log: LogFile, channel: str | None) -> str:
     return name
 
 
-def _frames(log: LogFile, direction: str) -> Iterator[dict[str, Any]]:
+def _frames(records: Iterator[dict[str, Any]], direction: str) -> Iterator[dict[str, Any]]:
     want = None if direction == "both" else direction
-    for rec in log.messages(TOPIC_CAN):
+    for rec in records:
         if want is None or rec.get("direction") == want:
             yield rec
 
 
-def _write_candump(log: LogFile, f: TextIO, direction: str, channel: str | None, offset_ns: int) -> int:
+def _write_candump(log: LogFile, f: TextIO, direction: str, channel: str | None, offset_ns: int,
+                   records: Iterator[dict[str, Any]]) -> int:
     ifname = _candump_channel(log, channel)
     n = 0
     write = f.write
-    for rec in _frames(log, direction):
+    for rec in _frames(records, direction):
         t_us = (int(rec["timestamp_ns"]) + offset_ns + 500) // 1000
         sec, usec = divmod(t_us, 1_000_000)
         data = bytes(rec["data"]).hex().upper()
@@ -307,7 +342,8 @@ def _write_candump(log: LogFile, f: TextIO, direction: str, channel: str | None,
 
 
 def _write_python_can(
-    log: LogFile, fmt: str, target: Path | None, direction: str, channel: str | None, offset_ns: int
+    log: LogFile, fmt: str, target: Path | None, direction: str, channel: str | None, offset_ns: int,
+    records: Iterator[dict[str, Any]],
 ) -> int:
     import can
 
@@ -327,7 +363,7 @@ def _write_python_can(
     with _written_as(target, fmt) as path:
         writer = writer_cls(str(path), channel=number)
         try:
-            for rec in _frames(log, direction):
+            for rec in _frames(records, direction):
                 msg = frame_to_message(rec, channel=None)  # the writer's channel number applies
                 if offset_ns:
                     msg.timestamp = (int(rec["timestamp_ns"]) + offset_ns) / 1_000_000_000

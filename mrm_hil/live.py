@@ -226,7 +226,7 @@ def print_run_summary(summary: dict, file: IO[str] | None = None) -> None:
     stats = summary.get("stats", {})
     table = Table(title="mrm-hil session", show_header=False)
     table.add_column("", style="bold")
-    table.add_column("")
+    table.add_column("", overflow="fold")  # paths whole (wrapped), never cut with an ellipsis
 
     def section(name: str) -> None:
         table.add_row(f"[dim]{name}[/dim]", "")
@@ -250,6 +250,8 @@ def print_run_summary(summary: dict, file: IO[str] | None = None) -> None:
     section("log")
     table.add_row("path", str(summary.get("log")))
     table.add_row("dropped records", str(summary.get("dropped_records")))
+    if summary.get("calibration"):
+        table.add_row("calibration table", str(summary["calibration"]))
     metrics = summary.get("metrics") or {}
     if metrics:
         section("metrics")

@@ -79,7 +79,7 @@ __all__ = [
 PAPER_CONTROLLERS = ("proposed", "drc", "dismc", "pd")
 NAN = float("nan")
 
-_GAIN_CLASSES = {"proposed": ProposedGains, "drc": DRCGains, "dismc": DISMCGains, "pd": JointPDGains}
+GAIN_CLASSES = {"proposed": ProposedGains, "drc": DRCGains, "dismc": DISMCGains, "pd": JointPDGains}
 
 #: The runtime's gains where they differ from the core dataclass defaults: the result of the same
 #: tuning for each interaction controller (docs/METHOD.md, "Tuning"; docs/EXPERIMENT.md): a 3 x 3
@@ -141,7 +141,7 @@ def gain_keys(name: str) -> dict[str, str]:
     """Keys a profile's [controllers.NAME] table may set -> where they go ("gains" / "intention" /
     "adapter")."""
     keys = {k: "adapter" for k in ADAPTER_DEFAULTS}
-    keys.update({k: "gains" for k in _settable(_GAIN_CLASSES[name])})
+    keys.update({k: "gains" for k in _settable(GAIN_CLASSES[name])})
     if name != "pd":
         for k in _settable(IntentionParams):
             keys.setdefault(k, "intention")
@@ -165,9 +165,9 @@ def _convert(profile: Profile, name: str, key: str, kind: type, value: float):
 
 def resolve_gains(profile: Profile, name: str):
     """(gains dataclass, IntentionParams or None) from the profile's table over the defaults."""
-    if name not in _GAIN_CLASSES:
+    if name not in GAIN_CLASSES:
         raise ConfigError(f"controller {name!r}: choose one of {', '.join(PAPER_CONTROLLERS)}")
-    cls = _GAIN_CLASSES[name]
+    cls = GAIN_CLASSES[name]
     keys = gain_keys(name)
     given = dict(DEFAULT_GAINS.get(name, {}))
     table = profile.controllers.get(name, {})
@@ -222,8 +222,11 @@ def _progress_default(message: str) -> None:
 #: Where make_paper_controller reports an automatic calibration (stderr by default).
 progress: Callable[[str], None] = _progress_default
 
+#: How far an automatic calibration is, (t_s, total_s, what), or None (the CLI sets a progress bar).
+calibration_step: Callable[[float, float, str], None] | None = None
 
-def _auto_calibration_allowed(profile: Profile, emulated: bool | None) -> bool:
+
+def auto_calibration_allowed(profile: Profile, emulated: bool | None) -> bool:
     """Only an emulated arm is moved without being asked: the session says so (emulated, from
     the runtime), or, when it does not, the profile's bus is virtual."""
     if os.environ.get("MRM_HIL_AUTO_CALIBRATE", "1").strip().lower() in ("0", "no", "false", "off"):
@@ -245,7 +248,7 @@ def resolve_calibration(profile: Profile, calibration=None, *, required: bool = 
             return cal.load_calibration(profile, found)
         if not required:
             return None
-        if not _auto_calibration_allowed(profile, emulated):
+        if not auto_calibration_allowed(profile, emulated):
             raise ConfigError(cal.missing_message(profile, path))
         progress(
             f"no calibration table for profile {profile.name} (plant hash {profile.plant_hash}) at {path}: "
@@ -256,7 +259,7 @@ def resolve_calibration(profile: Profile, calibration=None, *, required: bool = 
         private = profile.with_overrides(
             bus={"interface": "virtual", "channel": f"{profile.bus.channel}-calibration-{os.getpid()}"}
         )
-        result = cal.run_calibration(private, progress=progress)
+        result = cal.run_calibration(private, progress=progress, on_step=calibration_step)
         cal.save_calibration(result.database, path)
         progress(f"calibration written to {path} ({result.summary_line()})")
         return result.database
@@ -498,6 +501,14 @@ def build_core(name: str, profile: Profile, database: TorqueDatabase | None, gai
     return core
 
 
+def check_controller(name: str, profile: Profile) -> None:
+    """What make_paper_controller refuses before anything runs (ConfigError): an arm it cannot
+    drive, a bad [controllers.NAME] table. `run` and `profile check` ask it before calibrating."""
+    if profile.n_joints < 2 and name != "pd":
+        raise ConfigError(f"controller {name}: needs 2 or 3 joints, profile {profile.name} has {profile.n_joints}")
+    resolve_gains(profile, name)
+
+
 def make_paper_controller(name: str, profile: Profile, calibration=None, *, alpha_m_per_n_s: float | None = None,
                           emulated: bool | None = None):
     """The runtime controller for proposed / drc / dismc (and pd with the estimator chain).
@@ -506,9 +517,7 @@ def make_paper_controller(name: str, profile: Profile, calibration=None, *, alph
     automatically, None decides from the profile's bus (virtual: emulated)."""
     if name not in PAPER_CONTROLLERS:
         raise ConfigError(f"controller {name!r}: choose one of {', '.join(PAPER_CONTROLLERS)}")
-    if profile.n_joints < 2 and name != "pd":
-        raise ConfigError(f"controller {name}: needs 2 or 3 joints, profile {profile.name} has {profile.n_joints}")
-    resolve_gains(profile, name)  # a bad gains table fails before any calibration starts
+    check_controller(name, profile)  # before any calibration starts
     database = resolve_calibration(profile, calibration, required=name != "pd", emulated=emulated)
     core = build_core(name, profile, database)
     if name == "pd":

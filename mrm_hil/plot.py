@@ -18,10 +18,13 @@ Time is session time in s; the running phase is shaded. A field that is all NaN 
 controller logs no torque estimate) is left out with a note in the panel and in the result's
 notes, never drawn as an empty line; a figure with nothing to draw is not written.
 
-plot_fields(log, ["q_rad", "/truth.f_h_n[1]", ...]) draws any fields over time, one panel each
-(message paths as in Foxglove: [/topic.]field[[index]]; the topic defaults to /cycle).
+plot_fields(log, ["q_rad", "/truth.f_h_n[1]", ...]) draws any numeric fields over time, one panel
+each (message paths as in Foxglove: [/topic.]field[[index]]; the topic defaults to /cycle). Only
+numbers and booleans are drawn: a text or bytes field named with --field is refused (ConfigError
+naming it: export it instead); with only --topic, such fields are left out with a note.
 
-Errors: LogError for an unreadable log; ConfigError for an unknown topic or field.
+Errors: LogError for an unreadable log; ConfigError for an unknown topic or field, or a field
+that is not a number.
 """
 
 from __future__ import annotations
@@ -44,8 +47,13 @@ from mrm_hil.log.reader import LogFile
 from mrm_hil.metrics import sample_times_ns
 from mrm_hil.outputs import output_folder
 
-__all__ = ["PlotResult", "plot_session", "plot_fields", "default_out_dir", "parse_field_path", "FIGURES"]
+__all__ = [
+    "PlotResult", "plot_session", "plot_fields", "default_out_dir", "parse_field_path", "FIGURES", "path_window",
+    "set_equal_window",
+]
 
+_MAX_LEVELS = 32  # an integer field with at most this many distinct values is drawn as dots
+_NOT_NUMERIC = ("string", "bytes")  # field kinds plot_fields refuses: it draws numbers over time
 FIGURES = ("position", "tracking_error", "torque", "force", "control_torque", "hand_path", "timing")
 MAX_POINTS = 20_000  # per line; longer series are drawn as their min/max envelope
 DPI = 110
@@ -364,6 +372,36 @@ def _fk_xy(s: _Session) -> np.ndarray | None:
     return np.column_stack([x, y])
 
 
+def path_window(paths: Sequence[tuple[np.ndarray, np.ndarray]], *, pad: float = 0.08, min_span: float = 20.0,
+                max_ratio: float = 2.5) -> tuple[float, float, float, float]:
+    """(x0, x1, y0, y1) of a window around 2-D paths ((x, y) arrays, one unit, e.g. mm) to draw
+    at equal aspect: their bounding box padded by pad of its longer side, each side at least
+    min_span, and the narrow side widened (about the path's centre) to at least 1/max_ratio of
+    the long one, so that a nearly straight path shows its width instead of a line along an edge
+    of a panel as tall as it is wide."""
+    xs = np.concatenate([np.asarray(x, dtype=float).ravel() for x, _ in paths]) if paths else np.zeros(1)
+    ys = np.concatenate([np.asarray(y, dtype=float).ravel() for _, y in paths]) if paths else np.zeros(1)
+    ok = np.isfinite(xs) & np.isfinite(ys)
+    if not ok.any():
+        xs = ys = np.zeros(1)
+    else:
+        xs, ys = xs[ok], ys[ok]
+    x_lo, x_hi, y_lo, y_hi = float(xs.min()), float(xs.max()), float(ys.min()), float(ys.max())
+    w, h = x_hi - x_lo, y_hi - y_lo
+    margin = pad * max(w, h)
+    w, h = max(w + 2 * margin, min_span), max(h + 2 * margin, min_span)
+    w, h = max(w, h / max_ratio), max(h, w / max_ratio)
+    cx, cy = (x_lo + x_hi) / 2, (y_lo + y_hi) / 2
+    return cx - w / 2, cx + w / 2, cy - h / 2, cy + h / 2
+
+
+def set_equal_window(ax, window: tuple[float, float, float, float]) -> None:
+    """The window at equal aspect: the axes box takes the window's shape (the limits stay)."""
+    ax.set_xlim(window[0], window[1])
+    ax.set_ylim(window[2], window[3])
+    ax.set_aspect("equal", adjustable="box")
+
+
 def _fig_hand(s: _Session, out: Path, r: PlotResult) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -372,42 +410,47 @@ def _fig_hand(s: _Session, out: Path, r: PlotResult) -> None:
     zfk = _fk_xy(s)
     series = []
     if not _all_nan(z):
-        series.append((z, s.tt, "hand z true (/truth)", "#999999", "-"))
+        series.append((z, s.tt, "hand z true (/truth)", "#999999", "-", 3.0))
     if zfk is not None:
-        series.append((zfk, s.t, "hand from measured q (nominal kinematics)", _C["measured"], "-"))
+        series.append((zfk, s.t, "hand from measured q\n(nominal kinematics)", _C["measured"], "-", 1.1))
     if not _all_nan(zhd):
-        series.append((zhd, s.tt, "intention z_Hd true (/truth)", _C["extra"], "-"))
+        series.append((zhd, s.tt, "intention z_Hd true (/truth)", _C["extra"], "-", 1.1))
     if not _all_nan(zhat):
-        series.append((zhat, s.t, "intention estimate z_Hd_hat", _C["estimate"], "--"))
+        series.append((zhat, s.t, "intention estimate z_Hd_hat", _C["estimate"], "--", 1.1))
     else:
         r.notes.append(f"hand_path.png: z_hd_hat_m is all NaN (controller {s.meta.get('controller', '?')} has no intention estimate)")
     if not series:
         r.notes.append("hand_path.png skipped: no hand or intention positions in the log")
         return
-    fig = Figure(figsize=(7.5, 7.0), dpi=DPI, layout="constrained")
-    FigureCanvasAgg(fig)
-    ax = fig.subplots()
-    for xy, t, label, color, ls in series:
+    paths = []
+    for xy, t, label, color, ls, lw in series:
         if t is s.t and s.running.any():
             xy = xy[s.running]
         elif s.run_span is not None:
             m = (t >= s.run_span[0]) & (t <= s.run_span[1])
             xy = xy[m] if m.any() else xy
-        xs, ys = _reduce(xy[:, 0], xy[:, 1])
-        ax.plot(xs * 1e3, ys * 1e3, color=color, ls=ls, lw=3.0 if "true (/truth)" in label and "hand" in label else 1.1,
-                label=label)
-        ax.plot(xy[0, 0] * 1e3, xy[0, 1] * 1e3, "o", color=color, ms=5)
-        ax.plot(xy[-1, 0] * 1e3, xy[-1, 1] * 1e3, "s", color=color, ms=5)
-    ax.set_aspect("equal", adjustable="datalim")
+        paths.append((xy[:, 0] * 1e3, xy[:, 1] * 1e3))
+    window = path_window(paths)
+    ratio = (window[3] - window[2]) / (window[1] - window[0])  # height / width, within 1/2.5..2.5
+    box_h = 6.0 if ratio >= 1 else 6.0 * ratio
+    box_w = box_h / ratio
+    fig = Figure(figsize=(max(box_w + 3.4, 6.8), box_h + 1.6), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    for (xs, ys), (_xy, _t, label, color, ls, lw) in zip(paths, series):
+        rx, ry = _reduce(xs, ys)
+        ax.plot(rx, ry, color=color, ls=ls, lw=lw, label=label)
+        ax.plot(xs[0], ys[0], "o", color=color, ms=5)
+        ax.plot(xs[-1], ys[-1], "s", color=color, ms=5)
+    set_equal_window(ax, window)
     ax.set_xlabel("x (mm, base frame)")
     ax.set_ylabel("y (mm, base frame)")
     ax.grid(True, alpha=0.3)
-    note = "running phase only; o start, □ end"
+    note = "running phase only\no start, □ end; equal scale in x and y"
     if _all_nan(zhat):
-        note += f"\nz_hd_hat_m all NaN: {s.meta.get('controller', '?')} logs no intention estimate"
-    ax.text(0.01, 0.01, note, transform=ax.transAxes, fontsize=8, color="#7a4b00", va="bottom",
-            bbox={"boxstyle": "round,pad=0.25", "fc": "#fff6e0", "ec": "#e0c080", "lw": 0.6})
-    ax.legend(loc="upper right", fontsize=8, framealpha=0.85)
+        note += f"\nz_hd_hat_m all NaN: {s.meta.get('controller', '?')}\nlogs no intention estimate"
+    fig.legend(loc="outside right center", fontsize=8, frameon=False, title=note, title_fontsize=8,
+               alignment="left")
     _save(fig, s, "Hand path in the arm's plane", out, r)
 
 
@@ -469,6 +512,11 @@ def _hist(ax, values: np.ndarray, period_us: float) -> None:
     ax.hist(np.clip(v, bins[0], bins[-1]), bins=bins, color=_C["measured"], alpha=0.85)
     ax.set_xscale("log")
     ax.set_yscale("log")
+    from matplotlib.ticker import LogFormatter
+
+    # plain numbers (200, 300, 1000), not 2×10²: a time in µs reads at a glance
+    ax.xaxis.set_major_formatter(LogFormatter())
+    ax.xaxis.set_minor_formatter(LogFormatter(labelOnlyBase=False, minor_thresholds=(1, 0.4)))
     ax.set_ylabel("cycles")
     ax.grid(True, which="both", alpha=0.25)
     ax.axvline(period_us, color=_C["limit"], ls=":", lw=1.2)
@@ -482,7 +530,12 @@ def _stats_text(values: np.ndarray) -> str:
     if not v.size:
         return "no values"
     med, p99, mx = np.median(v), np.percentile(v, 99), v.max()
-    return f"median {med:.3g} µs · p99 {p99:.3g} µs · max {mx:.3g} µs · {v.size} cycles"
+    return f"median {_us(med)} µs · p99 {_us(p99)} µs · max {_us(mx)} µs · {v.size} cycles"
+
+
+def _us(v: float) -> str:
+    """3 significant digits, never in e-notation (1490, not 1.49e+03)."""
+    return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
 
 
 def _below_text(values: np.ndarray) -> str:
@@ -552,9 +605,10 @@ def plot_fields(
     *,
     topic: str | None = None,
 ) -> PlotResult:
-    """Draw fields over session time, one panel per quantity (a repeated field gets one panel per
-    element, a string field a step plot of its values). With fields given: one file
-    fields-<names>.png; with only a topic: one file per field, <topic>-<field>.png."""
+    """Draw numeric fields over session time, one panel per quantity (a repeated field gets one
+    panel per element, a boolean a 0/1 step). With fields given: one file fields-<names>.png;
+    with only a topic: one file per numeric field, <topic>-<field>.png (text and bytes fields are
+    left out, with a note). ConfigError for a text or bytes field given in fields."""
     t0 = time.perf_counter()
     log = open_log(log_path)
     default_topic = topic or TOPIC_CYCLE
@@ -562,9 +616,21 @@ def plot_fields(
         raise ConfigError(f"--topic {topic}: not in {log.path} (topics: {', '.join(sorted(log.topics))})")
     specs = [parse_field_path(f, default_topic) for f in fields]
     one_file = bool(specs)
+    skipped: list[str] = []
     if not specs:
         rt = log.record_type(default_topic)
-        specs = [(default_topic, f.name, None) for f in rt.fields if f.kind != "bytes" and f.name not in ("t_ns", "timestamp_ns")]
+        for f in rt.fields:
+            if f.name in ("t_ns", "timestamp_ns"):
+                continue
+            if f.kind in _NOT_NUMERIC:
+                skipped.append(f.name)
+            else:
+                specs.append((default_topic, f.name, None))
+        if not specs:
+            raise ConfigError(
+                f"--topic {default_topic}: no numeric field to plot ({', '.join(skipped) or 'no field'}: text or bytes;"
+                f" export them instead: mrm-hil export LOG --format csv --topic {default_topic})"
+            )
     columns: dict[str, dict[str, Any]] = {}
     groups: list[list[tuple[str, Any, int | None]]] = []  # panels per field spec
     for tp, name, index in specs:
@@ -574,8 +640,12 @@ def plot_fields(
         if name not in rt.field_names:
             raise ConfigError(f"--field {name!r}: {tp} has no such field (fields: {', '.join(rt.field_names)})")
         f = rt.field(name)
-        if f.kind == "bytes":
-            raise ConfigError(f"--field {tp}.{name}: a bytes field cannot be plotted (export it instead)")
+        if f.kind in _NOT_NUMERIC:
+            what = "a bytes" if f.kind == "bytes" else "a text"
+            raise ConfigError(
+                f"--field {tp}.{name}: {what} field cannot be plotted, only numbers and booleans"
+                f" (export it instead: mrm-hil export LOG --format csv --topic {tp})"
+            )
         if index is not None and not f.repeated:
             raise ConfigError(f"--field {tp}.{name}[{index}]: {name} is not a repeated field")
         if tp not in columns:
@@ -588,6 +658,8 @@ def plot_fields(
         else:
             groups.append([(tp, f, index)])
     result = PlotResult(Path(out_dir) if out_dir is not None else default_out_dir(log.path))
+    if skipped:
+        result.notes.append(f"{default_topic}: not plotted (text or bytes, not numbers): {', '.join(skipped)}")
     output_folder(result.out_dir, f"figures to {result.out_dir}")
     session = _FieldsSession(log)
     if one_file:
@@ -625,19 +697,28 @@ def _draw_fields(session, columns, panels, out: Path, result: PlotResult) -> Non
         label = f"{tp}.{f.name}" + (f"[{index}]" if index is not None else "")
         unit = f" ({_unit_text(f.unit)})" if f.unit else ""
         raw = cols[f.name]
-        if f.kind == "string":
-            cats = list(dict.fromkeys(raw.tolist()))
-            codes = np.array([cats.index(v) for v in raw], dtype=float)
-            ax.step(t, codes, where="post", color=_C["measured"], lw=1.2)
-            ax.set_yticks(range(len(cats)), cats, fontsize=8)
-            _decorate(session, ax, label, shade=False)
-            continue
         data = np.asarray(raw.tolist() if raw.dtype == object else raw, dtype=float)
         y = data[:, index] if index is not None else data
         note = None
         if _all_nan(y):
             note = f"{label} is all NaN: nothing to draw"
             result.notes.append(note)
+        elif f.kind == "bool":  # a flag: 0/1 steps, labelled
+            ax.step(t, y, where="post", color=_C["measured"], lw=1.1)
+            ax.set_yticks([0, 1], ["false", "true"], fontsize=8)
+            ax.set_ylim(-0.15, 1.15)
+        elif f.kind in ("int64", "uint64", "uint32") and len(levels := np.unique(y[np.isfinite(y)])) <= _MAX_LEVELS:
+            # few distinct integers (CAN ids, dlc, counters that rarely move): one dot per record,
+            # not a line zig-zagging between interleaved values
+            if f.name == "arbitration_id" and len(levels) <= 16:  # an identifier: one evenly spaced row each
+                ax.plot(t, np.searchsorted(levels, y), ls="none", marker="|", ms=4, mew=0.6, color=_C["measured"])
+                ax.set_yticks(range(len(levels)), [f"0x{int(v):03X}" for v in levels], fontsize=7)
+                ax.set_ylim(-0.6, len(levels) - 0.4)
+            else:
+                ax.plot(t, y, ls="none", marker="|", ms=4, mew=0.6, color=_C["measured"])
+                from matplotlib.ticker import MaxNLocator
+
+                ax.yaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
         else:
             _line(ax, t, y, color=_C["measured"], lw=1.0)
         _decorate(session, ax, f"{label}{unit}", note, shade=False)

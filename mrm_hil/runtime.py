@@ -69,6 +69,14 @@ class SessionOptions:
     arm_emulated: bool | None = None  # None: the arm is emulated when this session emulates it (replay sets the logged value)
 
 
+def session_emulates(profile: Profile, options: SessionOptions) -> bool:
+    """Whether a session starts the in-process emulator: as asked, else exactly on a virtual bus."""
+    if options.emulate is not None:
+        return options.emulate
+    interface = parse_bus_spec(options.bus)[0] if options.bus else profile.bus.interface
+    return interface == "virtual"
+
+
 @dataclass
 class SessionResult:
     state: SessionState
@@ -131,7 +139,7 @@ class Session:
         else:
             self.interface, self.channel = profile.bus.interface, profile.bus.channel
         self._log_channel = f"{self.interface}:{self.channel}"  # /can's channel field
-        self.emulate = options.emulate if options.emulate is not None else self.interface == "virtual"
+        self.emulate = session_emulates(profile, options)
         from mrm_hil.emulator.faults import parse_fault
 
         self.faults = tuple(parse_fault(text) for text in profile.emulator.faults) + tuple(options.faults)

@@ -1,4 +1,4 @@
-"""mrmcan bus schedule and worst-case bus load (README: keep the worst case at or below 70 %)."""
+"""mrmcan bus schedule and worst-case bus load (docs/TARGETS.md: keep the worst case at or below 70 %)."""
 
 from __future__ import annotations
 

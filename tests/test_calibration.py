@@ -96,6 +96,26 @@ def test_identified_stiffness_within_3_percent_of_the_truth():
     assert min(g["coverage"]) > 0.85
 
 
+@pytest.mark.slow
+def test_calibration_reports_where_it_is_for_the_progress_bar():
+    """on_step: session time rising to the trajectory's length, each hold named "hold k of N"
+    in order, then the sweep (what `mrm-hil calibrate` and a first `run` show with an ETA).
+    A short plan (3 holds, a 3.2 s sweep): the steps, not the fit, are the subject."""
+    p = ms.profile("mrm2", "cal-steps")
+    full = cal.default_plan(p)
+    plan = cal.default_plan(p, hold_poses=full.hold_poses[:3], sweep_duration_s=3.2)
+    steps = []
+    cal.run_calibration(p, plan, on_step=lambda *step: steps.append(step))
+    times = [t for t, _, _ in steps]
+    total = steps[0][1]
+    assert total == pytest.approx(cal.planned_duration_s(p, plan))
+    assert times == sorted(times) and times[-1] > 0.95 * total and all(s[1] == total for s in steps)
+    seen = list(dict.fromkeys(what for _, _, what in steps))
+    holds = [what for what in seen if what.startswith("hold")]
+    assert holds == ["hold 1 of 3", "hold 2 of 3", "hold 3 of 3"], seen
+    assert seen.index("hold 3 of 3") < seen.index("workspace sweep")
+
+
 def test_three_joint_wrist_stiffness_is_reported_unobservable():
     """mrm3's wrist carries < 0.3 N*m of gravity: its stiffness is not identifiable from holds;
     the fit keeps the nominal law and says why (synthetic holds, no session)."""
@@ -186,7 +206,11 @@ def test_default_path_rules(tmp_path, monkeypatch):
     p = load_profile("mrm2")
     assert cal.calibration_path(p) == tmp_path / "calibration" / f"mrm2-{p.plant_hash}.npz"
     monkeypatch.delenv("MRM_HIL_CALIBRATION_DIR")
-    assert cal.calibration_path(p) == Path("calibration") / f"mrm2-{p.plant_hash}.npz"
+    # not relative to the working folder: the user's cache folder (XDG_CACHE_HOME on Linux)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cal.calibration_path(p) == tmp_path / "xdg" / "mrm-hil" / "calibration" / f"mrm2-{p.plant_hash}.npz"
+    monkeypatch.chdir(tmp_path)
+    assert cal.calibration_path(p) == tmp_path / "xdg" / "mrm-hil" / "calibration" / f"mrm2-{p.plant_hash}.npz"
     named = p.with_overrides(calibration_path=str(tmp_path / "{name}-{plant_hash}.table.npz"))
     assert cal.calibration_path(named) == tmp_path / f"mrm2-{p.plant_hash}.table.npz"
     # gains and the human do not invalidate a table; the drive's truth does

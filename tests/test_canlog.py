@@ -12,7 +12,7 @@ from importlib.metadata import entry_points
 
 import can
 import pytest
-from _waits import EVENT_TIMEOUT_S, process_is_idle_in_a_wait, wait_until
+from _waits import EVENT_TIMEOUT_S, LineReader, process_is_idle_in_a_wait, wait_until
 
 from mrm_hil.canlog import McapReader, McapWriter, ns_to_seconds, seconds_to_ns
 from mrm_hil.config import load_profile
@@ -130,6 +130,91 @@ def test_python_m_can_logger_writes_a_finished_mcap_file(tmp_path):
     assert proc.returncode == 0, output
     log = open_log(path)
     assert log.finished and log.topic_counts.get("/can") == 0
+
+
+# python -m can.logger itself (runpy, as -m runs it) on a virtual bus, with a feeder thread in
+# the same process (a virtual bus reaches only its own process): each line "N" on stdin sends N
+# numbered frames and then prints "feeder sent <total>". Nothing leaves the process.
+_LOGGER_WITH_FEEDER = textwrap.dedent(
+    """
+    import runpy, sys, threading
+    import can
+    channel = sys.argv[sys.argv.index("-c", 1) + 1]  # argv[0] is "-c" itself
+    def feed():
+        bus = can.Bus(interface="virtual", channel=channel)
+        sent = 0
+        for line in sys.stdin:
+            for _ in range(int(line)):
+                bus.send(can.Message(arbitration_id=0x100 + sent % 0x100, data=sent.to_bytes(4, "little"),
+                                     is_extended_id=False))
+                sent += 1
+            print(f"feeder sent {sent}", flush=True)
+    threading.Thread(target=feed, daemon=True).start()
+    sys.argv = ["can.logger", *sys.argv[1:]]
+    runpy.run_module("can.logger", run_name="__main__", alter_sys=True)
+    """
+)
+
+
+def _frames_in(path):
+    """The /can frames our reader finds in the file now, or None while it cannot be read (not
+    there yet, or read between two of the writer's writes)."""
+    try:
+        return [(r["arbitration_id"], bytes(r["data"])) for r in open_log(path).messages("/can")]
+    except LogError:
+        return None
+
+
+def _sent(k):
+    return (0x100 + k % 0x100, k.to_bytes(4, "little"))
+
+
+@pytest.mark.slow
+def test_python_m_can_logger_leaves_a_readable_mcap_file_after_sigkill(tmp_path):
+    import mcap.reader
+
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _LOGGER_WITH_FEEDER, "-i", "virtual", "-c", "test-canlog-sigkill", "-f", str(path)],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    out = LineReader(proc.stdout)
+    alive = lambda: proc.poll() is None  # noqa: E731
+    try:
+        # the logger's bus opens before its file: once the file reads, frames sent reach the logger
+        wait_until(lambda: _frames_in(path) == [], "can.logger's file", alive=alive)
+        proc.stdin.write("200\n")
+        proc.stdin.flush()
+        out.wait_for("feeder sent 200")
+        # the writer's timer finishes the chunk within the flush interval, no further frame needed
+        wait_until(lambda: _frames_in(path) == [_sent(k) for k in range(200)], "the first 200 frames in a chunk",
+                   alive=alive)
+        size = path.stat().st_size
+        proc.stdin.write("300\n")
+        proc.stdin.flush()
+        out.wait_for("feeder sent 500")
+        # killed as soon as one more chunk has reached the file: more frames may be in the open one
+        wait_until(lambda: path.stat().st_size > size, "a chunk of the next 300 frames", alive=alive, poll_s=0.005)
+        proc.kill()
+        proc.wait(timeout=EVENT_TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == -signal.SIGKILL, out.text()
+    # the mcap library reads the file (no summary: its reader falls back to the data section)
+    with open(path, "rb") as f:
+        lib = [(ch.topic, msg.log_time) for _s, ch, msg in mcap.reader.make_reader(f).iter_messages()]
+    lib_can = [t for topic, t in lib if topic == "/can"]
+    # our reader: every frame up to the last finished chunk, in order, exactly as sent
+    log = open_log(path)
+    assert not log.finished and log.truncated
+    frames = [(r["arbitration_id"], bytes(r["data"])) for r in log.messages("/can")]
+    assert 200 < len(frames) <= 500
+    assert frames == [_sent(k) for k in range(len(frames))]
+    assert len(lib_can) == len(frames)
+    assert lib_can == [r["log_time_ns"] for r in log.messages("/can")]
+    assert [m.arbitration_id for m in can.LogReader(path)] == [f[0] for f in frames]
 
 
 def _readable(path):

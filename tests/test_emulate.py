@@ -37,7 +37,7 @@ from mrm_hil.transport import Transport
 
 GROUP = "239.74.163.41"
 MS = 1_000_000
-RUNTIME_HINT = "(if the host never gets past discovery/homing: docs/REQUESTS-realtime.md R1/R2)"
+RUNTIME_HINT = "(a host that never gets past discovery/homing: late answers counted as the next cycle's, or the first cycle's answers lost)"
 
 
 # ------------------------------------------------------------------------ host time (pure)

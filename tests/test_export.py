@@ -48,7 +48,7 @@ def _expected_columns(log, topic):
 
 def test_csv_has_one_row_per_cycle_and_the_schema_columns(session_log, tmp_path):
     out = tmp_path / "cycle.csv"
-    result = export_log(session_log, "csv", out)
+    result = export_log(session_log, "csv", out, units_row=True)  # the opt-in second header row
     log = open_log(session_log)
     n_cycles = log.topic_counts["/cycle"]
     assert result.rows == n_cycles
@@ -84,6 +84,106 @@ def test_csv_of_another_topic_and_without_units_row(session_log, tmp_path):
         rows = list(csv.reader(f))
     assert rows[0] == _expected_columns(log, "/truth")[0]
     assert len(rows) - 1 == log.topic_counts["/truth"]
+
+
+def _read_numeric_table(path):
+    """{column: values} as a reader of CSV files gets them: pandas.read_csv when pandas is
+    installed (its dtypes), else the csv module with every cell parsed as a number where it is
+    one (its "dtype": float, or str for a column with any non-number)."""
+    try:
+        import pandas as pd
+    except ImportError:
+        pd = None
+    if pd is not None:
+        frame = pd.read_csv(path)
+        return {c: (str(frame[c].dtype), frame[c].tolist()) for c in frame.columns}
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    table = {}
+    for j, name in enumerate(rows[0]):
+        cells = [r[j] for r in rows[1:]]
+        try:
+            table[name] = ("float64", [float(c) for c in cells])
+        except ValueError:
+            table[name] = ("object", cells)
+    return table
+
+
+def test_default_csv_has_one_header_row_and_reads_as_numbers(session_log, tmp_path):
+    out = tmp_path / "cycle.csv"
+    result = export_log(session_log, "csv", out)
+    log = open_log(session_log)
+    names, _units = _expected_columns(log, "/cycle")
+    with open(out, newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == names and len(rows) == 1 + result.rows  # no units row: the names carry the units
+    table = _read_numeric_table(out)
+    assert list(table) == names
+    text_fields = {f.name for f in log.record_type("/cycle").fields if f.kind in ("string", "bytes")}
+    assert text_fields == {"state"}
+    for name, (dtype, values) in table.items():
+        if name == "state":
+            assert dtype == "object"
+            continue
+        assert dtype.startswith(("int", "float")), (name, dtype)  # a units row would make every column text
+        assert len(values) == result.rows
+    cols = log.columns("/cycle")
+    assert table["period_index"][1] == cols["period_index"].tolist()
+    assert np.array_equal(np.asarray(table["q_rad[1]"][1], dtype=float), cols["q_rad"][:, 1])
+    assert all(math.isnan(v) for v in table["tau_f_hat_nm[0]"][1])  # pd: no estimate, read as NaN
+
+
+def test_cli_units_row_is_opt_in(session_log, tmp_path):
+    plain, with_units = tmp_path / "plain.csv", tmp_path / "units.csv"
+    r = runner.invoke(app, ["export", str(session_log), "--format", "csv", "--out", str(plain)])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["export", str(session_log), "--format", "csv", "--out", str(with_units), "--units-row"])
+    assert r.exit_code == 0, r.output
+    a = plain.read_text().splitlines()
+    b = with_units.read_text().splitlines()
+    assert b[0] == a[0] and b[2:] == a[1:]
+    assert b[1].split(",")[:3] == ["", "ns", "ns"] and "rad" in b[1].split(",")
+    assert "units" in runner.invoke(app, ["export", "--help"]).stdout
+
+
+def test_progress_is_reported_and_the_terminal_bar_only_on_a_terminal(session_log, tmp_path):
+    import io
+
+    calls = []
+    result = export_log(session_log, "csv", tmp_path / "p.csv", progress=lambda done, total: calls.append((done, total)))
+    n = result.rows
+    assert calls[0] == (0, n) and calls[-1] == (n, n)
+    assert [d for d, _ in calls] == sorted(d for d, _ in calls)
+    calls.clear()
+    result = export_log(session_log, "candump", tmp_path / "p.log", direction="rx",
+                        progress=lambda done, total: calls.append((done, total)))
+    frames = open_log(session_log).topic_counts["/can"]
+    assert calls[-1] == (frames, frames) and result.rows < frames  # counts the /can records read
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    from mrm_hil.progress import progress
+
+    not_a_terminal = io.StringIO()
+    with progress("export", stream=not_a_terminal, unit="records") as update:
+        update(0, total=10)
+        update(10, total=10)
+    assert not_a_terminal.getvalue() == ""
+    quick = Terminal()
+    with progress("export", show_after_s=3600.0, stream=quick, unit="records") as update:  # shorter than show_after_s
+        update(0, total=10)
+        update(10, total=10)
+    assert quick.getvalue() == ""
+    slow = Terminal()
+    with progress("export", stream=slow, unit="records") as update:
+        update(0, total=10)
+        update(10, total=10)
+    assert "10/10 records" in slow.getvalue()
+    # through the CLI (stderr is not a terminal here): nothing on stderr
+    r = runner.invoke(app, ["export", str(session_log), "--format", "csv", "--out", str(tmp_path / "q.csv")])
+    assert r.exit_code == 0 and r.stderr == "", r.stderr
 
 
 def _can_records(path, direction=None):

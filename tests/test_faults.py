@@ -1,4 +1,4 @@
-"""The fault matrix of README's "Safety" in lock-step: one case per row, each asserting the detection time
+"""The fault matrix of docs/SAFETY.md in lock-step: one case per row, each asserting the detection time
 (cycles), the outcome (continue, or a controlled stop with brakes engaged and torque off), the exit
 code, the reason text, and that the log holds every cycle up to the end."""
 

@@ -28,7 +28,9 @@ def test_wheel_installs_and_runs_from_outside_the_checkout(tmp_path):
     subprocess.run([str(py), "-m", "pip", "install", "--no-deps", "--force-reinstall", str(wheel)], check=True, capture_output=True)
     outside = tmp_path / "elsewhere"
     outside.mkdir()
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH",)}
+    # a cache folder of this test's own, as a new user's (XDG_CACHE_HOME: platformdirs on Linux)
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "NUMBA_CACHE_DIR", "MRM_HIL_CALIBRATION_DIR")}
+    env["XDG_CACHE_HOME"] = str(tmp_path / "cache")
     where = subprocess.run(
         [str(py), "-c", "import mrm_hil, mrm_hil.drivers.mrmcan as m; print(mrm_hil.__file__); print(m.PROTOCOL.dbc_path)"],
         cwd=outside, env=env, check=True, capture_output=True, text=True,
@@ -42,6 +44,18 @@ def test_wheel_installs_and_runs_from_outside_the_checkout(tmp_path):
     assert run.returncode == 0, run.stdout + run.stderr
     logs = list((outside / "logs").glob("mrm2-pd-*.mcap"))
     assert len(logs) == 1
+    # the first run compiled the kernels, said so, and cached them in the user's cache folder,
+    # never in site-packages (which may be read-only; as root here a chmod would not show it)
+    assert "compiling the numba kernels" in run.stderr and str(tmp_path / "cache" / "mrm-hil" / "numba") in run.stderr
+    cached = list((tmp_path / "cache" / "mrm-hil" / "numba").rglob("*.nbi"))
+    assert len(cached) >= 10, cached
+    package = Path(where[0]).parent
+    assert not list(package.rglob("*.nbi")) and not list(package.rglob("*.nbc"))
+    again = subprocess.run(
+        [str(env_dir / "bin" / "mrm-hil"), "run", "mrm2", "--lockstep", "--duration", "1", "--controller", "pd"],
+        cwd=outside, env=env, capture_output=True, text=True, timeout=300,
+    )
+    assert again.returncode == 0 and "compiling" not in again.stderr, again.stderr
 
 
 def test_the_package_data_a_wheel_carries_is_in_the_tree():

@@ -85,7 +85,7 @@ def _scenarios(draw):
 
 
 class _Expected:
-    """The fault table's counting rules (README, "Safety"), written out again: what the supervisor must say."""
+    """The fault table's counting rules (docs/SAFETY.md), written out again: what the supervisor must say."""
 
     def __init__(self, profile):
         self.s, self.n = profile.safety, profile.n_joints

@@ -21,7 +21,7 @@ from mrm_hil.errors import ProtocolError
 
 from . import codec
 
-# Bus-load limits (README, "Safety"; keep the worst case at or below 70 %): the runtime warns above the first and refuses a
+# Bus-load limits (docs/TARGETS.md; keep the worst case at or below 70 %): the runtime warns above the first and refuses a
 # profile above the second.
 WARN_LOAD_FRACTION = 0.70
 MAX_LOAD_FRACTION = 1.00

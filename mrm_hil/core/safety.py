@@ -85,7 +85,7 @@ class SupervisorCounters:
 
 
 class Supervisor:
-    """Per-cycle checks of the fault table (README, "Safety"); the runtime acts on the returned Decision."""
+    """Per-cycle checks of the fault table (docs/SAFETY.md); the runtime acts on the returned Decision."""
 
     def __init__(self, profile: Profile, state: JointState | None = None):
         """state: where the per-joint counters live (the runtime's JointState; default: its own)."""
