@@ -21,6 +21,16 @@ def pytest_collection_modifyitems(config, items):
         items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels():
+    """The numba kernels compiled (or found cached) before any test: on a cold cache the first
+    CLI command of a run would compile them and say so on stderr, inside whichever test came first
+    (tests that assert one line on stderr). Each xdist worker checks once; warm, it costs nothing."""
+    from mrm_hil.kernels import prepare
+
+    prepare()
+
+
 @pytest.fixture
 def mrm2():
     return load_profile("mrm2")
