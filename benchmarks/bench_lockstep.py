@@ -6,7 +6,7 @@
 import argparse
 import json
 
-from mrm_hil.bench import bus_floor, lockstep_speed
+from mrm_hil.tools.bench import bus_floor, lockstep_speed
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser()

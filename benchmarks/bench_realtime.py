@@ -14,7 +14,7 @@ import argparse
 import json
 import sys
 
-from mrm_hil.bench import render_report, run_benchmark
+from mrm_hil.tools.bench import render_report, run_benchmark
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser()

@@ -2,7 +2,7 @@
 
     python benchmarks/experiment_seeds.py [PROFILE] [--seeds 0-4] [--out DIR]
 
-Runs `mrm-hil experiment`'s sessions (mrm_hil.experiment.run_experiment, no figures) once per
+Runs `mrm-hil experiment`'s sessions (mrm_hil.tools.experiment.run_experiment, no figures) once per
 seed into DIR/seed-N, with the profile's calibration table, and prints the Markdown table of
 docs/EXPERIMENT.md ("The same over five seeds"). PROFILE may be a file that extends a shipped
 one, e.g. a faster human (docs/EXPERIMENT.md, the top of the handshake range).
@@ -16,7 +16,7 @@ import tempfile
 from pathlib import Path
 
 from mrm_hil.config import load_profile
-from mrm_hil.experiment import run_experiment
+from mrm_hil.tools.experiment import run_experiment
 
 CONTROLLERS = ("proposed", "drc", "dismc")
 #: (column, metric, scale, per joint)

@@ -1,8 +1,8 @@
 """Offline calibration: drive stiffness from static holds, and the torque table tau_db(q, sgn q_d).
 
 ``run_calibration(profile)`` drives the arm (emulated, or real) without a human under joint
-position control through one trajectory, as a lock-step :class:`~mrm_hil.runtime.Session` with an
-injected controller (the core :class:`~mrm_hil.core.controllers.JointPD` in a recording adapter),
+position control through one trajectory, as a lock-step :class:`~mrm_hil.host.session.Session` with an
+injected controller (the core :class:`~mrm_hil.control.controllers.JointPD` in a recording adapter),
 so it goes over the same protocol, homing and emulator as every session:
 
 1. **Static holds** at poses spread over the joint ranges (:func:`default_plan`; joint-1
@@ -12,7 +12,7 @@ so it goes over the same protocol, homing and emulator as every session:
    averaged over the last ``hold_average_s`` of the dwell. The reference torque is the
    rigid-body gravity torque g(q) of the nominal model: at rest the link carries exactly its
    weight (the link side has no Coulomb friction; the motor's stiction acts on the motor side).
-   :class:`~mrm_hil.core.estimator.StiffnessIdentifier` fits per joint the compliance scale
+   :class:`~mrm_hil.control.estimator.StiffnessIdentifier` fits per joint the compliance scale
    (k_f0 and k_w0 together: the low-torque stiffness), c_f where the torque range resolves it,
    and the torsion offset (the homing's motor-to-link offset error).
 2. **Workspace sweep** around the handshake workspace: a smooth Lissajous motion
@@ -21,11 +21,11 @@ so it goes over the same protocol, homing and emulator as every session:
    torque is re-estimated offline from the recorded torsion with the *identified* drive law and
    offsets (the same estimator as the runtime: eq. 13 with two fixed-point passes), the model
    inertial torque M(q) q_ref_dd + C(q, q_d) q_d is removed, and the residual against g(q) is
-   fitted on a grid (:meth:`~mrm_hil.core.estimator.TorqueDatabase.from_samples`), one table per
+   fitted on a grid (:meth:`~mrm_hil.control.estimator.TorqueDatabase.from_samples`), one table per
    direction of each joint's velocity (index (q, sgn q_d), blended across |q_d| < 0.02 rad/s).
    Outside the box the table continues at its edge (clamped).
 
-The result is one :class:`~mrm_hil.core.estimator.TorqueDatabase` tagged with the profile's
+The result is one :class:`~mrm_hil.control.estimator.TorqueDatabase` tagged with the profile's
 ``plant_hash`` and carrying the identified drives, the torsion offsets and a JSON report; the
 runtime refuses it for any other plant hash. Default file: ``profile.calibration_path`` if the
 profile names one (``{name}`` and ``{plant_hash}`` are substituted; a relative path is relative
@@ -51,18 +51,18 @@ from typing import Callable
 import numpy as np
 
 from mrm_hil.config import Profile
-from mrm_hil.core import compliance, kinematics
-from mrm_hil.core.compliance import DriveParams
-from mrm_hil.core.controllers import (
+from mrm_hil.model import compliance, kinematics
+from mrm_hil.model.compliance import DriveParams
+from mrm_hil.control.controllers import (
     HoldTrajectory,
     JointPD,
     JointPDGains,
     MinimumJerkTrajectory,
     Trajectory,
 )
-from mrm_hil.core.estimator import StiffnessFit, StiffnessIdentifier, TorqueDatabase, TorqueEstimator
+from mrm_hil.control.estimator import StiffnessFit, StiffnessIdentifier, TorqueDatabase, TorqueEstimator
 from mrm_hil.errors import ConfigError, MrmHilError
-from mrm_hil.model import nominal_geometry
+from mrm_hil.model.nominal import nominal_geometry
 
 __all__ = [
     "CalibrationError",
@@ -437,7 +437,7 @@ class _Recorder:
     name = "pd"
 
     def __init__(self, profile: Profile, plan: CalibrationPlan, trajectory: PiecewiseTrajectory):
-        from mrm_hil.paper import PaperController, motor_params, nominal_drives
+        from mrm_hil.control.paper import PaperController, motor_params, nominal_drives
 
         self.trajectory = trajectory
         geom = nominal_geometry(profile)
@@ -568,7 +568,7 @@ def run_calibration(
 
     ``on_step(t_s, total_s, what)``: where the trajectory is, every 100 running cycles (the
     CLI's progress bar): the session time, the trajectory's length and e.g. "hold 3 of 12"."""
-    from mrm_hil.runtime import Session, SessionOptions
+    from mrm_hil.host.session import Session, SessionOptions
 
     plan = plan or default_plan(profile)
     traj = _build_trajectory(profile, plan)
@@ -618,7 +618,7 @@ def _fit(profile: Profile, plan: CalibrationPlan, traj: PiecewiseTrajectory, rec
          log_path) -> CalibrationResult:
     geom = nominal_geometry(profile)
     n = profile.n_joints
-    from mrm_hil.paper import nominal_drives
+    from mrm_hil.control.paper import nominal_drives
 
     nominal = nominal_drives(profile)
     t = np.asarray(rec.t)
@@ -665,7 +665,7 @@ def _fit(profile: Profile, plan: CalibrationPlan, traj: PiecewiseTrajectory, rec
                                          qdd=qdd[sel], profile_hash=plant_hash)
         # residual of the table on its own samples (static part only)
         pred = np.array([db.lookup(tuple(a), tuple(b)) for a, b in zip(q[sel], qd[sel])])
-        from mrm_hil.core.estimator import InverseDynamics
+        from mrm_hil.control.estimator import InverseDynamics
 
         inv = InverseDynamics(geom)
         model = np.array([inv(tuple(a), tuple(b), tuple(c)) for a, b, c in zip(q[sel], qd[sel], qdd[sel])])

@@ -499,7 +499,7 @@ class Profile(_Model):
     def _emulated_arm_integrates(self) -> "Profile":
         # a plant that cannot start (a drive overloaded at rest) or whose sub-steps diverge (NaN
         # within milliseconds, reported by the session as a bus fault) is the profile's error
-        from mrm_hil.emulator.plant import profile_plant_problem
+        from mrm_hil.emulator.integrity import profile_plant_problem
 
         problem = profile_plant_problem(self)
         if problem:

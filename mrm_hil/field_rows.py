@@ -1,5 +1,5 @@
 """State kept as one numpy row per field, one column per joint or module: the store that a
-compiled cycle and the Python paths share (emulator/modules.py, core/joint_state.py)."""
+compiled cycle and the Python paths share (emulator/modules.py, host/joint_state.py)."""
 
 from __future__ import annotations
 

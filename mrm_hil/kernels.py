@@ -11,8 +11,8 @@ set: it works for editable, wheel and read-only installs alike and is the folder
 Numba reads NUMBA_CACHE_DIR once, when it is first imported: :func:`use_kernel_cache` must run
 before that (mrm_hil/__init__.py calls it); if numba was imported earlier its own choice stands.
 
-:func:`prepare` is what the CLI calls before a session, an emulator or a calibration starts: on a
-cold cache it compiles every kernel up front (a short lock-step session of the shipped profile and
+mrm_hil/cli/prepare.py is what the CLI calls before a session, an emulator or a calibration starts:
+on a cold cache it compiles every kernel up front (a short lock-step session of the shipped profile and
 one RBF step), saying once what happens and where the cache lives, so that a first run shows
 progress instead of a silent "starting", and no real-time loop ever compiles in its first cycles.
 A marker file keyed by the kernels' sources and the numba and Python versions says the cache is
@@ -24,7 +24,6 @@ from __future__ import annotations
 import hashlib
 import os
 import sys
-import time
 from pathlib import Path
 
 #: Environment variable numba reads for its cache folder (numba.core.config).
@@ -33,8 +32,8 @@ NUMBA_CACHE_ENV = "NUMBA_CACHE_DIR"
 #: Modules holding @njit(cache=True) kernels, relative to the package (their sources key the marker).
 KERNEL_MODULES = (
     "compiled_crc.py",
-    "core/feedback_cycle.py",
-    "core/intention.py",
+    "host/feedback_cycle.py",
+    "control/intention.py",
     "emulator/cycle.py",
     "emulator/human.py",
     "emulator/plant.py",
@@ -71,60 +70,11 @@ def _sources_key() -> str:
     return digest.hexdigest()[:16]
 
 
-def _marker() -> Path:
+def marker_path() -> Path:
     folder = kernel_cache_dir() or user_cache_dir() / "numba"
     return folder / f"mrm-hil-kernels-{_sources_key()}.ready"
 
 
 def kernels_cached() -> bool:
     """True when this install's kernels were compiled into the cache before."""
-    return _marker().is_file()
-
-
-_PREPARED = {"done": False}
-
-
-def prepare() -> float:
-    """Compile every kernel now if the cache is cold; returns the seconds it took (0.0 if warm).
-
-    Once per process; a failure to write the marker only means that the next run compiles again."""
-    if _PREPARED["done"] or kernels_cached():
-        _PREPARED["done"] = True
-        return 0.0
-    t0 = time.perf_counter()
-    _compile_all()
-    elapsed = time.perf_counter() - t0
-    _PREPARED["done"] = True
-    marker = _marker()
-    try:
-        marker.parent.mkdir(parents=True, exist_ok=True)
-        marker.write_text(f"compiled in {elapsed:.1f} s\n")
-    except OSError:
-        pass
-    return elapsed
-
-
-def prepare_with_progress() -> None:
-    """prepare(), saying what happens and where the cache lives when it compiles (the CLI)."""
-    if _PREPARED["done"] or kernels_cached():
-        _PREPARED["done"] = True
-        return
-    from mrm_hil.progress import progress
-
-    where = kernel_cache_dir() or "numba's default folder"
-    with progress(f"compiling the numba kernels: once per install, about 20 s (cache: {where})",
-                  done="kernels compiled", say_always=True):
-        prepare()
-
-
-def _compile_all() -> None:
-    # Running the code is the one way to compile every kernel with the argument types the
-    # session uses: a 50 ms lock-step PD session of the shipped mrm2 (emulator, host measurement,
-    # CRC, human) without a log, and one RBF axis (its constructor takes a step).
-    from mrm_hil.config import load_profile
-    from mrm_hil.core.intention import RBFAxis
-    from mrm_hil.runtime import Session, SessionOptions
-
-    profile = load_profile("mrm2").with_overrides(bus={"channel": f"mrm-hil-kernels-{os.getpid()}"})
-    Session(profile, SessionOptions(controller="pd", lockstep=True, duration_s=0.05, live_status=False)).run()
-    RBFAxis((0.0, 1.0), 0.5, (1.0, 1.0, 1.0), 1.0)
+    return marker_path().is_file()

@@ -17,15 +17,15 @@ import numpy as np
 
 from mrm_hil.calibration import CalibrationResult, PiecewiseTrajectory, run_calibration
 from mrm_hil.config import Profile, load_profile
-from mrm_hil.core import kinematics
-from mrm_hil.core.controllers import HoldTrajectory, MinimumJerkTrajectory
-from mrm_hil.core.estimator import TorqueDatabase
+from mrm_hil.model import kinematics
+from mrm_hil.control.controllers import HoldTrajectory, MinimumJerkTrajectory
+from mrm_hil.control.estimator import TorqueDatabase
 from mrm_hil.emulator.human import HumanParams
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
-from mrm_hil.metrics import sample_times_ns
-from mrm_hil.model import nominal_geometry
-from mrm_hil.runtime import Session, SessionOptions
+from mrm_hil.tools.metrics import sample_times_ns
+from mrm_hil.model.nominal import nominal_geometry
+from mrm_hil.host.session import Session, SessionOptions
 
 _channels = itertools.count()
 _calibrations: dict[str, CalibrationResult] = {}

@@ -11,7 +11,7 @@ import os
 import struct
 import sys
 
-from mrm_hil import runtime
+from mrm_hil.host import session as runtime
 
 STATES = ("init", "discovering", "homing", "enabling", "running", "holding", "stopping", "stopped", "faulted")
 assert tuple(s.value for s in runtime.SessionState) == STATES, "tests/_waits.py _STATES is out of date"

@@ -26,7 +26,7 @@ def compiled_kernels():
     """The numba kernels compiled (or found cached) before any test: on a cold cache the first
     CLI command of a run would compile them and say so on stderr, inside whichever test came first
     (tests that assert one line on stderr). Each xdist worker checks once; warm, it costs nothing."""
-    from mrm_hil.kernels import prepare
+    from mrm_hil.cli.prepare import prepare
 
     prepare()
 

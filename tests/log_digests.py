@@ -88,7 +88,7 @@ def digest(key: str) -> dict:
     from mrm_hil.config import load_profile
     from mrm_hil.emulator.faults import parse_fault
     from mrm_hil.log.reader import open_log
-    from mrm_hil.runtime import Session, SessionOptions
+    from mrm_hil.host.session import Session, SessionOptions
 
     if not os.environ.get("MRM_HIL_CALIBRATION_DIR"):
         raise RuntimeError("digest() needs MRM_HIL_CALIBRATION_DIR set to a fresh folder (log_digests.fresh_calibration())")

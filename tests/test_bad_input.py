@@ -126,7 +126,7 @@ def free_port():
 
 @pytest.fixture(scope="module")
 def session_log(tmp_path_factory):
-    from mrm_hil.runtime import Session, SessionOptions
+    from mrm_hil.host.session import Session, SessionOptions
 
     profile = load_profile("mrm2").with_overrides(bus={"channel": "test-bad-input-log"})
     path = tmp_path_factory.mktemp("bad-input-log") / "s.mcap"
@@ -239,7 +239,7 @@ def test_a_deeply_nested_profile_is_refused(places, depth):
 
 @pytest.mark.parametrize("name, table", [("pd", {"bogus_gain": 1.0}), ("proposed", {"kp": 1.0})])
 def test_profile_check_refuses_the_gains_run_refuses(places, name, table):
-    from mrm_hil.control import make_controller
+    from mrm_hil.control.factory import make_controller
     from mrm_hil.errors import ConfigError
 
     path = _profile_file(places["root"], f"gains-{name}", _set("controllers", {name: table}))
@@ -262,7 +262,8 @@ def test_the_gear_ratio_bound_is_where_the_plant_diverges():
     drives) lies just above where the emulated plant really blows up: falling freely from the
     start pose, gear ratio 1.6 is NaN within 2 s, 1.8 stays finite for 2 s."""
     from mrm_hil.emulator.build import true_plant_params
-    from mrm_hil.emulator.plant import Plant, profile_plant_problem
+    from mrm_hil.emulator.integrity import profile_plant_problem
+    from mrm_hil.emulator.plant import Plant
 
     mrm2 = load_profile("mrm2")
 

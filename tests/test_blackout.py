@@ -21,17 +21,17 @@ import numpy as np
 import pytest
 
 from mrm_hil.config import load_profile
-from mrm_hil.core import compliance, kinematics
-from mrm_hil.core.compliance import DriveParams
-from mrm_hil.core.controllers import DISMC, ControlInput, MotorParams, ProposedController
-from mrm_hil.core.intention import IntentionReference
-from mrm_hil.core.kinematics import ArmGeometry
-from mrm_hil.core.safety import Supervisor, Verdict
+from mrm_hil.model import compliance, kinematics
+from mrm_hil.model.compliance import DriveParams
+from mrm_hil.control.controllers import DISMC, ControlInput, MotorParams, ProposedController
+from mrm_hil.control.intention import IntentionReference
+from mrm_hil.model.kinematics import ArmGeometry
+from mrm_hil.host.supervisor import Supervisor, Verdict
 from mrm_hil.emulator.faults import parse_fault
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
-from mrm_hil.metrics import sample_times_ns
-from mrm_hil.runtime import Session, SessionOptions
+from mrm_hil.tools.metrics import sample_times_ns
+from mrm_hil.host.session import Session, SessionOptions
 
 DT = 1e-3
 GEOM = ArmGeometry((0.30, 0.30), (2.0, 1.5), (0.0, 0.0))

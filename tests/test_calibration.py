@@ -17,13 +17,14 @@ from _waits import EVENT_TIMEOUT_S
 from mrm_hil import calibration as cal
 from mrm_hil.cli import app
 from mrm_hil.config import load_profile
-from mrm_hil.control import _estimate_fields, make_controller
-from mrm_hil.core import compliance
-from mrm_hil.core.controllers import ControlInput
-from mrm_hil.core.estimator import TorqueDatabase
+from mrm_hil.control.factory import make_controller
+from mrm_hil.control.paper import estimate_fields
+from mrm_hil.model import compliance
+from mrm_hil.control.controllers import ControlInput
+from mrm_hil.control.estimator import TorqueDatabase
 from mrm_hil.emulator.build import true_drives
 from mrm_hil.errors import ConfigError
-from mrm_hil.paper import make_paper_controller, resolve_gains
+from mrm_hil.control.paper import make_paper_controller, resolve_gains
 
 runner = CliRunner()
 # one xdist worker for the modules that share tests/_method_support.py's calibrations (cached per process)
@@ -119,10 +120,10 @@ def test_calibration_reports_where_it_is_for_the_progress_bar():
 def test_three_joint_wrist_stiffness_is_reported_unobservable():
     """mrm3's wrist carries < 0.3 N*m of gravity: its stiffness is not identifiable from holds;
     the fit keeps the nominal law and says why (synthetic holds, no session)."""
-    from mrm_hil.core.estimator import StiffnessIdentifier
-    from mrm_hil.model import nominal_geometry
-    from mrm_hil.paper import nominal_drives
-    from mrm_hil.core import kinematics
+    from mrm_hil.control.estimator import StiffnessIdentifier
+    from mrm_hil.model.nominal import nominal_geometry
+    from mrm_hil.control.paper import nominal_drives
+    from mrm_hil.model import kinematics
 
     p = load_profile("mrm3")
     geom = nominal_geometry(p)
@@ -195,7 +196,7 @@ def test_missing_table_without_auto_calibration_names_the_command():
         make_controller("proposed", p)
     assert str(e.value).startswith("no calibration table for profile mrm2: run `mrm-hil calibrate mrm2`")
     # pd needs no table: the joint PD with the default gains
-    from mrm_hil.control import JointPdController
+    from mrm_hil.control.factory import JointPdController
 
     pd = make_controller("pd", p)
     assert isinstance(pd, JointPdController) and getattr(pd, "calibration_bytes", None) is None
@@ -294,7 +295,7 @@ def test_log_fields_start_with_the_estimates_and_values_match(name, n):
     p = load_profile("mrm2" if n == 2 else "mrm3")
     ctrl = make_paper_controller(name, p, ms.gravity_table(p))
     fields = ctrl.log_fields()
-    assert fields[:4] == _estimate_fields(n)
+    assert fields[:4] == estimate_fields(n)
     names = [f.name for f in fields]
     assert len(set(names)) == len(names)
     q = tuple(p.arm.start_pose_rad)

@@ -14,11 +14,11 @@ import can
 import pytest
 from _waits import EVENT_TIMEOUT_S, LineReader, process_is_idle_in_a_wait, wait_until
 
-from mrm_hil.canlog import McapReader, McapWriter, ns_to_seconds, seconds_to_ns
+from mrm_hil.log.canlog import McapReader, McapWriter, ns_to_seconds, seconds_to_ns
 from mrm_hil.config import load_profile
 from mrm_hil.errors import LogError
 from mrm_hil.log import open_log
-from mrm_hil.runtime import Session, SessionOptions
+from mrm_hil.host.session import Session, SessionOptions
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +33,8 @@ def session_log(tmp_path_factory):
 def test_entry_points_are_registered_in_python_cans_groups():
     writers = {ep.name: ep.value for ep in entry_points(group="can.io.message_writer")}
     readers = {ep.name: ep.value for ep in entry_points(group="can.io.message_reader")}
-    assert writers.get(".mcap") == "mrm_hil.canlog:McapWriter"
-    assert readers.get(".mcap") == "mrm_hil.canlog:McapReader"
+    assert writers.get(".mcap") == "mrm_hil.log.canlog:McapWriter"
+    assert readers.get(".mcap") == "mrm_hil.log.canlog:McapReader"
 
 
 # Run in a fresh interpreter that never imports mrm_hil itself: python-can must find the plugin
@@ -73,7 +73,7 @@ def test_can_logger_and_logreader_round_trip_identical_frames(tmp_path):
     out = subprocess.run([sys.executable, "-c", _ROUNDTRIP, str(path)], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     r = json.loads(out.stdout.strip().splitlines()[-1])
-    assert r["writer"] == "mrm_hil.canlog.McapWriter" and r["reader"] == "mrm_hil.canlog"
+    assert r["writer"] == "mrm_hil.log.canlog.McapWriter" and r["reader"] == "mrm_hil.log.canlog"
     assert r["n_sent"] == r["n_back"] == 7
     assert all(r["same"]), r["same"]
     assert r["channels"][:4] == ["can0", "can0", "vcan1", None]

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from mrm_hil.core import compliance, kinematics
-from mrm_hil.core.compliance import DriveParams
-from mrm_hil.core.controllers import (
+from mrm_hil.model import compliance, kinematics
+from mrm_hil.model.compliance import DriveParams
+from mrm_hil.control.controllers import (
     DISMC,
     DRC,
     ControlInput,
@@ -27,9 +27,9 @@ from mrm_hil.core.controllers import (
     calibration_waypoints,
     force_dead_zone,
 )
-from mrm_hil.core.filters import DEFAULT_LINK_VELOCITY_CUTOFF_HZ, DEFAULT_MOTOR_VELOCITY_CUTOFF_HZ, DifferentiatorVector
-from mrm_hil.core.intention import IntentionParams
-from mrm_hil.core.kinematics import ArmGeometry
+from mrm_hil.control.filters import DEFAULT_LINK_VELOCITY_CUTOFF_HZ, DEFAULT_MOTOR_VELOCITY_CUTOFF_HZ, DifferentiatorVector
+from mrm_hil.control.intention import IntentionParams
+from mrm_hil.model.kinematics import ArmGeometry
 
 DRIVE = DriveParams(100.0, 1.9e4, 0.027, 20.0, 4.0)
 GEOM = ArmGeometry((0.30, 0.30), (2.0, 1.5), (0.0, 0.0))
@@ -404,7 +404,7 @@ def test_velocity_source_link_changes_only_the_velocity_feedback():
 
 
 def test_friction_direction_uses_the_reference_only_near_rest():
-    from mrm_hil.core.controllers import _friction_direction
+    from mrm_hil.control.controllers import _friction_direction
 
     inv = 1.0 / 0.03
     assert _friction_direction(0.0, 0.5, inv, 0.0) == 0.0  # w = 0: a stuck rotor gets none

@@ -19,7 +19,7 @@ from _waits import EVENT_TIMEOUT_S
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
-from mrm_hil.transport import Transport
+from mrm_hil.io.transport import Transport
 
 
 GROUP = "239.74.163.45"  # and a free port per test (the udp_port fixture)
@@ -139,7 +139,7 @@ def test_a_host_listens_for_the_frames_only_a_host_sends(name):
     (TORQUE_CMD, CONTROL, HOST_HEARTBEAT), so a second host's frame reaches it; the modules do
     not listen to one another's answers."""
     from mrm_hil.config import load_profile
-    from mrm_hil.transport import host_receive_ids, module_receive_ids
+    from mrm_hil.io.transport import host_receive_ids, module_receive_ids
 
     profile = load_profile(name)
     host, modules = host_receive_ids(profile), module_receive_ids(profile)

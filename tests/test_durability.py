@@ -18,7 +18,7 @@ from mrm_hil.emulator.arm import EmulatedArm
 from mrm_hil.errors import LogError
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
-from mrm_hil.metrics import inspect_log
+from mrm_hil.tools.metrics import inspect_log
 
 
 @pytest.mark.slow

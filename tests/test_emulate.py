@@ -20,7 +20,7 @@ import pytest
 
 from _waits import EVENT_TIMEOUT_S, LineReader, wait_until
 
-from mrm_hil.emulate import (
+from mrm_hil.emulator.process import (
     HEARTBEAT_EVERY_PERIODS,
     EmulateOptions,
     Emulator,
@@ -33,7 +33,7 @@ from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator.faults import parse_fault
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
-from mrm_hil.transport import Transport
+from mrm_hil.io.transport import Transport
 
 GROUP = "239.74.163.41"
 MS = 1_000_000
@@ -106,7 +106,7 @@ def test_a_module_that_never_appears_makes_the_host_refuse(tmp_path, channel):
     thread (sharing this process and its GIL with the host's busy loop) surely answers for the
     other one in time (at 0.5 s it did not, under load: every module was reported missing)."""
     from mrm_hil.config import load_profile
-    from mrm_hil.runtime import Session, SessionOptions
+    from mrm_hil.host.session import Session, SessionOptions
 
     profile = load_profile("mrm2-vm").with_overrides(safety={"discovery_timeout_s": 5.0})
     bus = f"virtual:{channel}"
@@ -124,7 +124,7 @@ def test_a_module_that_never_appears_makes_the_host_refuse(tmp_path, channel):
 @pytest.mark.slow
 def test_each_host_session_gets_its_own_truth_file(tmp_path, channel):
     from mrm_hil.config import load_profile
-    from mrm_hil.runtime import Session, SessionOptions
+    from mrm_hil.host.session import Session, SessionOptions
 
     profile = load_profile("mrm2-vm")
     bus = f"virtual:{channel}"
@@ -243,7 +243,7 @@ def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path, udp_po
     tt = np.asarray(t.columns(topics.TOPIC_TRUTH)["t_ns"])
     ct = np.asarray(cyc["t_ns"])
     assert np.all(np.diff(tt) > 0) and tt[0] <= ct[states.index("running")] and tt[-1] >= ct[-1] - 50 * MS
-    from mrm_hil.metrics import inspect_log, sample_times_ns
+    from mrm_hil.tools.metrics import inspect_log, sample_times_ns
 
     report = inspect_log(log, truth)
     # computed from /truth, joined by time: the session's own log has none, so without it there is no force

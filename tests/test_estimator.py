@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mrm_hil.core import compliance, kinematics
-from mrm_hil.core.compliance import DriveParams
-from mrm_hil.core.estimator import (
+from mrm_hil.model import compliance, kinematics
+from mrm_hil.model.compliance import DriveParams
+from mrm_hil.control.estimator import (
     DatabaseRecorder,
     InteractionEstimator,
     InverseDynamics,
@@ -21,7 +21,7 @@ from mrm_hil.core.estimator import (
     interaction_force,
     interaction_torque,
 )
-from mrm_hil.core.kinematics import ArmGeometry
+from mrm_hil.model.kinematics import ArmGeometry
 from mrm_hil.errors import ConfigError
 
 DRIVE = DriveParams(100.0, 1.9e4, 0.027, 20.0, 4.0)
@@ -33,7 +33,7 @@ LINK_BITS = 19
 
 
 def quantize(angle: float, counts_per_rev: int) -> float:
-    """An encoder floors; the host centres the reading in its count (mrm_hil/core/measurement.py)."""
+    """An encoder floors; the host centres the reading in its count (mrm_hil/host/measurement.py)."""
     step = 2 * math.pi / counts_per_rev
     return (math.floor(angle / step) + 0.5) * step
 
@@ -374,7 +374,7 @@ def test_stiffness_fit_needs_two_torques():
 
 
 def test_torsion_offsets_are_subtracted_before_eq13():
-    from mrm_hil.core.estimator import TorqueEstimator
+    from mrm_hil.control.estimator import TorqueEstimator
 
     tau = 5.0
     tors = compliance.torsion_from_torque(DRIVE, tau)
@@ -408,7 +408,7 @@ def test_database_carries_calibrated_drives_offsets_and_report():
 def test_dls_transpose_closed_form_matches_the_general_solver():
     import random
 
-    from mrm_hil.core.estimator import dls_transpose
+    from mrm_hil.control.estimator import dls_transpose
 
     rng = random.Random(4)
     for _ in range(500):
@@ -423,7 +423,7 @@ def test_dls_transpose_closed_form_matches_the_general_solver():
 def test_dls_transpose_3x3_closed_form_matches_the_general_solver():
     import random
 
-    from mrm_hil.core.estimator import dls_transpose
+    from mrm_hil.control.estimator import dls_transpose
 
     rng = random.Random(5)
     for k in range(2000):

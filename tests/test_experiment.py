@@ -60,7 +60,7 @@ def test_experiment_writes_table_figures_and_matches_inspect(tmp_path, monkeypat
 def test_comparison_rows_and_table_carry_every_metric_in_its_unit():
     """The table's own arithmetic (no session): joint values as _j1, _j2 scaled to mrad / mN·m, the
     share above F_safe as a percentage, missing and non-finite values as "-", one row each."""
-    from mrm_hil.experiment import comparison_rows, markdown_table
+    from mrm_hil.tools.experiment import comparison_rows, markdown_table
 
     metrics = {
         "proposed": {"tracking_rms_rad": [0.0012, 0.0034], "control_torque_rms_nm": [0.05, 0.25],

@@ -15,9 +15,9 @@ from typer.testing import CliRunner
 
 from mrm_hil.cli import app
 from mrm_hil.config import load_profile
-from mrm_hil.export import export_log
+from mrm_hil.tools.export import export_log
 from mrm_hil.log import open_log
-from mrm_hil.runtime import Session, SessionOptions
+from mrm_hil.host.session import Session, SessionOptions
 
 runner = CliRunner()
 
@@ -164,7 +164,7 @@ def test_progress_is_reported_and_the_terminal_bar_only_on_a_terminal(session_lo
         def isatty(self):
             return True
 
-    from mrm_hil.progress import progress
+    from mrm_hil.cli.progress import progress
 
     not_a_terminal = io.StringIO()
     with progress("export", stream=not_a_terminal, unit="records") as update:

@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 from _bus_doubles import FailingTransport
 
-from mrm_hil.clock import SteppedClock
-from mrm_hil.control import JointPdController
+from mrm_hil.io.clock import SteppedClock
+from mrm_hil.control.factory import JointPdController
 from mrm_hil.emulator.faults import parse_fault
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
-from mrm_hil.runtime import Session, SessionOptions
+from mrm_hil.host.session import Session, SessionOptions
 
 AT_S = 0.4  # faults start here (session time), inside the running phase
 AT_K = int(AT_S * 1000)
@@ -210,7 +210,7 @@ def test_fault_matrix(mrm2, tmp_path, channel, case, controller):
 
 
 def test_bus_failure_stops_without_resume(mrm2, tmp_path, channel):
-    from mrm_hil.transport import Transport
+    from mrm_hil.io.transport import Transport
 
     profile = mrm2.with_overrides(bus={"channel": channel})
     real = Transport("virtual", channel, 1_000_000, lambda: 0)

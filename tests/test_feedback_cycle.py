@@ -1,4 +1,4 @@
-"""The host's compiled steady-state measurement step (core/feedback_cycle.py) against the Python
+"""The host's compiled steady-state measurement step (host/feedback_cycle.py) against the Python
 path: the same session, once with the compiled step and once with every cycle on the Python
 path, must log the same bytes, the same estimates and the same decisions, also through the
 faults that make the compiled step hand cycles back (stale, duplicated, corrupted and lost
@@ -12,14 +12,14 @@ import math
 import numpy as np
 import pytest
 
-from mrm_hil.core import feedback_cycle
-from mrm_hil.core.joint_state import FLOAT_ROW
+from mrm_hil.host import feedback_cycle
+from mrm_hil.host.joint_state import FLOAT_ROW
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator.faults import parse_fault
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
-from mrm_hil.runtime import Session, SessionOptions
-from mrm_hil.transport import RawFrame
+from mrm_hil.host.session import Session, SessionOptions
+from mrm_hil.io.transport import RawFrame
 
 WALL_CLOCK_FIELDS = {"wake_lateness_ns", "compute_ns"}
 AT_S = 0.45

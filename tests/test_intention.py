@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from mrm_hil.core import kinematics
-from mrm_hil.core.filters import CriticalFilter2, FilteredDifferentiator, LowPass1, LowPassVector
-from mrm_hil.core.intention import IntentionEstimator, IntentionParams, IntentionReference, RBFAxis
-from mrm_hil.core.kinematics import ArmGeometry
+from mrm_hil.model import kinematics
+from mrm_hil.control.filters import CriticalFilter2, FilteredDifferentiator, LowPass1, LowPassVector
+from mrm_hil.control.intention import IntentionEstimator, IntentionParams, IntentionReference, RBFAxis
+from mrm_hil.model.kinematics import ArmGeometry
 
 GEOM = ArmGeometry((0.30, 0.30), (2.0, 1.5), (0.0, 0.0))
 GEOM3 = ArmGeometry((0.30, 0.25, 0.10), (2.0, 1.5, 0.5), (0.0, 0.0, 0.0))

@@ -53,7 +53,7 @@ def test_two_fresh_processes_give_identical_logs_and_seed_moves_only_the_human(t
 def test_two_lockstep_runs_in_one_process_give_identical_logs(mrm2, tmp_path, channel):
     """The same in one process, short (the fast loop's check): two lock-step sessions with one seed
     log the same frames, truth, events and cycles (wall-clock fields aside), record for record."""
-    from mrm_hil.runtime import Session, SessionOptions
+    from mrm_hil.host.session import Session, SessionOptions
 
     logs = []
     for name in ("a", "b"):

@@ -24,7 +24,7 @@ from mcap.reader import make_reader
 
 from mrm_hil.errors import ConfigError, LogError
 from mrm_hil.log import InlineLogWriter, LogWriter, open_log, session_record_types
-from mrm_hil.runtime import Session, SessionOptions
+from mrm_hil.host.session import Session, SessionOptions
 
 CLI = [sys.executable, "-m", "mrm_hil.cli"]
 
@@ -250,7 +250,7 @@ def test_metadata_that_does_not_parse_is_a_one_line_log_error(tmp_path):
 
 _FAILING_RUN = textwrap.dedent("""
     import sys
-    from mrm_hil import runtime
+    from mrm_hil.host import session as runtime
     from mrm_hil.errors import ConfigError
 
     mode = sys.argv[1]
@@ -365,7 +365,7 @@ _CAN_LOGGER_SCRIPT = textwrap.dedent("""
     import can
 
     path, n = sys.argv[1], int(sys.argv[2])
-    logger = can.Logger(path)  # the .mcap plugin (mrm_hil.canlog.McapWriter)
+    logger = can.Logger(path)  # the .mcap plugin (mrm_hil.log.canlog.McapWriter)
     for i in range(n):
         logger(can.Message(timestamp=1.0 + i * 1e-3, arbitration_id=0x100 + i, data=bytes([i % 256]) * 8))
     print("logged", flush=True)

@@ -6,7 +6,7 @@ import math
 
 from hypothesis import given, strategies as st
 
-from mrm_hil.core.measurement import EncoderSpec, JointTracker, home_count, link_angle_single_turn, nearest_unwrap
+from mrm_hil.host.measurement import EncoderSpec, JointTracker, home_count, link_angle_single_turn, nearest_unwrap
 
 SPEC = EncoderSpec(motor_counts_per_rev=16384, link_bits=19, link_zero_count=123457, gear_ratio=100.0)
 

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 import _method_support as ms
-from mrm_hil.core import kinematics
-from mrm_hil.metrics import inspect_log
-from mrm_hil.model import nominal_geometry
-from mrm_hil.paper import make_paper_controller
+from mrm_hil.model import kinematics
+from mrm_hil.tools.metrics import inspect_log
+from mrm_hil.model.nominal import nominal_geometry
+from mrm_hil.control.paper import make_paper_controller
 
 SEEDS = (0, 1, 2, 3, 4)
 # one xdist worker for the modules that share tests/_method_support.py's calibrations (cached per process)

@@ -16,9 +16,9 @@ from hypothesis import strategies as st
 from scipy.special import ellipk
 
 from mrm_hil.config import load_profile
-from mrm_hil.core import compliance, kinematics
-from mrm_hil.core.compliance import DriveParams
-from mrm_hil.core.kinematics import ArmGeometry
+from mrm_hil.model import compliance, kinematics
+from mrm_hil.model.compliance import DriveParams
+from mrm_hil.model.kinematics import ArmGeometry
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator.arm import EmulatedArm
 from mrm_hil.emulator.human import HumanParams, human_force, intention, make_human

@@ -15,8 +15,8 @@ from typer.testing import CliRunner
 
 from mrm_hil.cli import app
 from mrm_hil.config import load_profile
-from mrm_hil.plot import FIGURES, plot_fields, plot_session
-from mrm_hil.runtime import Session, SessionOptions
+from mrm_hil.tools.plot import FIGURES, plot_fields, plot_session
+from mrm_hil.host.session import Session, SessionOptions
 
 runner = CliRunner()
 
@@ -39,7 +39,7 @@ def _png_size(path):
 _HEADLESS = textwrap.dedent(
     """
     import json, sys
-    from mrm_hil.plot import plot_session
+    from mrm_hil.tools.plot import plot_session
     r = plot_session(sys.argv[1], sys.argv[2])
     print(json.dumps({"files": [str(f) for f in r.files], "notes": r.notes,
                       "pyplot": "matplotlib.pyplot" in sys.modules}))
@@ -187,7 +187,7 @@ def _assert_equal_aspect_window_around(ax, paths_of=None):
 
 
 def test_hand_path_is_drawn_at_equal_scale_in_a_window_around_the_path(session_log, tmp_path, monkeypatch):
-    from mrm_hil import plot
+    from mrm_hil.tools import plot
 
     kept = _keep_figures(monkeypatch, plot)
     r = plot_session(session_log, tmp_path, figures=("hand_path",))
@@ -201,7 +201,7 @@ def test_hand_path_is_drawn_at_equal_scale_in_a_window_around_the_path(session_l
 
 
 def test_path_window():
-    from mrm_hil.plot import path_window
+    from mrm_hil.tools.plot import path_window
 
     # a nearly straight path 4 mm wide and 100 mm tall: padded, then widened to 1:2.5 about its centre
     x0, x1, y0, y1 = path_window([(np.array([298.0, 302.0]), np.array([-350.0, -250.0]))])
@@ -232,7 +232,7 @@ def controller_logs(tmp_path_factory):
 
 @pytest.mark.slow
 def test_experiment_figures_keep_fast_traces_apart_and_paths_at_equal_scale(controller_logs, tmp_path, monkeypatch):
-    from mrm_hil import experiment
+    from mrm_hil.tools import experiment
 
     profile, logs = controller_logs
     kept = _keep_figures(monkeypatch, experiment)

@@ -271,7 +271,7 @@ def test_no_frame_of_a_joint_shares_an_id_with_the_force_sensor():
 
 
 def test_a_session_runs_with_the_sensor_on_a_joints_node_number(tmp_path, channel):
-    from mrm_hil.runtime import Session, SessionOptions
+    from mrm_hil.host.session import Session, SessionOptions
 
     p = load_profile("mrm2").with_overrides(bus={"channel": channel}, emulator={"force_sensor": {"node_id": 2}})
     result = Session(p, SessionOptions(controller="pd", duration_s=0.2, lockstep=True, log_path=tmp_path / "s.mcap",
@@ -307,7 +307,7 @@ def _check_output(stdout: str) -> tuple[dict, list[str]]:
 
 
 def test_profile_check_prints_every_controllers_gains_in_use(tmp_path):
-    from mrm_hil.reference import controller_gains, gains_table
+    from mrm_hil.control.gains import controller_gains, gains_table
 
     path = _write(tmp_path / "g.toml", 'extends = "mrm2"\nname = "g"\n[controllers.pd]\nstiffness_nm_per_rad = 150.0\n'
                   '[controllers.proposed]\nkp_per_s = 20.0\ninertial_feedforward = 0\n')
@@ -333,7 +333,7 @@ def test_profile_check_prints_every_controllers_gains_in_use(tmp_path):
 
 
 def test_pd_gains_are_what_run_pd_holds_with():
-    from mrm_hil.control import PD_GAIN_DEFAULTS, make_controller, pd_gains
+    from mrm_hil.control.factory import PD_GAIN_DEFAULTS, make_controller, pd_gains
 
     p = load_profile("mrm2").with_overrides(controllers={"pd": {"stiffness_nm_per_rad": 123.0, "damping_nm_s_per_rad": 4.0}})
     hold = make_controller("pd", p)._hold
@@ -353,7 +353,7 @@ def test_profile_check_refuses_what_run_refuses_with_the_same_line(tmp_path):
     assert check[0] == run[0] == 2, (check, run)
     assert check[2] == run[2] and check[2].count("\n") == 1 and check[2].startswith("mrm-hil: error: "), check[2]
     # (run would calibrate the one-joint arm before building the controller: compared with the builder)
-    from mrm_hil.control import make_controller
+    from mrm_hil.control.factory import make_controller
 
     with pytest.raises(ConfigError) as run_says:
         make_controller("proposed", load_profile(one))

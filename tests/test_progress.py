@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import io
 
-from mrm_hil.progress import progress
+from mrm_hil.cli.progress import progress
 
 
 def test_off_a_terminal_nothing_is_said_unless_asked(capsys):

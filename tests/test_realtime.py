@@ -24,12 +24,12 @@ from typer.testing import CliRunner
 from _waits import EVENT_TIMEOUT_S, observed_cli, wait_running
 
 from mrm_hil.cli import app
-from mrm_hil.clock import RealTimeClock, SteppedClock
+from mrm_hil.io.clock import RealTimeClock, SteppedClock
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
-from mrm_hil.runtime import Session, SessionOptions
-from mrm_hil.transport import RawFrame
+from mrm_hil.host.session import Session, SessionOptions
+from mrm_hil.io.transport import RawFrame
 
 MS = 1_000_000
 
@@ -48,7 +48,7 @@ def test_real_time_clock_never_wakes_early():
 
 
 class _FakeTime:
-    """time for mrm_hil.clock: every monotonic_ns() read takes 1 us; sleep(s) takes s plus the
+    """time for mrm_hil.io.clock: every monotonic_ns() read takes 1 us; sleep(s) takes s plus the
     lateness the test sets (a late wake-up, or a stall)."""
 
     def __init__(self):
@@ -71,7 +71,7 @@ def test_real_time_clock_keeps_absolute_deadlines_through_late_wakes_and_a_stall
     2 us of it (the spin absorbs the late sleeps), but for the stalled one and the deadlines it ran
     past, which return at once without sleeping; after the stall the deadlines are the same
     absolute ones (no drift)."""
-    import mrm_hil.clock as clock_module
+    import mrm_hil.io.clock as clock_module
 
     fake = _FakeTime()
     monkeypatch.setattr(clock_module, "time", fake)
@@ -96,7 +96,7 @@ def test_spin_window_of_a_period_never_sleeps_and_yields_the_gil_only_when_asked
     # A window >= the period keeps the CPU busy (no sleep with a positive time); sleep(0), a
     # scheduling point, only with yield_gil (an in-process emulator thread needs the GIL).
     # Deterministic: a fake time (a machine's stall between two statements would skip a sleep).
-    import mrm_hil.clock as clock_module
+    import mrm_hil.io.clock as clock_module
 
     fake = _FakeTime()
     monkeypatch.setattr(clock_module, "time", fake)
@@ -242,8 +242,8 @@ def test_real_time_cycle_records_and_gc_off_in_the_loop(tmp_path):
 
 # ------------------------------------------------------------------ real-time options
 def test_refused_real_time_features_degrade_to_warnings(monkeypatch):
-    from mrm_hil import realtime
-    from mrm_hil.realtime import RealtimeOptions, apply_realtime_options
+    from mrm_hil.io import realtime
+    from mrm_hil.io.realtime import RealtimeOptions, apply_realtime_options
 
     class RefusingLibc:
         def prctl(self, *a):
@@ -268,7 +268,7 @@ def test_refused_real_time_features_degrade_to_warnings(monkeypatch):
 
 
 def test_timer_slack_can_be_read_and_restored():
-    from mrm_hil.realtime import describe_realtime, get_timer_slack_ns, set_timer_slack_ns
+    from mrm_hil.io.realtime import describe_realtime, get_timer_slack_ns, set_timer_slack_ns
 
     before = get_timer_slack_ns()
     if before is None:
@@ -285,7 +285,7 @@ def test_timer_slack_can_be_read_and_restored():
 
 # -------------------------------------------------------------------------- live status
 def test_live_status_cells_and_a_sink_that_never_blocks():
-    from mrm_hil.live import LiveStatus, format_status, print_run_summary
+    from mrm_hil.cli.live import LiveStatus, format_status, print_run_summary
 
     status = {"period_index": 1200, "cycles": 1190, "state": "running", "rate_hz": 1000.0, "wake_lateness_us": 3.25,
               "compute_us": 141.0, "overruns": 10, "force_n": 2.5, "feedback_lost": [0, 1]}

@@ -1,4 +1,4 @@
-"""The generated references (mrm_hil/reference.py): docs/PROFILE.md and docs/CLI.md are what the
+"""The generated references (mrm_hil/cli/reference.py): docs/PROFILE.md and docs/CLI.md are what the
 generator renders now from the models and the typer app, and the generator covers all of them."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import typer.main
 from pydantic import BaseModel
 from typer.testing import CliRunner
 
-from mrm_hil import reference
+from mrm_hil.cli import reference
 from mrm_hil.cli import app
 from mrm_hil.config import Profile
 

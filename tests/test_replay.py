@@ -11,8 +11,8 @@ from typer.testing import CliRunner
 from mrm_hil.cli import app
 from mrm_hil.config import load_profile
 from mrm_hil.log import InlineLogWriter, open_log
-from mrm_hil.replay import EXCLUDED_FIELDS, parse_overrides, replay_log
-from mrm_hil.runtime import Session, SessionOptions
+from mrm_hil.tools.replay import EXCLUDED_FIELDS, parse_overrides, replay_log
+from mrm_hil.host.session import Session, SessionOptions
 
 runner = CliRunner()
 GAIN = "controllers.pd.stiffness_nm_per_rad"

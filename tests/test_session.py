@@ -10,7 +10,7 @@ import pytest
 from mrm_hil.emulator.faults import parse_fault
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
-from mrm_hil.runtime import Session, SessionOptions, SessionState
+from mrm_hil.host.session import Session, SessionOptions, SessionState
 
 
 def run_lockstep(profile, tmp_path, channel, **kw):

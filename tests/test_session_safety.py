@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 from _bus_doubles import FailingTransport
 
-from mrm_hil.control import HoldController
+from mrm_hil.control.factory import HoldController
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator.faults import parse_fault
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
-from mrm_hil.runtime import Session, SessionOptions
-from mrm_hil.transport import Transport
+from mrm_hil.host.session import Session, SessionOptions
+from mrm_hil.io.transport import Transport
 
 AT_S = 0.4  # hostile acts start here (session time), inside the running phase (running from ~0.09 s)
 AT_K = int(AT_S * 1000)
@@ -126,7 +126,7 @@ def test_each_joint_gets_its_own_torque_whatever_its_node_id(mrm2, tmp_path, cha
 
 
 def test_busload_counts_a_command_frame_per_group_the_node_ids_fall_in(mrm2):
-    from mrm_hil.busload import busload_of
+    from mrm_hil.host.busload import busload_of
 
     joints = [{**j.model_dump(mode="json"), "node_id": n} for j, n in zip(mrm2.joints, (3, 6))]
     rows = busload_of(mrm2.with_overrides(joints=joints)).rows
@@ -157,7 +157,7 @@ class _RunawayHold(HoldController):
 ])
 def test_a_stop_that_accelerates_the_arm_escalates_to_brakes_and_torque_off(mrm2, tmp_path, channel, monkeypatch,
                                                                             push_nm, caught_by):
-    import mrm_hil.runtime as runtime
+    import mrm_hil.host.session as runtime
 
     duration_s = 0.5
     run_k0 = {}
@@ -473,7 +473,7 @@ def test_frames_of_a_second_sender_stop_the_session_at_once(mrm2, tmp_path, chan
 def _moving_pd(profile):
     import math
 
-    from mrm_hil.control import JointPdController
+    from mrm_hil.control.factory import JointPdController
 
     q0 = tuple(profile.arm.start_pose_rad)
 

@@ -64,7 +64,7 @@ def _drain(bus) -> None:
 def test_kernel_receive_filters_pass_only_the_profiles_ids(mrm2, peer):
     import can
 
-    from mrm_hil.transport import Transport, host_receive_ids
+    from mrm_hil.io.transport import Transport, host_receive_ids
 
     ids = host_receive_ids(mrm2)
     host = Transport("socketcan", CHANNEL, 1_000_000, time.monotonic_ns, receive_ids=ids)
@@ -86,7 +86,7 @@ def test_kernel_receive_filters_pass_only_the_profiles_ids(mrm2, peer):
 
 
 def test_own_frames_are_not_received_but_others_see_them(peer):
-    from mrm_hil.transport import Transport
+    from mrm_hil.io.transport import Transport
 
     _drain(peer)
     host = Transport("socketcan", CHANNEL, 1_000_000, time.monotonic_ns)
@@ -102,7 +102,7 @@ def test_own_frames_are_not_received_but_others_see_them(peer):
 def test_error_frames_on_the_interface_set_the_bus_state(peer):
     import can
 
-    from mrm_hil.transport import CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_TX_PASSIVE, BusState, Transport
+    from mrm_hil.io.transport import CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_TX_PASSIVE, BusState, Transport
 
     host = Transport("socketcan", CHANNEL, 1_000_000, time.monotonic_ns, receive_ids=[0x101])
     try:
@@ -127,10 +127,10 @@ def test_a_real_time_session_over_socketcan_against_the_emulator(tmp_path):
     """The production path end to end: `mrm-hil emulate` logic on the interface, the runtime on the
     same interface, real time, a short PD session (function only, not timing)."""
     from mrm_hil.config import load_profile
-    from mrm_hil.emulate import EmulateOptions, Emulator
+    from mrm_hil.emulator.process import EmulateOptions, Emulator
     from mrm_hil.log import topics
     from mrm_hil.log.reader import open_log
-    from mrm_hil.runtime import Session, SessionOptions
+    from mrm_hil.host.session import Session, SessionOptions
 
     profile = load_profile("mrm2-vm")
     bus = f"socketcan:{CHANNEL}"

@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from mrm_hil.core.compliance import DriveParams
-from mrm_hil.core.controllers import DISMC, DRC, JointPD, MotorParams, ProposedController, ProposedGains, VelocitySource
-from mrm_hil.core.filters import FilteredDifferentiator
-from mrm_hil.core.intention import IntentionEstimator, IntentionParams
-from mrm_hil.core.kinematics import ArmGeometry
-from mrm_hil.core.stability import (
+from mrm_hil.model.compliance import DriveParams
+from mrm_hil.control.controllers import DISMC, DRC, JointPD, MotorParams, ProposedController, ProposedGains, VelocitySource
+from mrm_hil.control.filters import FilteredDifferentiator
+from mrm_hil.control.intention import IntentionEstimator, IntentionParams
+from mrm_hil.model.kinematics import ArmGeometry
+from mrm_hil.control.stability import (
     JointPlant,
     LinearJointLaw,
     analyse_joint_loop,

@@ -12,7 +12,7 @@ import pytest
 from _waits import free_udp_port, wait_until
 
 from mrm_hil.errors import BusError
-from mrm_hil.transport import (
+from mrm_hil.io.transport import (
     CAN_ERR_BUSOFF,
     CAN_ERR_CNT,
     CAN_ERR_CRTL,
@@ -266,7 +266,7 @@ def test_stamped_message_is_the_message_python_can_builds(channel):
     # _StampedMessage sets can.Message's slots itself (faster): every slot python-can defines must
     # hold what python-can's own constructor puts there, and a plain virtual bus on the channel
     # must receive the frame as any other
-    from mrm_hil.transport import _StampedMessage
+    from mrm_hil.io.transport import _StampedMessage
 
     data = bytes(range(8))
     ours = _StampedMessage(0x123, data, 5, "clock", 6)

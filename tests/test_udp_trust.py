@@ -24,7 +24,7 @@ from _waits import EVENT_TIMEOUT_S
 
 from mrm_hil.config import load_profile
 from mrm_hil.errors import BusError, ConfigError
-from mrm_hil.transport import (
+from mrm_hil.io.transport import (
     UDP_LAN_WARNING,
     LoopbackUdpMulticastBus,
     Transport,
@@ -213,8 +213,8 @@ def test_the_lan_opt_in_opens_python_cans_socket_and_warns(monkeypatch):
 
 
 def test_mrm_hil_emulate_says_the_lan_warning(monkeypatch):
-    from mrm_hil.emulate import EmulateOptions, Emulator
-    from mrm_hil.realtime import RealtimeOptions
+    from mrm_hil.emulator.process import EmulateOptions, Emulator
+    from mrm_hil.io.realtime import RealtimeOptions
 
     monkeypatch.setattr(can, "Bus", _RecordingBus())
     lines: list[str] = []

@@ -1,5 +1,5 @@
 """Encoder wrap in a running session, and the supervisor's verdicts and counters under arbitrary frame
-faults (a property test of mrm_hil/core/safety.py Supervisor against the fault table's rules)."""
+faults (a property test of mrm_hil/host/supervisor.py Supervisor against the fault table's rules)."""
 
 from __future__ import annotations
 
@@ -9,12 +9,12 @@ import numpy as np
 from hypothesis import given, settings, strategies as st
 
 from mrm_hil.config import load_profile
-from mrm_hil.control import JointPdController
-from mrm_hil.core.safety import Supervisor, Verdict
+from mrm_hil.control.factory import JointPdController
+from mrm_hil.host.supervisor import Supervisor, Verdict
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
-from mrm_hil.metrics import sample_times_ns
-from mrm_hil.runtime import Session, SessionOptions
+from mrm_hil.tools.metrics import sample_times_ns
+from mrm_hil.host.session import Session, SessionOptions
 
 LINK_COUNT = 2 * math.pi / 2**19
 

@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 
 from mrm_hil.config import Profile
-from mrm_hil.core import kinematics
-from mrm_hil.core.compliance import DriveParams
-from mrm_hil.model import nominal_geometry
+from mrm_hil.model import kinematics
+from mrm_hil.model.compliance import DriveParams
+from mrm_hil.model.nominal import nominal_geometry
 from mrm_hil.emulator.human import HumanParams, make_human
 from mrm_hil.emulator.plant import Plant, PlantParams
 

@@ -12,7 +12,7 @@ import threading
 from typing import Callable
 
 from mrm_hil.emulator.arm import EmulatedArm
-from mrm_hil.transport import Transport
+from mrm_hil.io.transport import Transport
 
 TruthSink = Callable[[int, tuple], None]
 

@@ -1,0 +1,5 @@
+"""python -m mrm_hil.cli"""
+
+from mrm_hil.cli import main
+
+main()

@@ -1,0 +1,86 @@
+"""What the CLI does before a loop starts, with progress instead of a silent wait: the compiled
+kernels (once per install; mrm_hil/kernels.py says where they are cached) and the torque table
+of the model-based controllers."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+from mrm_hil import kernels
+from mrm_hil.cli.progress import progress
+
+_PREPARED = {"done": False}
+
+
+def prepare() -> float:
+    """Compile every kernel now if the cache is cold; returns the seconds it took (0.0 if warm).
+
+    Once per process; a failure to write the marker only means that the next run compiles again."""
+    if _PREPARED["done"] or kernels.kernels_cached():
+        _PREPARED["done"] = True
+        return 0.0
+    t0 = time.perf_counter()
+    _compile_all()
+    elapsed = time.perf_counter() - t0
+    _PREPARED["done"] = True
+    marker = kernels.marker_path()
+    try:
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.write_text(f"compiled in {elapsed:.1f} s\n")
+    except OSError:
+        pass
+    return elapsed
+
+
+def prepare_kernels() -> None:
+    """prepare(), saying what happens and where the cache lives when it compiles (the CLI)."""
+    if _PREPARED["done"] or kernels.kernels_cached():
+        _PREPARED["done"] = True
+        return
+    where = kernels.kernel_cache_dir() or "numba's default folder"
+    with progress(f"compiling the numba kernels: once per install, about 20 s (cache: {where})",
+                  done="kernels compiled", say_always=True):
+        prepare()
+
+
+def _compile_all() -> None:
+    # Running the code is the one way to compile every kernel with the argument types the
+    # session uses: a 50 ms lock-step PD session of the shipped mrm2 (emulator, host measurement,
+    # CRC, human) without a log, and one RBF axis (its constructor takes a step).
+    from mrm_hil.config import load_profile
+    from mrm_hil.control.intention import RBFAxis
+    from mrm_hil.host.session import Session, SessionOptions
+
+    profile = load_profile("mrm2").with_overrides(bus={"channel": f"mrm-hil-kernels-{os.getpid()}"})
+    Session(profile, SessionOptions(controller="pd", lockstep=True, duration_s=0.05, live_status=False)).run()
+    RBFAxis((0.0, 1.0), 0.5, (1.0, 1.0, 1.0), 1.0)
+
+
+def prepare_session(prof, controller: str, emulated: bool) -> Path | None:
+    """What a session needs before its loop may start, with progress instead of a silent wait:
+    the compiled kernels (once per install) and, for the model-based controllers, the torque
+    table (calibrated here on an emulated arm when there is none, as the session would).
+    Returns the table's path (None for pd)."""
+    if controller != "pd":
+        from mrm_hil.control.paper import check_controller
+
+        check_controller(controller, prof)  # what the session would refuse, before a calibration
+    prepare_kernels()
+    if controller == "pd":
+        return None
+    from mrm_hil.calibration import calibration_path, find_table
+
+    found = find_table(prof)
+    if found is not None:
+        return found
+    from mrm_hil.control import paper
+
+    with progress(f"calibrating {prof.name} (once per plant)", total=1.0, done="calibrated") as update:
+        paper.calibration_step = lambda t, total, what: update(min(t / total, 1.0), f"calibrating {prof.name}: {what}")
+        try:
+            paper.resolve_calibration(prof, required=True, emulated=emulated)
+        finally:
+            paper.calibration_step = None
+    return calibration_path(prof)
