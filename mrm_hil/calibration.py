@@ -37,11 +37,9 @@ package, which may be read-only: the table never goes there).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
-import secrets
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -61,6 +59,17 @@ from mrm_hil.control.controllers import (
     Trajectory,
 )
 from mrm_hil.control.estimator import StiffnessFit, StiffnessIdentifier, TorqueDatabase, TorqueEstimator
+# the table files are the controllers' (control/tables.py); named here too, where users find them
+from mrm_hil.control.tables import (  # noqa: F401
+    calibration_dir,
+    calibration_path,
+    check_table,
+    database_from_bytes,
+    find_table,
+    load_calibration,
+    missing_message,
+    save_calibration,
+)
 from mrm_hil.errors import ConfigError, MrmHilError
 from mrm_hil.model.nominal import nominal_geometry
 
@@ -80,6 +89,8 @@ __all__ = [
     "load_calibration",
     "save_calibration",
     "run_calibration",
+    "ensure_calibration",
+    "auto_calibration_allowed",
 ]
 
 NAN = float("nan")
@@ -102,103 +113,6 @@ class CalibrationStopped(CalibrationError):
 
     def __init__(self, message: str):
         super().__init__(message, exit_code=0)
-
-
-# ============================================================================ paths and files
-
-
-def calibration_dir() -> Path:
-    """$MRM_HIL_CALIBRATION_DIR, else <the user's cache folder>/calibration (~/.cache/mrm-hil/
-    calibration on Linux): the same tables whatever folder a command runs from."""
-    from mrm_hil.kernels import user_cache_dir
-
-    return Path(os.environ.get("MRM_HIL_CALIBRATION_DIR") or user_cache_dir() / "calibration")
-
-
-def calibration_path(profile: Profile) -> Path:
-    """Where the profile's table lives (see the module docstring)."""
-    if profile.calibration_path:
-        try:
-            text = profile.calibration_path.format(name=profile.name, plant_hash=profile.plant_hash)
-        except (KeyError, IndexError, ValueError) as e:
-            raise ConfigError(f"profile {profile.name}: calibration_path: bad placeholder ({e})") from e
-        return Path(text).expanduser()
-    return calibration_dir() / f"{profile.name}-{profile.plant_hash}.npz"
-
-
-def find_table(profile: Profile) -> Path | None:
-    """The profile's table: its default path, else (without an explicit calibration_path) any
-    table of the same plant hash in the calibration directory (e.g. mrm2-vm shares mrm2's plant)."""
-    path = calibration_path(profile)
-    if path.is_file():
-        return path
-    if not profile.calibration_path and path.parent.is_dir():
-        same = sorted(path.parent.glob(f"*-{profile.plant_hash}.npz"))
-        if same:
-            return same[0]
-    return None
-
-
-def missing_message(profile: Profile, path: Path) -> str:
-    others = sorted(p.name for p in path.parent.glob(f"{profile.name}-*.npz")) if path.parent.is_dir() else []
-    hint = f"; {', '.join(others)} in {path.parent} belong to other plant hashes" if others else ""
-    return f"no calibration table for profile {profile.name}: run `mrm-hil calibrate {profile.name}` (expected {path}{hint})"
-
-
-def check_table(profile: Profile, db: TorqueDatabase, what: str) -> None:
-    """Refuse a table of another plant (stale) or another number of joints (ConfigError)."""
-    if db.n != profile.n_joints:
-        raise ConfigError(f"calibration table {what} has {db.n} joints, profile {profile.name} has {profile.n_joints}")
-    if db.profile_hash != profile.plant_hash:
-        raise ConfigError(
-            f"calibration table {what} is stale: recorded for plant hash {db.profile_hash or '(none)'}, "
-            f"profile {profile.name} has {profile.plant_hash}: run `mrm-hil calibrate {profile.name}`"
-        )
-
-
-def database_from_bytes(profile: Profile, data: bytes, what: str) -> TorqueDatabase:
-    try:
-        db = TorqueDatabase.from_bytes(data)
-    except ConfigError as e:
-        raise ConfigError(f"calibration table {what}: {e}") from e
-    check_table(profile, db, what)
-    return db
-
-
-def load_calibration(profile: Profile, path: Path | None = None) -> TorqueDatabase:
-    path = calibration_path(profile) if path is None else Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise ConfigError(missing_message(profile, path)) from None
-    except OSError as e:
-        raise ConfigError(f"calibration table {path}: cannot read ({e.strerror})") from e
-    return database_from_bytes(profile, data, str(path))
-
-
-def save_calibration(db: TorqueDatabase, path: Path) -> Path:
-    """Write atomically: a temporary file of this writer's own in the same folder, renamed over
-    the target. Two processes saving the same table at once (two test workers, two sessions
-    calibrating on a fresh machine) each rename a whole file; a reader sees one or the other,
-    never a mix, and no temporary file is left behind."""
-    path = Path(path)
-    tmp = None
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        # created exclusively under a name no other writer uses, with the mode any new file gets
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-        with os.fdopen(fd, "wb") as f:
-            f.write(db.to_bytes())
-        os.replace(tmp, path)
-        tmp = None
-    except OSError as e:
-        raise ConfigError(f"calibration table {path}: cannot write ({e.strerror})") from e
-    finally:
-        if tmp is not None:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-    return path
 
 
 # ============================================================================ trajectories
@@ -612,6 +526,45 @@ def _segment_text(label: str, holds: int) -> str:
     else:
         text = {"settle": "settling", "sweep": "workspace sweep", "home": "the start pose", "end": "at rest"}.get(target, target)
     return f"moving to {text}" if moving else text
+
+
+def auto_calibration_allowed(profile: Profile, emulated: bool | None) -> bool:
+    """Only an emulated arm is moved without being asked: the session says so (emulated), or, when
+    it does not, the profile's bus is virtual; MRM_HIL_AUTO_CALIBRATE=0 forbids it."""
+    if os.environ.get("MRM_HIL_AUTO_CALIBRATE", "1").strip().lower() in ("0", "no", "false", "off"):
+        return False
+    if emulated is not None:
+        return bool(emulated)
+    return profile.bus.interface == "virtual"
+
+
+def ensure_calibration(
+    profile: Profile,
+    *,
+    emulated: bool | None = None,
+    progress: Callable[[str], None] | None = None,
+    on_step: Callable[[float, float, str], None] | None = None,
+) -> TorqueDatabase:
+    """The profile's torque table: the one found (control/tables.py find_table), else, on an
+    emulated arm (auto_calibration_allowed), a calibration made now and saved at the profile's
+    table path (lock-step, no human, on a private virtual channel); on a real arm a ConfigError
+    naming `mrm-hil calibrate`. What `mrm-hil run` does before a model-based controller starts;
+    a Session never calibrates by itself."""
+    found = find_table(profile)
+    if found is not None:
+        return load_calibration(profile, found)
+    path = calibration_path(profile)
+    if not auto_calibration_allowed(profile, emulated):
+        raise ConfigError(missing_message(profile, path))
+    _announce(progress, f"no calibration table for profile {profile.name} (plant hash {profile.plant_hash}) at {path}: "
+                        "calibrating the emulated arm first (lock-step, no human; `mrm-hil calibrate` does this on its own)")
+    # on a private virtual channel: the channel is not part of the plant hash, and a session's
+    # own bus (--bus) may be one that other processes hear
+    private = profile.with_overrides(bus={"interface": "virtual", "channel": f"{profile.bus.channel}-calibration-{os.getpid()}"})
+    result = run_calibration(private, progress=progress, on_step=on_step)
+    save_calibration(result.database, path)
+    _announce(progress, f"calibration written to {path} ({result.summary_line()})")
+    return result.database
 
 
 def _fit(profile: Profile, plan: CalibrationPlan, traj: PiecewiseTrajectory, rec: _Recorder, wall: float,

@@ -320,7 +320,7 @@ class EmulatorConfig(_Model):
     @field_validator("faults")
     @classmethod
     def _faults_parse(cls, faults: tuple[str, ...]) -> tuple[str, ...]:
-        from mrm_hil.emulator.faults import parse_fault
+        from mrm_hil.fault_specs import parse_fault
 
         for text in faults:
             try:
@@ -487,23 +487,12 @@ class Profile(_Model):
     @model_validator(mode="after")
     def _faults_name_joints(self) -> "Profile":
         # EmulatorConfig parses each spec; which joints exist only the profile knows
-        from mrm_hil.emulator.faults import check_faults, parse_fault
+        from mrm_hil.fault_specs import check_faults, parse_fault
 
         try:
             check_faults(tuple(parse_fault(text) for text in self.emulator.faults), self.n_joints)
         except ConfigError as e:
             raise ValueError(f"emulator.faults: {str(e).replace('--fault ', '')}") from None
-        return self
-
-    @model_validator(mode="after")
-    def _emulated_arm_integrates(self) -> "Profile":
-        # a plant that cannot start (a drive overloaded at rest) or whose sub-steps diverge (NaN
-        # within milliseconds, reported by the session as a bus fault) is the profile's error
-        from mrm_hil.emulator.integrity import profile_plant_problem
-
-        problem = profile_plant_problem(self)
-        if problem:
-            raise ValueError(problem)
         return self
 
     @property

@@ -58,7 +58,7 @@ REFRESH_HINT = "if the change is intended, explain it in the commit and refresh 
 def fresh_calibration(folder: Path | None = None):
     """MRM_HIL_CALIBRATION_DIR set to a fresh folder (a new temporary one, removed afterwards, or
     the empty ``folder`` given) and automatic calibration allowed, for the block: the first
-    proposed session of each profile calibrates the emulated arm there with the code under test.
+    proposed scenario of each profile calibrates the emulated arm there with the code under test.
     The variables are restored afterwards."""
     saved = {k: os.environ.get(k) for k in ("MRM_HIL_CALIBRATION_DIR", "MRM_HIL_AUTO_CALIBRATE")}
     with contextlib.ExitStack() as stack:
@@ -86,7 +86,7 @@ def digest(key: str) -> dict:
     MRM_HIL_CALIBRATION_DIR (:func:`fresh_calibration`): a table from the user's cache would make
     the digest depend on whichever code wrote it."""
     from mrm_hil.config import load_profile
-    from mrm_hil.emulator.faults import parse_fault
+    from mrm_hil.fault_specs import parse_fault
     from mrm_hil.log.reader import open_log
     from mrm_hil.host.session import Session, SessionOptions
 
@@ -96,6 +96,10 @@ def digest(key: str) -> dict:
     with tempfile.TemporaryDirectory(prefix="log-digests-") as tmp:
         path = Path(tmp) / "run.mcap"
         profile = load_profile(name).with_overrides(bus={"channel": CHANNEL})
+        if controller != "pd":  # the table, made in the fresh folder by the code under test
+            from mrm_hil.calibration import ensure_calibration
+
+            ensure_calibration(profile, emulated=True)
         result = Session(profile, SessionOptions(controller=controller, duration_s=DURATION_S, lockstep=True,
                                                  log_path=path, seed=SEED,
                                                  faults=tuple(parse_fault(f) for f in faults))).run()

@@ -448,7 +448,7 @@ _INT_KEYS = ("joint", "count")
 @st.composite
 def bad_fault_specs(draw) -> str:
     from mrm_hil.drivers.mrmcan.codec import FaultCode
-    from mrm_hil.emulator.faults import FaultKind
+    from mrm_hil.fault_specs import FaultKind
 
     kinds = [k.value for k in FaultKind]
     how = draw(st.sampled_from(["kind", "item", "float", "int", "code"]))

@@ -27,7 +27,7 @@ from mrm_hil.control.controllers import DISMC, ControlInput, MotorParams, Propos
 from mrm_hil.control.intention import IntentionReference
 from mrm_hil.model.kinematics import ArmGeometry
 from mrm_hil.host.supervisor import Supervisor, Verdict
-from mrm_hil.emulator.faults import parse_fault
+from mrm_hil.fault_specs import parse_fault
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
 from mrm_hil.tools.metrics import sample_times_ns

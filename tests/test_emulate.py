@@ -30,7 +30,7 @@ from mrm_hil.emulator.process import (
     truth_path_for,
 )
 from mrm_hil.drivers.mrmcan import codec
-from mrm_hil.emulator.faults import parse_fault
+from mrm_hil.fault_specs import parse_fault
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
 from mrm_hil.io.transport import Transport

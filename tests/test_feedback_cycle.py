@@ -15,7 +15,7 @@ import pytest
 from mrm_hil.host import feedback_cycle
 from mrm_hil.host.joint_state import FLOAT_ROW
 from mrm_hil.drivers.mrmcan import codec
-from mrm_hil.emulator.faults import parse_fault
+from mrm_hil.fault_specs import parse_fault
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
 from mrm_hil.host.session import Session, SessionOptions

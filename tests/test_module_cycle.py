@@ -14,7 +14,7 @@ import random
 
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator.arm import EmulatedArm
-from mrm_hil.emulator.faults import parse_fault
+from mrm_hil.fault_specs import parse_fault
 from mrm_hil.emulator.modules import FLOAT_FIELDS, INT_FIELDS
 
 MS = 1_000_000

@@ -12,7 +12,7 @@ import pytest
 from mrm_hil.config import load_profile
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator.arm import EmulatedArm
-from mrm_hil.emulator.faults import parse_fault
+from mrm_hil.fault_specs import parse_fault
 from mrm_hil.emulator.modules import FLOAT_FIELDS, INT_FIELDS
 
 Command = codec.ControlCommand

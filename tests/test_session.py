@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from mrm_hil.emulator.faults import parse_fault
+from mrm_hil.fault_specs import parse_fault
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
 from mrm_hil.host.session import Session, SessionOptions, SessionState

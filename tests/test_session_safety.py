@@ -17,7 +17,7 @@ from _bus_doubles import FailingTransport
 
 from mrm_hil.control.factory import HoldController
 from mrm_hil.drivers.mrmcan import codec
-from mrm_hil.emulator.faults import parse_fault
+from mrm_hil.fault_specs import parse_fault
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log
 from mrm_hil.host.session import Session, SessionOptions

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from mrm_hil import kernels
-from mrm_hil.cli.progress import progress
+from mrm_hil.cli.progress import progress, say
 
 _PREPARED = {"done": False}
 
@@ -61,7 +61,7 @@ def _compile_all() -> None:
 def prepare_session(prof, controller: str, emulated: bool) -> Path | None:
     """What a session needs before its loop may start, with progress instead of a silent wait:
     the compiled kernels (once per install) and, for the model-based controllers, the torque
-    table (calibrated here on an emulated arm when there is none, as the session would).
+    table (calibrated here on an emulated arm when there is none; a Session never calibrates).
     Returns the table's path (None for pd)."""
     if controller != "pd":
         from mrm_hil.control.paper import check_controller
@@ -70,17 +70,13 @@ def prepare_session(prof, controller: str, emulated: bool) -> Path | None:
     prepare_kernels()
     if controller == "pd":
         return None
-    from mrm_hil.calibration import calibration_path, find_table
+    from mrm_hil.calibration import ensure_calibration
+    from mrm_hil.control.tables import calibration_path, find_table
 
     found = find_table(prof)
     if found is not None:
         return found
-    from mrm_hil.control import paper
-
     with progress(f"calibrating {prof.name} (once per plant)", total=1.0, done="calibrated") as update:
-        paper.calibration_step = lambda t, total, what: update(min(t / total, 1.0), f"calibrating {prof.name}: {what}")
-        try:
-            paper.resolve_calibration(prof, required=True, emulated=emulated)
-        finally:
-            paper.calibration_step = None
+        ensure_calibration(prof, emulated=emulated, progress=say,
+                           on_step=lambda t, total, what: update(min(t / total, 1.0), f"calibrating {prof.name}: {what}"))
     return calibration_path(prof)

@@ -38,7 +38,7 @@ def register(app: typer.Typer) -> None:
         until stopped (Ctrl-C / SIGTERM: clean stop, exit 0). `mrm-hil run PROFILE --bus ...` drives it."""
         from mrm_hil.config import load_profile
         from mrm_hil.emulator.process import EmulateOptions, Emulator, describe_result
-        from mrm_hil.emulator.faults import parse_fault
+        from mrm_hil.fault_specs import parse_fault
         from mrm_hil.errors import ConfigError
         from mrm_hil.io.realtime import RealtimeOptions
         from mrm_hil.io.transport import parse_bus_spec

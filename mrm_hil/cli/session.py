@@ -55,7 +55,7 @@ def run(
 ) -> None:
     """Run a session: discover, home, enable, run the controller, controlled stop; log to MCAP."""
     from mrm_hil.config import check_duration, check_seed, load_profile
-    from mrm_hil.emulator.faults import parse_fault
+    from mrm_hil.fault_specs import parse_fault
     from mrm_hil.outputs import output_folder
     from mrm_hil.io.realtime import RealtimeOptions
     from mrm_hil.host.session import Session, SessionOptions
@@ -152,10 +152,13 @@ def profile_check(profile: str = typer.Argument(..., help=PROFILE_HELP)) -> None
     from mrm_hil.host.busload import busload_of, check_busload
     from mrm_hil.config import load_profile
     from mrm_hil.drivers import load_protocol
-    from mrm_hil.control.paper import auto_calibration_allowed
+    from mrm_hil.calibration import auto_calibration_allowed
     from mrm_hil.control.gains import gains_table
 
+    from mrm_hil.emulator.integrity import check_plant
+
     prof = load_profile(profile)  # an unknown protocol, a node id it cannot carry: ConfigError (exit 2)
+    check_plant(prof, profile)  # the emulated arm must integrate (run refuses it when it emulates)
     protocol = load_protocol(prof.bus.protocol)  # a plugin that fails to load: ProtocolError (exit 3), as run
     warning = check_busload(prof)  # above 100 %: refused, as run refuses it
     gains = _check_gains(prof)

@@ -19,12 +19,10 @@ controller of :mod:`mrm_hil.control.controllers` from the profile:
 
 Calibration (``calibration`` argument): a :class:`~mrm_hil.control.estimator.TorqueDatabase` (what
 replay passes: the log's ``calibration.npz``), raw npz bytes, a path, or None. None loads the
-table of the profile from its default path (:func:`mrm_hil.calibration.calibration_path`); when
-there is none, an emulated arm (the runtime's ``emulated``; without it: a virtual profile
-bus) is calibrated automatically (a lock-step run of
-29 s of simulated time, ~5-8 s on a 2-core VM, announced on stderr, table written to that path;
-set MRM_HIL_AUTO_CALIBRATE=0 to refuse instead) and a real one is refused with a ConfigError
-"no calibration table for profile X: run `mrm-hil calibrate X`". A table recorded for another
+table of the profile from its default path (:func:`mrm_hil.control.tables.calibration_path`);
+when there is none, a ConfigError "no calibration table for profile X: run `mrm-hil calibrate X`".
+A controller never calibrates: the caller makes the table first (`mrm-hil run` does, on an
+emulated arm: :func:`mrm_hil.calibration.ensure_calibration`). A table recorded for another
 plant hash is refused (ConfigError, exit 2).
 
 The adapter (:class:`PaperController`) is the object the runtime sees: ``reset``, ``update``
@@ -36,11 +34,8 @@ and its scalars), ``calibration_bytes`` (attached to the log as calibration.npz)
 from __future__ import annotations
 
 import math
-import os
-import sys
 from dataclasses import fields
 from pathlib import Path
-from typing import Callable
 
 from mrm_hil.config import Profile
 from mrm_hil.model import compliance, kinematics
@@ -214,62 +209,26 @@ def _tare(profile: Profile, name: str, emulated: bool | None) -> bool:
 # ------------------------------------------------------------------------------ calibration
 
 
-def _progress_default(message: str) -> None:
-    sys.stderr.write(f"mrm-hil: {message}\n")
-    sys.stderr.flush()
-
-
-#: Where make_paper_controller reports an automatic calibration (stderr by default).
-progress: Callable[[str], None] = _progress_default
-
-#: How far an automatic calibration is, (t_s, total_s, what), or None (the CLI sets a progress bar).
-calibration_step: Callable[[float, float, str], None] | None = None
-
-
-def auto_calibration_allowed(profile: Profile, emulated: bool | None) -> bool:
-    """Only an emulated arm is moved without being asked: the session says so (emulated, from
-    the runtime), or, when it does not, the profile's bus is virtual."""
-    if os.environ.get("MRM_HIL_AUTO_CALIBRATE", "1").strip().lower() in ("0", "no", "false", "off"):
-        return False
-    if emulated is not None:
-        return bool(emulated)
-    return profile.bus.interface == "virtual"
-
-
 def resolve_calibration(profile: Profile, calibration=None, *, required: bool = True,
                         emulated: bool | None = None) -> TorqueDatabase | None:
     """The profile's torque table (see the module docstring); None only if not required and absent."""
-    from mrm_hil import calibration as cal
+    from mrm_hil.control import tables
 
     if calibration is None:
-        path = cal.calibration_path(profile)
-        found = cal.find_table(profile)
+        found = tables.find_table(profile)
         if found is not None:
-            return cal.load_calibration(profile, found)
+            return tables.load_calibration(profile, found)
         if not required:
             return None
-        if not auto_calibration_allowed(profile, emulated):
-            raise ConfigError(cal.missing_message(profile, path))
-        progress(
-            f"no calibration table for profile {profile.name} (plant hash {profile.plant_hash}) at {path}: "
-            "calibrating the emulated arm first (lock-step, no human; `mrm-hil calibrate` does this on its own)"
-        )
-        # on a private virtual channel (the session's own bus may be given by --bus, which this
-        # factory does not see; the channel is not part of the plant hash)
-        private = profile.with_overrides(
-            bus={"interface": "virtual", "channel": f"{profile.bus.channel}-calibration-{os.getpid()}"}
-        )
-        result = cal.run_calibration(private, progress=progress, on_step=calibration_step)
-        cal.save_calibration(result.database, path)
-        progress(f"calibration written to {path} ({result.summary_line()})")
-        return result.database
+        # a session never calibrates by itself: `mrm-hil run` (or ensure_calibration) makes the table first
+        raise ConfigError(tables.missing_message(profile, tables.calibration_path(profile)))
     if isinstance(calibration, TorqueDatabase):
-        cal.check_table(profile, calibration, "given to the session")
+        tables.check_table(profile, calibration, "given to the session")
         return calibration
     if isinstance(calibration, (bytes, bytearray)):
-        return cal.database_from_bytes(profile, bytes(calibration), "given to the session")
+        return tables.database_from_bytes(profile, bytes(calibration), "given to the session")
     if isinstance(calibration, (str, Path)):
-        return cal.load_calibration(profile, Path(calibration))
+        return tables.load_calibration(profile, Path(calibration))
     if hasattr(calibration, "database"):  # a CalibrationResult
         return resolve_calibration(profile, calibration.database, required=required, emulated=emulated)
     raise ConfigError(f"calibration: expected a torque table, npz bytes or a path, got {type(calibration).__name__}")
@@ -517,11 +476,11 @@ def make_paper_controller(name: str, profile: Profile, calibration=None, *, alph
                           emulated: bool | None = None):
     """The runtime controller for proposed / drc / dismc (and pd with the estimator chain).
 
-    emulated: whether the session drives the in-process emulator; False never calibrates
-    automatically, None decides from the profile's bus (virtual: emulated)."""
+    emulated: whether the session drives the in-process emulator (the estimator's tare follows
+    it); None decides from the profile's bus (virtual: emulated)."""
     if name not in PAPER_CONTROLLERS:
         raise ConfigError(f"controller {name!r}: choose one of {', '.join(PAPER_CONTROLLERS)}")
-    check_controller(name, profile)  # before any calibration starts
+    check_controller(name, profile)
     database = resolve_calibration(profile, calibration, required=name != "pd", emulated=emulated)
     core = build_core(name, profile, database)
     if name == "pd":

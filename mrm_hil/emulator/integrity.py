@@ -1,5 +1,7 @@
-"""Whether a profile's emulated arm can be integrated: profile_plant_problem, the check a profile
-passes when it loads (mrm_hil/config.py), with the stiffest drives its deviations allow."""
+"""Whether a profile's emulated arm can be integrated: profile_plant_problem, with the stiffest
+drives its deviations allow. Checked where an emulated arm is built (the session, `mrm-hil
+emulate`, a calibration) and by `mrm-hil profile check`, before anything starts: a real arm's
+profile is not refused for the emulator's sake."""
 
 from __future__ import annotations
 
@@ -8,9 +10,19 @@ import math
 import numpy as np
 
 from mrm_hil.emulator.build import true_plant_params
+from mrm_hil.errors import ConfigError
 from mrm_hil.emulator.plant import IntegrationCheck, integration_check, static_torque_problem
 from mrm_hil.model import kinematics
 from mrm_hil.model.compliance import DriveParams
+
+
+def check_plant(profile, label: str | None = None) -> None:
+    """ConfigError (exit 2) naming the field when the profile's emulated arm cannot be integrated:
+    a plant that cannot start (a drive overloaded at rest) or whose sub-steps diverge (NaN within
+    milliseconds, which the session would report as a bus fault) is the profile's error."""
+    problem = profile_plant_problem(profile)
+    if problem:
+        raise ConfigError(f"profile {label or profile.name}: {problem}")
 
 
 def profile_plant_problem(profile) -> str | None:

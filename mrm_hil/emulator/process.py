@@ -47,7 +47,7 @@ from mrm_hil import __version__
 from mrm_hil.io.clock import RealTimeClock, wall_time_ns
 from mrm_hil.config import Profile
 from mrm_hil.drivers.mrmcan import codec
-from mrm_hil.emulator.faults import FaultKind, FaultSpec, check_faults
+from mrm_hil.fault_specs import FaultKind, FaultSpec, check_faults
 from mrm_hil.errors import LogError, ProtocolError
 from mrm_hil.log import topics
 from mrm_hil.io.realtime import RealtimeOptions, apply_realtime_options

@@ -32,7 +32,7 @@ from mrm_hil.host.joint_state import NO_INT, JointState
 from mrm_hil.host.measurement import EncoderSpec, JointTracker, home_count, signed32
 from mrm_hil.host.supervisor import OK, Decision, StopBounds, Supervisor, Verdict
 from mrm_hil.drivers.mrmcan import codec
-from mrm_hil.emulator.faults import FaultSpec, check_faults
+from mrm_hil.fault_specs import FaultSpec, check_faults
 from mrm_hil.errors import BusError, LogError, ModuleMissingError, MrmHilError, ProtocolError, SafetyStop
 from mrm_hil.log import topics
 from mrm_hil.log.writer import DEFAULT_BATCH_INTERVAL_NS, LogWriter
@@ -141,7 +141,7 @@ class Session:
             self.interface, self.channel = profile.bus.interface, profile.bus.channel
         self._log_channel = f"{self.interface}:{self.channel}"  # /can's channel field
         self.emulate = session_emulates(profile, options)
-        from mrm_hil.emulator.faults import parse_fault
+        from mrm_hil.fault_specs import parse_fault
 
         self.faults = tuple(parse_fault(text) for text in profile.emulator.faults) + tuple(options.faults)
         check_faults(self.faults, self.n)
@@ -316,9 +316,12 @@ class Session:
     def _setup(self) -> None:
         from mrm_hil.host.busload import check_busload
         from mrm_hil.emulator.arm import EmulatedArm
+        from mrm_hil.emulator.integrity import check_plant
         from mrm_hil.emulator.node import EmulatorNode
 
         busload_warning = check_busload(self.profile)  # ConfigError above 100 %: nothing starts
+        if self.emulate:
+            check_plant(self.profile)  # an emulated arm that cannot be integrated: exit 2, before the log exists
 
         self.controller = self._injected_controller or make_controller(
             self.controller_name, self.profile, self.options.calibration,

@@ -414,6 +414,10 @@ def session_benchmark(interface: str, controller: str = "proposed", duration_s: 
     if interface != "virtual":
         rate = () if rate_hz is None else ("--rate", f"{rate_hz:g}")
         emu, _ = _start_emulator(profile_name, bus, duration_s + 30, truth_path, rate)
+    if controller != "pd":
+        from mrm_hil.calibration import ensure_calibration
+
+        ensure_calibration(profile, emulated=True)  # the table first (a session never calibrates)
     TimedSession, has_hook = _timed_session_class()
     log_path = tmpdir / f"session-{interface}.mcap"
     options = SessionOptions(controller=controller, duration_s=duration_s, bus=bus, log_path=log_path, seed=seed,
@@ -506,6 +510,10 @@ def lockstep_speed(profile_name: str, controller: str, duration_s: float = 3.0, 
     from mrm_hil.host.session import Session, SessionOptions
 
     profile = load_profile(profile_name).with_overrides(bus={"channel": f"bench-{profile_name}-{controller}"})
+    if controller != "pd":
+        from mrm_hil.calibration import ensure_calibration
+
+        ensure_calibration(profile, emulated=True)  # the table first (a session never calibrates)
     speedups, per_cycle_us, loop_speedups = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         # one short warm-up run: numba's cache, imports, the writer process's first start

@@ -1,4 +1,5 @@
-"""Fault specifications for the emulator: `--fault KIND[:key=value,...]` and the profile's list.
+"""Fault specifications (the grammar of `--fault KIND[:key=value,...]` and of a profile's emulator.faults list),
+shared by the CLI, the profile and the emulator, which applies them (emulator/arm.py).
 
 Keys: at (s, session time the fault starts), joint (1-based), count (frames or cycles), duration
 (s), rate (frames per second, babble), code (module fault code), size (encoder jump, rad).
