@@ -16,9 +16,10 @@ import tempfile
 from pathlib import Path
 
 from mrm_hil.config import load_profile
+from mrm_hil.control.registry import interaction_names
 from mrm_hil.tools.experiment import run_experiment
 
-CONTROLLERS = ("proposed", "drc", "dismc")
+CONTROLLERS = interaction_names()  # the registry's interaction controllers: proposed, drc, dismc
 #: (column, metric, scale, per joint)
 COLUMNS = (
     ("force RMS, N", "force_rms_n", 1.0, False),

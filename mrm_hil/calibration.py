@@ -346,9 +346,10 @@ def _build_trajectory(profile: Profile, plan: CalibrationPlan):
 
 class _Recorder:
     """Injected controller of the calibration session: JointPD on the trajectory, every running
-    cycle's measurements kept in lists (plain appends) for the offline fit."""
+    cycle's measurements kept in lists (plain appends) for the offline fit. Its log names it
+    (replay refuses it: the registry does not build it)."""
 
-    name = "pd"
+    name = "calibration-sweep"
 
     def __init__(self, profile: Profile, plan: CalibrationPlan, trajectory: PiecewiseTrajectory):
         from mrm_hil.control.paper import PaperController, motor_params, nominal_drives

@@ -4,6 +4,13 @@ A profile is a TOML file (stdlib tomllib, no extra dependency) describing the bu
 rate, every joint module, the arm, the emulator's truth, the human, safety limits and controller
 gains. Unknown keys, NaN/inf and out-of-range values are rejected with a one-line ConfigError that
 names the field.
+
+Controller names (control.controller, the keys of [controllers.NAME]): this module is below the
+controllers in the layers and imports none of them, so it checks only a name's form
+(:func:`controller_name_problem`: a registered name or a MODULE:ATTR path). Whether the controller
+registry knows the name is checked where the profile meets it:
+:func:`mrm_hil.control.registry.load_profile` (the CLI's loader: load_profile here, then the
+registry's check) and the registry's ``build`` (every session that builds its controller).
 """
 
 from __future__ import annotations
@@ -19,7 +26,7 @@ import tomllib
 from enum import Enum
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -129,15 +136,32 @@ class BusConfig(_Model):
         return name
 
 
+#: A registered controller's name (the registry's table, an installed plugin's entry point): lower
+#: case letters, digits, "_" and "-", starting with a letter.
+CONTROLLER_NAME = re.compile(r"[a-z][a-z0-9_-]{0,63}")
+#: A plugin's MODULE:ATTR path given as a controller's name (pkg.mod:MyController).
+CONTROLLER_PATH = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
+
+
+def controller_name_problem(name) -> str | None:
+    """What is wrong with the form of a controller's name, None when it has the form of one
+    (whether the registry knows it is mrm_hil.control.registry's check)."""
+    if not isinstance(name, str) or not (CONTROLLER_NAME.fullmatch(name) or CONTROLLER_PATH.fullmatch(name)):
+        return ("not a controller name: a registered name is 1 to 64 lower-case letters, digits, '_' or '-' "
+                "starting with a letter; a plugin's is MODULE:ATTR")
+    return None
+
+
 class ControlConfig(_Model):
     """The control loop: its rate, the controller a session runs, and how the loop waits."""
 
     rate_hz: Annotated[float, Field(ge=10, le=4000)] = Field(
         1000.0, description="control rate: one TORQUE_CMD and one answer per joint every period (`--rate` overrides it)")
-    controller: Literal["proposed", "drc", "dismc", "pd"] = Field(
-        "proposed", description="controller a session runs unless `--controller` says otherwise: proposed (the "
-        "paper's torque-sensorless pHRI controller), drc, dismc (its baselines), pd (joint PD holding the start pose); "
-        "gains in [controllers.NAME]")
+    controller: str = Field(
+        "proposed", description="controller a session runs unless `--controller` says otherwise: a name the "
+        "controller registry knows (the built-in ones are listed under [controllers.NAME] below), an installed "
+        "plugin's (entry-point group mrm_hil.controllers) or a plugin's MODULE:ATTR; gains in [controllers.NAME]",
+        json_schema_extra={"allowed": "controller registry"})
     duration_s: Annotated[float, Field(gt=0, le=MAX_DURATION_S)] = Field(
         10.0, description="run time of a session after enabling, at most a week (`--duration` overrides it)")
     spin_window_s: Annotated[float, Field(ge=0, le=0.005)] = Field(
@@ -147,6 +171,15 @@ class ControlConfig(_Model):
         0.02, description="a loop blackout (skipped periods or feedback lost from any joint) longer than this makes "
         "the controller continue from the measured state instead of pulling back to where its reference stopped "
         "(Controller.resync); 0: never")
+
+    @field_validator("controller")
+    @classmethod
+    def _controller_named(cls, name: str) -> str:
+        # the form only (see the module docstring): the registry checks that it knows the name
+        problem = controller_name_problem(name)
+        if problem:
+            raise ValueError(problem)
+        return name
 
 
 class Plane(str, Enum):
@@ -447,11 +480,13 @@ class Profile(_Model):
 
     @field_validator("controllers")
     @classmethod
-    def _controllers_known(cls, tables: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
-        known = ControlConfig.model_fields["controller"].annotation.__args__
+    def _controllers_named(cls, tables: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
+        # the form only: whether the registry knows each name is checked where the profile meets
+        # it (mrm_hil.control.registry.check_profile; this module imports no controller)
         for name in tables:
-            if name not in known:
-                raise ValueError(f"{name}: unknown controller (known: {', '.join(known)})")
+            problem = controller_name_problem(name)
+            if problem:
+                raise ValueError(f"{name or repr(name)}: {problem}")
         return tables
 
     @model_validator(mode="after")

@@ -24,7 +24,13 @@ from mrm_hil.control.controllers import ControlInput
 from mrm_hil.control.estimator import TorqueDatabase
 from mrm_hil.emulator.build import true_drives
 from mrm_hil.errors import ConfigError
-from mrm_hil.control.paper import make_paper_controller, resolve_gains
+from mrm_hil.control import paper, registry
+
+
+def resolve_gains(profile, name):
+    """(gains, IntentionParams) of a registered paper controller, as its factory resolves them."""
+    return paper.resolve_gains(profile, name, registry.spec(name).paper_law())
+
 
 runner = CliRunner()
 # one xdist worker for the modules that share tests/_method_support.py's calibrations (cached per process)
@@ -91,7 +97,7 @@ def test_identified_stiffness_within_3_percent_of_the_truth():
     # the identified law is what the estimator gets
     db = res.database
     assert db.drives is not None and len(db.torsion_offset_rad) == 2
-    ctrl = make_paper_controller("proposed", p, db)
+    ctrl = make_controller("proposed", p, db)
     assert ctrl.core.torque_estimator.drives == db.drives
     g = res.info["grid"]
     assert min(g["coverage"]) > 0.85
@@ -290,10 +296,10 @@ def test_gains_come_from_the_profile_and_unknown_keys_are_refused():
     assert "controllers.dismc.k_tau_rad_per_nm_s2" in str(e.value)
 
 
-@pytest.mark.parametrize("name, n", [("proposed", 2), ("drc", 2), ("dismc", 2), ("pd", 2), ("proposed", 3), ("dismc", 3)])
+@pytest.mark.parametrize("name, n", [("proposed", 2), ("drc", 2), ("dismc", 2), ("pd-estimator", 2), ("proposed", 3), ("dismc", 3)])
 def test_log_fields_start_with_the_estimates_and_values_match(name, n):
     p = load_profile("mrm2" if n == 2 else "mrm3")
-    ctrl = make_paper_controller(name, p, ms.gravity_table(p))
+    ctrl = make_controller(name, p, ms.gravity_table(p))
     fields = ctrl.log_fields()
     assert fields[:4] == estimate_fields(n)
     names = [f.name for f in fields]

@@ -17,7 +17,7 @@ import _method_support as ms
 from mrm_hil.model import kinematics
 from mrm_hil.tools.metrics import inspect_log
 from mrm_hil.model.nominal import nominal_geometry
-from mrm_hil.control.paper import make_paper_controller
+from mrm_hil.control.factory import make_controller
 
 SEEDS = (0, 1, 2, 3, 4)
 # one xdist worker for the modules that share tests/_method_support.py's calibrations (cached per process)
@@ -113,7 +113,7 @@ POSE_2 = (-1.65, 1.75)  # inside the calibrated box: hand 4 cm left of and 3 cm 
 def _force_run(monkeypatch, tmp_path, p, table, pose, direction, peak_n=12.0):
     q0 = tuple(p.arm.start_pose_rad)
     ms.use_human(monkeypatch, ms.steady_push_human(p, pose, direction, peak_n))
-    ctrl = make_paper_controller("pd", p, table)
+    ctrl = make_controller("pd-estimator", p, table)  # JointPD with the estimate logged
     if max(abs(a - b) for a, b in zip(pose, q0)) > 1e-9:
         ctrl.core.set_trajectory(ms.move_then_hold(q0, pose))
     log = tmp_path / "force.mcap"
@@ -199,7 +199,8 @@ def test_frozen_intention_yields_to_a_push_above_the_band(monkeypatch, tmp_path,
         p = ms.profile(tag="yield", controllers={"proposed": gains})
         q0 = tuple(p.arm.start_pose_rad)
         ms.use_human(monkeypatch, ms.steady_push_human(p, q0, (1.0, 0.0), 16.0, ramp_hz=0.1))
-        ctrl = make_paper_controller("proposed", p, default_table, alpha_m_per_n_s=0.0)
+        ctrl = make_controller("proposed", p, default_table)
+        ctrl.set_alpha(0.0)
         log = tmp_path / f"yield-{k_tau}.mcap"
         ms.run(p, log, "proposed", duration_s=6.0, injected=ctrl)
         results[k_tau] = ms.Logged(log)

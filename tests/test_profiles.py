@@ -316,7 +316,9 @@ def test_profile_check_prints_every_controllers_gains_in_use(tmp_path):
     data, lines = _check_output(out)
     prof = load_profile(path)
     assert data["controllers"] == {name: gains_table(rows) for name, rows in controller_gains(prof).items()}
-    assert list(data["controllers"]) == ["proposed", "drc", "dismc", "pd"]
+    from mrm_hil.control.registry import builtin_names
+
+    assert list(data["controllers"]) == list(builtin_names())  # every built-in controller, in the registry's order
     assert data["controllers"]["pd"] == {"stiffness_nm_per_rad": 150.0, "damping_nm_s_per_rad": 10.0}
     assert data["controllers"]["proposed"]["kp_per_s"] == 20.0
     assert data["controllers"]["proposed"]["f_safe_n"] == prof.safety.force_safe_n

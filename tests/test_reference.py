@@ -60,7 +60,8 @@ def test_profile_rows_give_type_unit_default_and_range():
     text = reference.profile_markdown()
     assert "| `bitrate_bps` | integer | bit/s | `1000000` | \\>= 10000, \\<= 1000000 |" in text
     assert "| `link_length_m` | array of float | m | required | each \\> 0 |" in text
-    assert '| `controller` | string |  | `"proposed"` | one of "proposed", "drc", "dismc", "pd" |' in text
+    assert ('| `controller` | string |  | `"proposed"` | one of "proposed", "drc", "dismc", "pd", "pd-estimator", a '
+            "plugin's name (entry-point group mrm_hil.controllers) or MODULE:ATTR |") in text
     assert '| `force_reaction` | string |  | `"stop"` | one of "stop", "compliant_hold" |' in text
     assert "| `node_id` | integer |  | required | \\>= 1, \\<= 127 |" in text
     assert "| `f_safe_n` | float | N | `safety.force_safe_n` |" in text

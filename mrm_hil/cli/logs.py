@@ -31,7 +31,9 @@ def register(app: typer.Typer) -> None:
         truth: Optional[Path] = typer.Option(None, "--truth", help="Truth log of a separate emulator process (its /truth)."),
         figure: List[str] = typer.Option([], "--figure", help="Only these standard figures (repeatable): position, tracking_error, torque, force, control_torque, hand_path, timing."),
     ) -> None:
-        """PNG figures of a session: position vs intention, tracking error, torque vs estimate, force
+        """PNG figures of a session, or of chosen fields.
+
+        The figures: position vs intention, tracking error, torque vs estimate, force
         with the safe band, control torque, hand path (equal scale in x and y), loop timing. With
         --topic/--field: numeric field(s) over time. Drawn headless (no display needed)."""
         from mrm_hil.tools.plot import FIGURES, plot_fields, plot_session
@@ -63,6 +65,7 @@ def register(app: typer.Typer) -> None:
         units_row: bool = typer.Option(False, "--units-row/--no-units-row", help="CSV: add a second header row with the units (rad, N*m). Off by default: the column names already carry them (q_rad, tau_cmd_nm), and one header row is what pandas.read_csv and spreadsheets expect."),
     ) -> None:
         """Export a log: /cycle (or --topic) as CSV, /can as a candump log, Vector ASC or BLF.
+
         CSV: one header row (names with their units: q_rad[0], tau_cmd_nm[1], t_ns), then one
         row per record (numbers, bools as 1/0; a text field such as state stays text). An export
         that takes more than a second shows a progress bar on stderr when stderr is a terminal."""
@@ -94,10 +97,13 @@ def register(app: typer.Typer) -> None:
         set_: List[str] = typer.Option([], "--set", help="What-if: override a profile value, KEY.PATH=VALUE (repeatable), e.g. controllers.pd.stiffness_nm_per_rad=300."),
         json_out: bool = typer.Option(False, "--json", help="One JSON object instead of the table."),
     ) -> None:
-        """Feed the logged feedback frames back through the runtime (decoding, supervision, estimator,
+        """Re-run a log's feedback through the host and compare every cycle with the log.
+
+        Feeds the logged feedback frames back through the runtime (decoding, supervision, estimator,
         controller) and compare every recomputed /cycle record and sent frame with the log.
         Exit 0: identical (a lock-step log replays bit for bit); 1: the replay differs (the first
-        differing cycle and field are reported); 2: bad --set; 5: unreadable log."""
+        differing cycle and field are reported); 2: bad --set, or a logged controller the registry
+        cannot rebuild (an injected one, a plugin not importable here); 5: unreadable log."""
         from mrm_hil.cli.prepare import prepare_kernels
         from mrm_hil.tools.replay import render_report, replay_log
 

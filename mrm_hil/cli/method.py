@@ -20,6 +20,7 @@ __all__ = ["register"]
 def register(app: typer.Typer) -> None:
     """Add the calibrate and experiment commands to the mrm-hil typer app."""
     from mrm_hil.cli.app import PROFILE_HELP, handles_errors
+    from mrm_hil.control.registry import interaction_names
 
     @app.command()
     @handles_errors
@@ -34,11 +35,13 @@ def register(app: typer.Typer) -> None:
         log: Optional[Path] = typer.Option(None, "--log", help="Also keep the calibration session's MCAP log here."),
         json_out: bool = typer.Option(False, "--json", help="Print the calibration report as one JSON object."),
     ) -> None:
-        """Calibrate without a human: static holds identify each drive's stiffness (against the
+        """Drive stiffness and the torque table of an arm, from a lock-step sweep without a human.
+
+        Static holds identify each drive's stiffness (against the
         gravity torque), a slow sweep of the handshake workspace records the torque table
         tau_db(q, sgn q_d). Lock-step over the same protocol, homing and emulator as every session."""
         from mrm_hil.calibration import CalibrationStopped, calibration_path, run_calibration, save_calibration
-        from mrm_hil.config import load_profile
+        from mrm_hil.control.registry import load_profile
         from mrm_hil.errors import ConfigError
 
         prof = load_profile(profile)
@@ -81,16 +84,18 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", help="Seed of the human (the same for every controller)."),
         duration: Optional[float] = typer.Option(None, "--duration", "-d", help="Run time per controller in s (default: the profile's)."),
         controller: List[str] = typer.Option(
-            [], "--controller", "-c", help="Only these controllers (repeatable; default proposed, drc, dismc)."
+            [], "--controller", "-c",
+            help=f"Only these controllers (repeatable; default {', '.join(interaction_names())}; any registered name or MODULE:ATTR)."
         ),
         recalibrate: bool = typer.Option(False, "--recalibrate", help="Calibrate again even if a table exists."),
         bus: Optional[str] = typer.Option(None, "--bus", help="INTERFACE[:CHANNEL] of the emulated sessions (default: the profile's)."),
     ) -> None:
-        """The comparison experiment of METHOD.md 7: calibrate if needed, run the same emulated
-        handshake (same seed, same human) in lock-step with each controller, write the table
-        (Markdown and CSV) and the figures (PNG)."""
-        from mrm_hil.config import check_duration, check_seed, load_profile
-        from mrm_hil.errors import ConfigError
+        """The comparison experiment: proposed vs DRC vs DISMC on the same handshake.
+
+        Calibrates if needed, runs the same emulated handshake (same seed, same human) in
+        lock-step with each controller, writes the table (Markdown and CSV) and the figures (PNG)."""
+        from mrm_hil.config import check_duration, check_seed
+        from mrm_hil.control.registry import check, load_profile
         from mrm_hil.tools.experiment import run_experiment
 
         prof = load_profile(profile)
@@ -98,10 +103,9 @@ def register(app: typer.Typer) -> None:
         if duration is not None:
             check_duration(duration, "--duration")
         check_seed(seed, "--seed")
-        names = tuple(controller) or ("proposed", "drc", "dismc")
-        for name in names:
-            if name not in ("proposed", "drc", "dismc", "pd"):
-                raise ConfigError(f"--controller {name!r}: choose proposed, drc, dismc or pd")
+        names = tuple(controller) or interaction_names()
+        for name in names:  # before a calibration that may take a minute: unknown, a table or arm it refuses
+            check(name, prof, f"--controller {name!r}")
         from mrm_hil.cli.prepare import prepare_kernels
         from mrm_hil.cli.progress import progress as progress_bar
 

@@ -1,6 +1,6 @@
 """What the CLI does before a loop starts, with progress instead of a silent wait: the compiled
 kernels (once per install; mrm_hil/kernels.py says where they are cached) and the torque table
-of the model-based controllers."""
+of the controllers that need one (the registry's needs_table)."""
 
 from __future__ import annotations
 
@@ -62,13 +62,12 @@ def prepare_session(prof, controller: str, emulated: bool) -> Path | None:
     """What a session needs before its loop may start, with progress instead of a silent wait:
     the compiled kernels (once per install) and, for the model-based controllers, the torque
     table (calibrated here on an emulated arm when there is none; a Session never calibrates).
-    Returns the table's path (None for pd)."""
-    if controller != "pd":
-        from mrm_hil.control.paper import check_controller
+    Returns the table's path (None for a controller that needs none: pd)."""
+    from mrm_hil.control.registry import check
 
-        check_controller(controller, prof)  # what the session would refuse, before a calibration
+    entry = check(controller, prof)  # what the session would refuse, before a calibration
     prepare_kernels()
-    if controller == "pd":
+    if not entry.needs_table:
         return None
     from mrm_hil.calibration import ensure_calibration
     from mrm_hil.control.tables import calibration_path, find_table

@@ -15,6 +15,7 @@ import typer
 
 def register(app: typer.Typer) -> None:
     from mrm_hil.cli.app import PROFILE_HELP, _fail, handles_errors
+    from mrm_hil.control.registry import help_text
 
     @app.command()
     @handles_errors
@@ -34,8 +35,9 @@ def register(app: typer.Typer) -> None:
         fifo: Optional[int] = typer.Option(None, "--fifo", min=1, max=99, help="SCHED_FIFO priority."),
         json_out: bool = typer.Option(False, "--json", help="Print the end summary as one JSON object on stdout."),
     ) -> None:
-        """Run the emulated modules of PROFILE on a CAN bus as their own process, in real time,
-        until stopped (Ctrl-C / SIGTERM: clean stop, exit 0). `mrm-hil run PROFILE --bus ...` drives it."""
+        """The emulated modules of PROFILE as their own process on a CAN bus, until Ctrl-C.
+
+        They run in real time until stopped (Ctrl-C / SIGTERM: clean stop, exit 0). `mrm-hil run PROFILE --bus ...` drives it."""
         from mrm_hil.config import load_profile
         from mrm_hil.emulator.process import EmulateOptions, Emulator, describe_result
         from mrm_hil.fault_specs import parse_fault
@@ -78,7 +80,7 @@ def register(app: typer.Typer) -> None:
     def bench(
         duration: float = typer.Option(4.0, "--duration", "-d", help="Seconds of each real-time session."),
         buses: str = typer.Option("virtual,udp_multicast", "--buses", help="Comma-separated: virtual, udp_multicast."),
-        controller: str = typer.Option("proposed", "--controller", "-c", help="Controller of the sessions."),
+        controller: str = typer.Option("proposed", "--controller", "-c", help=f"Controller of the sessions: {help_text()}"),
         lockstep_s: float = typer.Option(3.0, "--lockstep-s", help="Simulated seconds of each lock-step run (0: skip)."),
         wake_cycles: int = typer.Option(3000, "--wake-cycles", help="Periods of each wake-lateness method."),
         soak: float = typer.Option(0.0, "--soak", help="Also run a SOAK-second udp_multicast session against an emulator process (e.g. 60)."),
@@ -89,7 +91,9 @@ def register(app: typer.Typer) -> None:
         port: int = typer.Option(47610, "--port", help="First UDP port the benchmark uses (loopback multicast)."),
         out: Optional[Path] = typer.Option(None, "--out", help="Also append the JSON line to this file."),
     ) -> None:
-        """Benchmark the real-time path: wake lateness (sleep-then-spin vs plain sleep), compute
+        """The timing benchmark: one JSON line on stdout, a table on stderr.
+
+        Measures the real-time path: wake lateness (sleep-then-spin vs plain sleep), compute
         per cycle against the bus I/O floor, logging cost, lock-step speed (2 and 3 joints), for
         the virtual and udp_multicast buses; with --soak, a long session against an emulator
         process (records lost, stalls). One JSON line on stdout, a table on stderr."""

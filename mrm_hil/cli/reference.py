@@ -4,7 +4,7 @@
 tests/test_reference.py fails when the committed files differ from what this module renders now.
 Nothing here is written by hand per field or per command: PROFILE.md walks the pydantic models of
 mrm_hil/config.py (every field's type, unit, default, allowed range and description) and the
-controllers' gain tables (mrm_hil/control/paper.py, mrm_hil/control/factory.py); CLI.md walks the click command
+controllers of the registry and their gains (mrm_hil/control/registry.py); CLI.md walks the click command
 tree typer builds from mrm_hil.cli.app (every command, argument and option with its help).
 
 Also here, for `mrm-hil profile check` and PROFILE.md alike: :func:`controller_gains`, the gains
@@ -258,10 +258,19 @@ def _section_table(section: _Section, sections: dict[str, _Section]) -> list[str
         if sub in sections:
             type_text = f"{type_text} {sections[sub].title}"
         extra = field.json_schema_extra if isinstance(field.json_schema_extra, dict) else {}
+        if extra.get("allowed") == "controller registry":  # config cannot list them: it is below control
+            allowed = _registered_controllers()
         unit = extra.get("unit", unit_of(name))
         lines.append(f"| {_code(name)} | {_md(type_text)} | {_md(unit)} | {_default_text(field, annotation)} | "
                      f"{_md(allowed)} | {_md(field.description or '')} |")
     return lines
+
+
+def _registered_controllers() -> str:
+    from mrm_hil.control.registry import ENTRY_POINT_GROUP, builtin_names
+
+    return (f"one of {', '.join(_toml(n) for n in builtin_names())}, a plugin's name (entry-point group "
+            f"{ENTRY_POINT_GROUP}) or MODULE:ATTR")
 
 
 def _doc_of(model) -> str:
@@ -277,10 +286,17 @@ def _gain_sections() -> list[str]:
     base = load_profile("mrm2").model_dump(mode="json")
     base["controllers"] = {}
     profile = _validate(base, "profile mrm2 (no gains)")
+    from mrm_hil.control.registry import spec
+
     lines = []
     for name, gains in controller_gains(profile).items():
+        entry = spec(name)
         parts = sorted({g.part for g in gains}, key=[g.part for g in gains].index)
+        est = entry.estimation
         lines += ["", f"### [controllers.{name}]", "",
+                  _md(entry.description[:1].upper() + entry.description[1:]) + ". "
+                  f"Torque table: {'needed (`run` calibrates an emulated arm first)' if entry.needs_table else 'none'}. "
+                  f"Estimation: {_md(est.text())}{'; reads the force sensor' if est.force_sensor else ''}.", "",
                   f"Goes to: {', '.join(_code(p) for p in parts)}.", "",
                   "| key | type | unit | default | goes to |", "|---|---|---|---|---|"]
         for g in gains:
@@ -359,11 +375,13 @@ def profile_markdown() -> str:
         "",
         "## [controllers.NAME]",
         "",
-        _md(Profile.model_fields["controllers"].description) + ". NAME is a controller of `control.controller`; "
-        "each key below may be set (`run --controller NAME` refuses any other key, and so does `profile check`). "
-        "Their meaning: the gains dataclasses in mrm_hil/control/controllers.py, IntentionParams in "
-        "mrm_hil/control/intention.py, run's pd in mrm_hil/control/factory.py; the defaults are the runtime's (mrm_hil/control/paper.py "
-        "DEFAULT_GAINS, docs/METHOD.md \"Tuning\") over the dataclasses'.",
+        _md(Profile.model_fields["controllers"].description) + ". NAME is a controller the registry knows "
+        "(mrm_hil/control/registry.py, the one table of them: the built-in ones below, an installed plugin's, or a "
+        "plugin's MODULE:ATTR as a quoted key, `[controllers.\"pkg.mod:MyController\"]`, whose keys are the fields "
+        "of its gains model); each key below may be set (`run --controller NAME` refuses any other key, and so does "
+        "`profile check`). Their meaning: the gains dataclasses in mrm_hil/control/controllers.py, IntentionParams in "
+        "mrm_hil/control/intention.py, run's pd in mrm_hil/control/pd.py; the defaults are the runtime's (the laws' "
+        "defaults in mrm_hil/control/paper.py, docs/METHOD.md \"Tuning\") over the dataclasses'.",
     ]
     lines += _gain_sections()
     return "\n".join(lines) + "\n"

@@ -11,13 +11,14 @@ from typing import List, Optional
 import typer
 
 from mrm_hil.cli.app import PROFILE_HELP, _fail, app, handles_errors, profile_app
-from mrm_hil.errors import ConfigError
+from mrm_hil.control.registry import help_text as _controller_help
 
 
 def _default_log_path(profile_name: str, controller: str) -> Path:
     """logs/<profile>-<controller>-<time>.mcap, with -2, -3, ... when a run of the same second
     has it already (a log is never overwritten; an explicit --log that exists is refused)."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
+    controller = controller.replace(":", "-")  # a plugin's MODULE:ATTR
     path = Path("logs") / f"{profile_name}-{controller}-{stamp}.mcap"
     n = 1
     while path.exists():
@@ -30,7 +31,7 @@ def _default_log_path(profile_name: str, controller: str) -> Path:
 @handles_errors
 def run(
     profile: str = typer.Argument(..., help=PROFILE_HELP),
-    controller: Optional[str] = typer.Option(None, "--controller", "-c", help="proposed | drc | dismc | pd"),
+    controller: Optional[str] = typer.Option(None, "--controller", "-c", help=_controller_help()),
     duration: Optional[float] = typer.Option(None, "--duration", "-d", help="Run time in s (after enabling)."),
     rate: Optional[float] = typer.Option(None, "--rate", help="Control rate in Hz (default: the profile's control.rate_hz)."),
     spin_window: Optional[float] = typer.Option(
@@ -54,7 +55,8 @@ def run(
     json_out: bool = typer.Option(False, "--json", help="Print the summary as one JSON object."),
 ) -> None:
     """Run a session: discover, home, enable, run the controller, controlled stop; log to MCAP."""
-    from mrm_hil.config import check_duration, check_seed, load_profile
+    from mrm_hil.config import check_duration, check_seed
+    from mrm_hil.control.registry import load_profile, spec
     from mrm_hil.fault_specs import parse_fault
     from mrm_hil.outputs import output_folder
     from mrm_hil.io.realtime import RealtimeOptions
@@ -65,8 +67,8 @@ def run(
         prof = prof.with_overrides(control={"rate_hz": rate})
     if spin_window is not None:
         prof = prof.with_overrides(control={"spin_window_s": spin_window})
-    if controller is not None and controller not in ("proposed", "drc", "dismc", "pd"):
-        raise ConfigError(f"--controller {controller!r}: choose proposed, drc, dismc or pd")
+    if controller is not None:
+        spec(controller, f"--controller {controller!r}")  # unknown, or a plugin that fails to load: exit 2
     # Session() checks these too; here they come before the log's folder is made
     if duration is not None:
         check_duration(duration, "--duration")
@@ -121,7 +123,7 @@ def inspect(
     json_out: bool = typer.Option(False, "--json", help="One JSON object instead of a table."),
     truth: Optional[Path] = typer.Option(None, "--truth", help="The /truth file of a separate `mrm-hil emulate`."),
 ) -> None:
-    """Summarize a session log: topics, time span, gaps, timing, faults, final state, METHOD.md 7 metrics."""
+    """Summarize a session log: topics, time span, gaps, timing, faults, final state, the method's metrics."""
     from mrm_hil.tools.metrics import inspect_log
 
     report = inspect_log(log, truth)
@@ -150,14 +152,14 @@ def profile_check(profile: str = typer.Argument(..., help=PROFILE_HELP)) -> None
     the controller in use, where each gain comes from, the calibration table, and its hash."""
     from mrm_hil import calibration as cal
     from mrm_hil.host.busload import busload_of, check_busload
-    from mrm_hil.config import load_profile
+    from mrm_hil.control.registry import load_profile, spec
     from mrm_hil.drivers import load_protocol
     from mrm_hil.calibration import auto_calibration_allowed
     from mrm_hil.control.gains import gains_table
 
     from mrm_hil.emulator.integrity import check_plant
 
-    prof = load_profile(profile)  # an unknown protocol, a node id it cannot carry: ConfigError (exit 2)
+    prof = load_profile(profile)  # an unknown protocol or controller, a node id it cannot carry: ConfigError (exit 2)
     check_plant(prof, profile)  # the emulated arm must integrate (run refuses it when it emulates)
     protocol = load_protocol(prof.bus.protocol)  # a plugin that fails to load: ProtocolError (exit 3), as run
     warning = check_busload(prof)  # above 100 %: refused, as run refuses it
@@ -171,7 +173,8 @@ def profile_check(profile: str = typer.Argument(..., help=PROFILE_HELP)) -> None
     typer.echo(f"protocol: {protocol.name} v{getattr(protocol, 'version', '?')}, worst-case bus load {load:.1%}"
                + (f" ({warning})" if warning else ""))
     name = prof.control.controller
-    typer.echo(f"controller in use: {name} (control.controller; `run --controller` overrides it)")
+    entry = spec(name)
+    typer.echo(f"controller in use: {name} (control.controller; `run --controller` overrides it): {entry.description}")
     for controller, rows in gains.items():
         given = [g.key for g in rows if g.source == "profile"]
         follows = [f"{g.key} = {g.source}" for g in rows if g.source not in ("profile", "default")]
@@ -182,11 +185,11 @@ def profile_check(profile: str = typer.Argument(..., help=PROFILE_HELP)) -> None
         typer.echo(f"gains of {controller}: {'; '.join(parts)}")
     path, found = cal.calibration_path(prof), cal.find_table(prof)
     if found is not None:
-        if name != "pd":
+        if entry.needs_table:
             cal.load_calibration(prof, found)  # a table run would refuse (another plant, unreadable)
         state = "exists" if found == path else f"missing; {found}, of the same plant, is used"
-    elif name == "pd":
-        state = "missing (pd needs none)"
+    elif not entry.needs_table:
+        state = f"missing ({name} needs none)"
     elif auto_calibration_allowed(prof, None):
         state = f"missing: the first session on the emulated arm calibrates it (or `mrm-hil calibrate {prof.name}`)"
     else:
@@ -196,14 +199,11 @@ def profile_check(profile: str = typer.Argument(..., help=PROFILE_HELP)) -> None
 
 
 def _check_gains(prof):
-    """Every controller's gains as `run --controller NAME` resolves them (reference.controller_gains),
+    """Every controller's gains as `run --controller NAME` resolves them (registry.controller_gains),
     refusing what run refuses: a bad [controllers.NAME] table, and the controller in use on an
-    arm it cannot drive (make_paper_controller's check)."""
-    from mrm_hil.control.gains import controller_gains
-
-    from mrm_hil.control.paper import check_controller
+    arm it cannot drive (the registry's check)."""
+    from mrm_hil.control.registry import check, controller_gains
 
     gains = controller_gains(prof)  # the ConfigError of run for a table it refuses
-    if prof.control.controller != "pd":
-        check_controller(prof.control.controller, prof)
+    check(prof.control.controller, prof)
     return gains

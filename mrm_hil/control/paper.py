@@ -1,9 +1,11 @@
 """The paper's controllers in the runtime: build them from a profile and adapt them to the session.
 
-``make_paper_controller(name, profile, calibration)`` is what :func:`mrm_hil.control.factory.make_controller`
-calls for "proposed", "drc" and "dismc" (and what anyone may call for "pd" to get the core
-:class:`~mrm_hil.control.controllers.JointPD` with the estimator chain logged). It builds the core
-controller of :mod:`mrm_hil.control.controllers` from the profile:
+The laws are :class:`PaperLaw` objects (the core class, its gains dataclass, the runtime's tuned
+defaults, whether it takes the intention estimator); none of them has a name here: the registry
+(:mod:`mrm_hil.control.registry`) names each one and passes the name in, which is the key of the
+profile's ``[controllers.NAME]`` table and what messages say. ``make_paper_controller(name, law,
+profile, calibration)`` is what the registry's factories call. It builds the core controller of
+:mod:`mrm_hil.control.controllers` from the profile:
 
 * geometry: the nominal model (:func:`mrm_hil.model.nominal.nominal_geometry`);
 * drives: the calibrated drive law stored with the torque table (identified stiffness,
@@ -11,7 +13,7 @@ controller of :mod:`mrm_hil.control.controllers` from the profile:
   the table's torsion offsets (homing error) go to the joint-torque estimator;
 * motors: :class:`~mrm_hil.control.controllers.MotorParams` from the profile's joints (rotor
   inertia, nominal friction, torque limit);
-* gains: ``profile.controllers[name]`` over :data:`DEFAULT_GAINS` over the core's dataclass
+* gains: ``profile.controllers[name]`` over the law's ``defaults`` over the core's dataclass
   defaults. Every numeric field of the gains dataclass (ProposedGains, DRCGains, DISMCGains,
   JointPDGains) and, for the interaction controllers, of IntentionParams may be set by its field
   name (booleans as 0/1); an unknown key is a ConfigError naming ``controllers.NAME.key``.
@@ -34,7 +36,8 @@ and its scalars), ``calibration_bytes`` (attached to the log as calibration.npz)
 from __future__ import annotations
 
 import math
-from dataclasses import fields
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from mrm_hil.config import Profile
@@ -59,8 +62,11 @@ from mrm_hil.log.schema import Field
 from mrm_hil.model.nominal import nominal_drive, nominal_geometry
 
 __all__ = [
-    "PAPER_CONTROLLERS",
-    "DEFAULT_GAINS",
+    "PaperLaw",
+    "PROPOSED_LAW",
+    "DRC_LAW",
+    "DISMC_LAW",
+    "PD_ESTIMATOR_LAW",
     "motor_params",
     "nominal_drives",
     "gain_keys",
@@ -71,10 +77,27 @@ __all__ = [
     "PdEstimatorController",
 ]
 
-PAPER_CONTROLLERS = ("proposed", "drc", "dismc", "pd")
 NAN = float("nan")
 
-GAIN_CLASSES = {"proposed": ProposedGains, "drc": DRCGains, "dismc": DISMCGains, "pd": JointPDGains}
+
+@dataclass(frozen=True)
+class PaperLaw:
+    """One of the method's laws as the runtime builds it (the registry gives it its name).
+
+    core: the core controller class; gains: its gains dataclass (every numeric field settable);
+    defaults: the runtime's gains where they differ from the dataclass's; intention: it takes
+    IntentionParams (the interaction controllers: their keys are settable too); estimator_chain:
+    a JointPD with the proposed force estimate logged (:class:`PdEstimatorController`);
+    min_joints: the fewest joints it drives.
+    """
+
+    core: type
+    gains: type
+    defaults: Mapping[str, float] = field(default_factory=dict)
+    intention: bool = True
+    estimator_chain: bool = False
+    min_joints: int = 2
+
 
 #: The runtime's gains where they differ from the core dataclass defaults: the result of the same
 #: tuning for each interaction controller (docs/METHOD.md, "Tuning"; docs/EXPERIMENT.md): a 3 x 3
@@ -83,15 +106,17 @@ GAIN_CLASSES = {"proposed": ProposedGains, "drc": DRCGains, "dismc": DISMCGains,
 #: joint-loop gain margin >= 1.5 and phase margin >= 30 deg (one period delay, +-10 % stiffness).
 #: The reference-velocity friction feed-forward (friction_reference_weight, the same for all
 #: three) was added after the grid, and k_tau (proposed only) sized for the yield, not tuned.
-DEFAULT_GAINS: dict[str, dict[str, float]] = {
+PROPOSED_LAW = PaperLaw(
+    ProposedController, ProposedGains,
     # k_tau sized for the yield (METHOD.md 5): an excess push decays at about
     # (k_tau/kp) J J^T G_H ~ 1 1/s at the start pose (G_H = 300 N/m), with the intention frozen
-    "proposed": {"kp_per_s": 25.0, "k_lin_nm_s_per_rad": 0.4, "k_tau_rad_per_nm_s2": 1.0,
-                 "friction_reference_weight": 1.0},
-    "drc": {"kp_per_s": 25.0, "k_lin_nm_s_per_rad": 0.45, "friction_reference_weight": 1.0},
-    "dismc": {"kp_per_s": 25.0, "ki_per_s2": 156.25, "k_lin_nm_s_per_rad": 0.4, "friction_reference_weight": 1.0},
-    "pd": {},
-}
+    {"kp_per_s": 25.0, "k_lin_nm_s_per_rad": 0.4, "k_tau_rad_per_nm_s2": 1.0, "friction_reference_weight": 1.0},
+)
+DRC_LAW = PaperLaw(DRC, DRCGains, {"kp_per_s": 25.0, "k_lin_nm_s_per_rad": 0.45, "friction_reference_weight": 1.0})
+DISMC_LAW = PaperLaw(DISMC, DISMCGains, {"kp_per_s": 25.0, "ki_per_s2": 156.25, "k_lin_nm_s_per_rad": 0.4,
+                                         "friction_reference_weight": 1.0})
+#: The core JointPD (kp/kd, gravity and inertia feed-forward) with the proposed estimate logged
+PD_ESTIMATOR_LAW = PaperLaw(JointPD, JointPDGains, {}, intention=False, estimator_chain=True, min_joints=1)
 
 # ------------------------------------------------------------------------------ profile -> core
 
@@ -132,12 +157,12 @@ def _settable(cls) -> dict[str, type]:
 ADAPTER_DEFAULTS: dict[str, float | None] = {"estimator_tare": None}
 
 
-def gain_keys(name: str) -> dict[str, str]:
+def gain_keys(law: PaperLaw) -> dict[str, str]:
     """Keys a profile's [controllers.NAME] table may set -> where they go ("gains" / "intention" /
     "adapter")."""
     keys = {k: "adapter" for k in ADAPTER_DEFAULTS}
-    keys.update({k: "gains" for k in _settable(GAIN_CLASSES[name])})
-    if name != "pd":
+    keys.update({k: "gains" for k in _settable(law.gains)})
+    if law.intention:
         for k in _settable(IntentionParams):
             keys.setdefault(k, "intention")
     return keys
@@ -158,13 +183,12 @@ def _convert(profile: Profile, name: str, key: str, kind: type, value: float):
     return float(value)
 
 
-def resolve_gains(profile: Profile, name: str):
-    """(gains dataclass, IntentionParams or None) from the profile's table over the defaults."""
-    if name not in GAIN_CLASSES:
-        raise ConfigError(f"controller {name!r}: choose one of {', '.join(PAPER_CONTROLLERS)}")
-    cls = GAIN_CLASSES[name]
-    keys = gain_keys(name)
-    given = dict(DEFAULT_GAINS.get(name, {}))
+def resolve_gains(profile: Profile, name: str, law: PaperLaw):
+    """(gains dataclass, IntentionParams or None) from the profile's [controllers.NAME] table over
+    the law's defaults."""
+    cls = law.gains
+    keys = gain_keys(law)
+    given = dict(law.defaults)
     table = profile.controllers.get(name, {})
     unknown = sorted(set(table) - set(keys))
     if unknown:
@@ -186,7 +210,7 @@ def resolve_gains(profile: Profile, name: str):
         gains_kw["f_safe_n"] = profile.safety.force_safe_n
     try:
         gains = cls(**gains_kw)
-        intention = IntentionParams(**intent_kw) if name != "pd" else None
+        intention = IntentionParams(**intent_kw) if law.intention else None
     except (ValueError, TypeError) as e:
         raise ConfigError(f"profile {profile.name}: controllers.{name}: {e}") from e
     return gains, intention
@@ -292,11 +316,12 @@ def estimate_fields(n: int) -> list[Field]:
 class PaperController:
     """Adapter between a core controller and the runtime (see the module docstring)."""
 
-    def __init__(self, core, database: TorqueDatabase | None = None, tare: bool = False):
+    def __init__(self, core, database: TorqueDatabase | None = None, tare: bool = False, name: str | None = None):
         self.core = core
         self.tare = tare
         self.tare_offsets_rad = None
-        self.name = core.name
+        # the registry's name when it built the adapter; code that builds one itself says so
+        self.name = name or f"injected:{type(self).__name__}({type(core).__name__})"
         self.n = core.n
         self.task_dim = 3 if self.n == 3 else 2
         self.database = database
@@ -405,8 +430,9 @@ class PdEstimatorController(PaperController):
     """
 
     def __init__(self, core: JointPD, database: TorqueDatabase | None = None, supervise_force: bool = True,
-                 force_cutoff_hz: float = DEFAULT_FORCE_CUTOFF_HZ, dt_s: float = 1e-3, tare: bool = True):
-        super().__init__(core, database, tare)
+                 force_cutoff_hz: float = DEFAULT_FORCE_CUTOFF_HZ, dt_s: float = 1e-3, tare: bool = True,
+                 name: str | None = None):
+        super().__init__(core, database, tare, name)
         self.geometry = core.geometry
         self._invdyn = InverseDynamics(core.geometry)
         self._filter = LowPassVector(self.task_dim, force_cutoff_hz, dt_s)
@@ -440,53 +466,49 @@ class PdEstimatorController(PaperController):
 # ------------------------------------------------------------------------------ factory
 
 
-def build_core(name: str, profile: Profile, database: TorqueDatabase | None, gains=None, intention=None):
-    """The core controller of `name` for the profile (drives from the table if it carries them)."""
-    g, i = resolve_gains(profile, name)
+def build_core(name: str, law: PaperLaw, profile: Profile, database: TorqueDatabase | None, gains=None,
+               intention=None):
+    """The core controller of the law for the profile (drives from the table if it carries them);
+    gains and intention: instead of those of the profile's [controllers.NAME] table."""
+    g, i = resolve_gains(profile, name, law)
     gains = g if gains is None else gains
     intention = i if intention is None else intention
     geom = nominal_geometry(profile)
     drives = drives_for(profile, database)
     motors = motor_params(profile)
     dt = profile.period_ns * 1e-9
-    if name == "proposed":
-        core = ProposedController(geom, drives, motors, gains, intention, database, dt)
-    elif name == "drc":
-        core = DRC(geom, drives, motors, gains, intention, database, dt)
-    elif name == "dismc":
-        core = DISMC(geom, drives, motors, gains, intention, database, dt)
-    elif name == "pd":
-        core = JointPD(geom, drives, motors, gains)
+    if law.intention:
+        core = law.core(geom, drives, motors, gains, intention, database, dt)
     else:
-        raise ConfigError(f"controller {name!r}: choose one of {', '.join(PAPER_CONTROLLERS)}")
+        core = law.core(geom, drives, motors, gains)
     if database is not None and database.torsion_offset_rad is not None:
         core.torque_estimator.set_offsets(database.torsion_offset_rad)
     return core
 
 
-def check_controller(name: str, profile: Profile) -> None:
+def check_controller(name: str, law: PaperLaw, profile: Profile) -> None:
     """What make_paper_controller refuses before anything runs (ConfigError): an arm it cannot
     drive, a bad [controllers.NAME] table. `run` and `profile check` ask it before calibrating."""
-    if profile.n_joints < 2 and name != "pd":
+    if profile.n_joints < law.min_joints:
         raise ConfigError(f"controller {name}: needs 2 or 3 joints, profile {profile.name} has {profile.n_joints}")
-    resolve_gains(profile, name)
+    resolve_gains(profile, name, law)
 
 
-def make_paper_controller(name: str, profile: Profile, calibration=None, *, alpha_m_per_n_s: float | None = None,
-                          emulated: bool | None = None):
-    """The runtime controller for proposed / drc / dismc (and pd with the estimator chain).
+def make_paper_controller(name: str, law: PaperLaw, profile: Profile, calibration=None, *,
+                          alpha_m_per_n_s: float | None = None, emulated: bool | None = None,
+                          needs_table: bool = True):
+    """The runtime controller of the law, named `name` (the registry's name: its log says it).
 
     emulated: whether the session drives the in-process emulator (the estimator's tare follows
-    it); None decides from the profile's bus (virtual: emulated)."""
-    if name not in PAPER_CONTROLLERS:
-        raise ConfigError(f"controller {name!r}: choose one of {', '.join(PAPER_CONTROLLERS)}")
-    check_controller(name, profile)
-    database = resolve_calibration(profile, calibration, required=name != "pd", emulated=emulated)
-    core = build_core(name, profile, database)
-    if name == "pd":
-        return PdEstimatorController(core, database, dt_s=profile.period_ns * 1e-9, tare=_tare(profile, name, emulated))
-    adapter = PaperController(core, database, tare=_tare(profile, name, emulated))
+    it); None decides from the profile's bus (virtual: emulated). needs_table: a missing table is
+    an error (else the estimate falls back on the gravity model)."""
+    check_controller(name, law, profile)
+    database = resolve_calibration(profile, calibration, required=needs_table, emulated=emulated)
+    core = build_core(name, law, profile, database)
+    tare = _tare(profile, name, emulated)
+    if law.estimator_chain:
+        return PdEstimatorController(core, database, dt_s=profile.period_ns * 1e-9, tare=tare, name=name)
+    adapter = PaperController(core, database, tare=tare, name=name)
     if alpha_m_per_n_s is not None:
         adapter.set_alpha(alpha_m_per_n_s)
     return adapter
-

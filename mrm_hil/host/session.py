@@ -327,6 +327,10 @@ class Session:
             self.controller_name, self.profile, self.options.calibration,
             emulated=self.emulate if self.options.arm_emulated is None else self.options.arm_emulated,
         )
+        if self._injected_controller is not None:  # the log names what ran: its name, else injected:<class>
+            from mrm_hil.control.registry import injected_name
+
+            self.controller_name = injected_name(self._injected_controller)
         receive_ids = host_receive_ids(self.profile)
         self._open_log()
         if self._injected_transport is not None:

@@ -414,7 +414,7 @@ def session_benchmark(interface: str, controller: str = "proposed", duration_s: 
     if interface != "virtual":
         rate = () if rate_hz is None else ("--rate", f"{rate_hz:g}")
         emu, _ = _start_emulator(profile_name, bus, duration_s + 30, truth_path, rate)
-    if controller != "pd":
+    if _needs_table(controller):
         from mrm_hil.calibration import ensure_calibration
 
         ensure_calibration(profile, emulated=True)  # the table first (a session never calibrates)
@@ -503,6 +503,12 @@ def following_metrics(log_path: Path, truth_path: Path) -> dict:
 
 
 # ============================================================================ lock-step
+def _needs_table(controller: str) -> bool:
+    from mrm_hil.control.registry import spec
+
+    return spec(controller).needs_table
+
+
 def lockstep_speed(profile_name: str, controller: str, duration_s: float = 3.0, repeats: int = 3, log: bool = True,
                    zero_copy: bool = True) -> dict:
     """A full lock-step session (emulator physics, bus, estimator/controller, MCAP log) against
@@ -510,7 +516,7 @@ def lockstep_speed(profile_name: str, controller: str, duration_s: float = 3.0, 
     from mrm_hil.host.session import Session, SessionOptions
 
     profile = load_profile(profile_name).with_overrides(bus={"channel": f"bench-{profile_name}-{controller}"})
-    if controller != "pd":
+    if _needs_table(controller):
         from mrm_hil.calibration import ensure_calibration
 
         ensure_calibration(profile, emulated=True)  # the table first (a session never calibrates)
@@ -587,15 +593,14 @@ def check_options(duration_s, buses, controller, lockstep_s, wake_cycles, soak_s
     failure in the report and the others go on: a bad option would otherwise end as an error
     entry after minutes of the rest)."""
     from mrm_hil.config import MAX_DURATION_S, check_duration
-    from mrm_hil.control.factory import CONTROLLERS
+    from mrm_hil.control.registry import spec
     from mrm_hil.errors import ConfigError
 
     bad = [b for b in buses if b not in ("virtual", "udp_multicast")]
     if bad or not buses:
         raise ConfigError(f"--buses {','.join(buses)!r}: give virtual, udp_multicast or both, comma-separated")
     for option, name in (("--controller", controller), ("--soak-controller", soak_controller or controller)):
-        if name not in CONTROLLERS:
-            raise ConfigError(f"{option} {name!r}: choose {', '.join(CONTROLLERS)}")
+        spec(name, f"{option} {name!r}")  # a name the registry knows (a plugin's: it loads)
     check_duration(duration_s, "--duration")
     for option, value in (("--lockstep-s", lockstep_s), ("--soak", soak_s)):  # 0: that part is skipped
         if value != 0:

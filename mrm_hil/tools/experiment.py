@@ -37,10 +37,30 @@ from mrm_hil.config import Profile
 from mrm_hil.errors import LogError
 from mrm_hil.tools.metrics import sample_times_ns
 
-__all__ = ["ExperimentResult", "run_experiment", "comparison_rows", "write_figures", "LABELS"]
+__all__ = ["ExperimentResult", "run_experiment", "comparison_rows", "write_figures", "label_of", "color_of"]
 
-LABELS = {"proposed": "proposed (sensorless)", "drc": "DRC (F/T sensor)", "dismc": "DISMC (F/T sensor)", "pd": "joint PD"}
-COLORS = {"proposed": "#d62728", "drc": "#1f77b4", "dismc": "#2ca02c", "pd": "#7f7f7f"}
+#: Colours of the runs, in the registry's order of the controllers (a plugin's: the next free one).
+PALETTE = ("#d62728", "#1f77b4", "#2ca02c", "#7f7f7f", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
+
+
+def label_of(name: str) -> str:
+    """The controller's label in tables and figures (the registry's)."""
+    from mrm_hil.control.registry import spec
+
+    return spec(name).title
+
+
+def color_of(name: str) -> str:
+    from mrm_hil.control.registry import names
+
+    known = names()
+    return PALETTE[(known.index(name) if name in known else len(known)) % len(PALETTE)]
+
+
+def _default_controllers() -> tuple[str, ...]:
+    from mrm_hil.control.registry import interaction_names
+
+    return interaction_names()
 TRUTH_COLOR = "#222222"
 DPI = 90
 
@@ -137,7 +157,7 @@ def markdown_table(rows: list[dict], force_safe_n: float = 7.5) -> str:
         tr = _fmt_joints(_joint_values(r, "tracking_rms_mrad"), digits=2)
         tm = _fmt_joints(_joint_values(r, "tracking_max_mrad"), digits=2)
         lines.append(
-            f"| {LABELS.get(r['controller'], r['controller'])} | {tr} ; max {tm} | "
+            f"| {label_of(r['controller'])} | {tr} ; max {tm} | "
             f"{_num(r.get('intention_rms_mm'), 1)} / {_num(r.get('intention_max_mm'), 1)} | "
             f"{_fmt_joints(_joint_values(r, 'torque_est_rms_nm'), digits=3)} | "
             f"{_fmt_joints(_joint_values(r, 'torque_est_max_nm'), digits=2)} | "
@@ -172,7 +192,7 @@ def run_experiment(
     *,
     seed: int = 0,
     duration_s: float | None = None,
-    controllers: Sequence[str] = ("proposed", "drc", "dismc"),
+    controllers: Sequence[str] | None = None,
     recalibrate: bool = False,
     calibration=None,
     progress: Callable[[str], None] | None = None,
@@ -188,6 +208,7 @@ def run_experiment(
     from mrm_hil.host.session import Session, SessionOptions
 
     say = progress or (lambda m: None)
+    controllers = tuple(controllers) if controllers is not None else _default_controllers()
     out_dir = Path(out_dir)
     output_folder(out_dir / "logs", f"the experiment's results to {out_dir}")
     # logs are never overwritten: a second experiment into the same folder is refused before
@@ -267,7 +288,7 @@ def run_experiment(
                              allow_nan=False))
     result.files += [md, csv_path, js]
     st = out_dir / "stability.md"
-    st.write_text(stability_markdown(profile, db, [c for c in controllers if c != "pd"] or ["proposed"]) + "\n")
+    st.write_text(stability_markdown(profile, db, _analysed(controllers) or _default_controllers()[:1]) + "\n")
     result.files.append(st)
     # 4. figures
     if figures:
@@ -438,7 +459,7 @@ def write_figures(profile: Profile, logs: dict[str, Path], out: Path, seed: int 
     for i in range(n):
         a = ax[i][0]
         a.plot(ref.t, ref.tr("tau_f_nm")[:, i], color=TRUTH_COLOR, lw=1.2, label="true tau_f")
-        a.plot(ref.t, ref.c("tau_f_hat_nm")[:, i], color=COLORS[ref.name], lw=0.8, ls="--",
+        a.plot(ref.t, ref.c("tau_f_hat_nm")[:, i], color=color_of(ref.name), lw=0.8, ls="--",
                label=f"tau_f_hat ({ref.name})")
         _finish(a, f"{jn[i]}: N·m")
         b = ax[i][1]
@@ -446,7 +467,7 @@ def write_figures(profile: Profile, logs: dict[str, Path], out: Path, seed: int 
         for r in runs:
             e = r.c("tau_f_hat_nm")[:, i] - r.tr("tau_f_nm")[:, i]
             rms = float(np.sqrt(np.nanmean(e[r.window] ** 2)))
-            traces.append((r.t, e, COLORS.get(r.name), f"{r.name}: RMS {rms:.3f} N·m"))
+            traces.append((r.t, e, color_of(r.name), f"{r.name}: RMS {rms:.3f} N·m"))
         _fast_traces(b, traces)
         b.axhline(0.0, color="k", lw=0.5, zorder=2)
         _finish(b, f"{jn[i]}: error, N·m")
@@ -471,7 +492,7 @@ def write_figures(profile: Profile, logs: dict[str, Path], out: Path, seed: int 
         lo, hi = max(0, k0 - 250), min(len(ref.t), k0 + 250)
         tt = ref.t[lo:hi]
         a.plot(tt, ref.tr("tau_f_nm")[lo:hi, i], color=TRUTH_COLOR, lw=1.3, label="true tau_f")
-        a.plot(tt, ref.c("tau_f_hat_nm")[lo:hi, i], color=COLORS[ref.name], lw=1.0, ls="--", label="tau_f_hat")
+        a.plot(tt, ref.c("tau_f_hat_nm")[lo:hi, i], color=color_of(ref.name), lw=1.0, ls="--", label="tau_f_hat")
         for j, k in enumerate(k for k in revs if lo <= k < hi):
             a.axvline(ref.t[k], color="#9467bd", lw=0.8, alpha=0.7, label="motor reversal" if j == 0 else None)
         a2 = a.twinx()
@@ -498,13 +519,13 @@ def write_figures(profile: Profile, logs: dict[str, Path], out: Path, seed: int 
         for row, k, lab in ((0, 1, "y"), (1, 0, "x")):
             a = ax[row][c]
             a.plot(r.t, zt[:, k] * 1e3, color=TRUTH_COLOR, lw=1.2, label=f"z_Hd {lab} (true)")
-            a.plot(r.t, zh[:, k] * 1e3, color=COLORS.get(r.name), lw=0.9, ls="--", label=f"z_Hd_hat {lab}")
+            a.plot(r.t, zh[:, k] * 1e3, color=color_of(r.name), lw=0.9, ls="--", label=f"z_Hd_hat {lab}")
             a.plot(r.t, z[:, k] * 1e3, color="#999999", lw=0.7, label=f"hand {lab}")
             _finish(a, f"{lab}, mm", t_label if row == 1 else None)
-        _title(ax[0][c], f"{LABELS.get(r.name, r.name)}: |z_Hd_hat - z_Hd| RMS {rms:.1f} mm")
+        _title(ax[0][c], f"{label_of(r.name)}: |z_Hd_hat - z_Hd| RMS {rms:.1f} mm")
         a = ax[2][c]
         a.plot(zt[:, 0] * 1e3, zt[:, 1] * 1e3, color=TRUTH_COLOR, lw=1.0, label="intention z_Hd")
-        a.plot(z[:, 0] * 1e3, z[:, 1] * 1e3, color=COLORS.get(r.name), lw=0.6, alpha=0.8, label="hand z")
+        a.plot(z[:, 0] * 1e3, z[:, 1] * 1e3, color=color_of(r.name), lw=0.6, alpha=0.8, label="hand z")
         set_equal_window(a, window)
         _finish(a, "y, mm", "x, mm", legend=False)
         a.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7, frameon=False,
@@ -519,14 +540,14 @@ def write_figures(profile: Profile, logs: dict[str, Path], out: Path, seed: int 
         for i in range(n):
             a = ax[2 * i][c]
             a.plot(r.t, q[:, i], color=TRUTH_COLOR, lw=1.0, label="q")
-            a.plot(r.t, qh[:, i], color=COLORS.get(r.name), lw=0.8, ls="--", label="q_hat")
+            a.plot(r.t, qh[:, i], color=color_of(r.name), lw=0.8, ls="--", label="q_hat")
             _finish(a, f"{jn[i]}, rad")
             e = (q[:, i] - qh[:, i]) * 1e3
             rms = float(np.sqrt(np.nanmean(e[r.window] ** 2)))
             b = ax[2 * i + 1][c]
-            b.plot(r.t, e, color=COLORS.get(r.name), lw=0.6, label=f"e_q RMS {rms:.2f} mrad")
+            b.plot(r.t, e, color=color_of(r.name), lw=0.6, label=f"e_q RMS {rms:.2f} mrad")
             _finish(b, f"{jn[i]} e_q, mrad")
-        _title(ax[0][c], LABELS.get(r.name, r.name))
+        _title(ax[0][c], label_of(r.name))
         ax[-1][c].set_xlabel(t_label)
     files.append(_save(fig, out / "tracking.png", f"Joint tracking q vs q_hat and error e_q - {sub}"))
 
@@ -537,16 +558,16 @@ def write_figures(profile: Profile, logs: dict[str, Path], out: Path, seed: int 
         u = r.c("tau_cmd_nm")
         for i in range(n):
             a = ax[2 * i][c]
-            a.plot(r.t, u[:, i] * 1e3, color=COLORS.get(r.name), lw=0.6)
+            a.plot(r.t, u[:, i] * 1e3, color=color_of(r.name), lw=0.6)
             _finish(a, f"{jn[i]} u, mN·m", legend=False)
             mid = len(r.t) // 2
             lo, hi = mid, min(len(r.t), mid + 300)
             b = ax[2 * i + 1][c]
             du = np.mean(np.abs(np.diff(u[r.window, i]))) * 1e3
-            b.plot(r.t[lo:hi], u[lo:hi, i] * 1e3, color=COLORS.get(r.name), lw=0.8, marker=".", ms=1.5,
+            b.plot(r.t[lo:hi], u[lo:hi, i] * 1e3, color=color_of(r.name), lw=0.8, marker=".", ms=1.5,
                    label=f"0.3 s zoom; chattering {du:.2f} mN·m/cycle")
             _finish(b, "zoom, mN·m")
-        _title(ax[0][c], f"{LABELS.get(r.name, r.name)} (limit ±{1e3 * lim[0]:.0f} mN·m)")
+        _title(ax[0][c], f"{label_of(r.name)} (limit ±{1e3 * lim[0]:.0f} mN·m)")
         ax[-1][c].set_xlabel(t_label)
     files.append(_save(fig, out / "control_torque.png", f"Motor torque command (motor side) - {sub}"))
 
@@ -558,11 +579,11 @@ def write_figures(profile: Profile, logs: dict[str, Path], out: Path, seed: int 
         fe = np.linalg.norm(r.c("f_ext_hat_n")[:, :2], axis=1)
         a.axhspan(0, f_safe, color="#d8ecd8", zorder=0, label=f"safe band |f| <= {f_safe:g} N")
         a.plot(r.t, fh, color=TRUTH_COLOR, lw=1.0, label="|f_h| true", zorder=3)
-        src = "sensor" if r.name in ("drc", "dismc") else "estimate"
-        a.plot(r.t, fe, color=COLORS.get(r.name), lw=0.7, alpha=0.8, label=f"|f_ext| used ({src})", zorder=2)
+        src = "sensor" if _reads_sensor(r.name) else "estimate"
+        a.plot(r.t, fe, color=color_of(r.name), lw=0.7, alpha=0.8, label=f"|f_ext| used ({src})", zorder=2)
         above = float(np.mean(fh[r.window] > f_safe)) * 100
         _finish(a, "N" if c == 0 else None, t_label)
-        _title(a, f"{LABELS.get(r.name, r.name)}: peak {np.max(fh[r.window]):.2f} N, {above:.2f} % above")
+        _title(a, f"{label_of(r.name)}: peak {np.max(fh[r.window]):.2f} N, {above:.2f} % above")
     files.append(_save(fig, out / "force.png", f"Interaction force and the safe band - {sub}"))
     return files
 
@@ -579,7 +600,26 @@ def stability_poses(profile: Profile, database=None) -> list[tuple[float, ...]]:
     return [q0, tuple(lo), tuple(hi)]
 
 
-def stability_markdown(profile: Profile, database, controllers: Sequence[str] = ("proposed", "drc", "dismc")) -> str:
+def _reads_sensor(name: str) -> bool:
+    from mrm_hil.control.registry import spec
+
+    return spec(name).estimation.force_sensor
+
+
+def _analysed(controllers: Sequence[str]) -> list[str]:
+    """The controllers whose joint loops and intention loop stability_markdown analyses: the
+    method's interaction laws (the registry's entries with a law that takes the intention)."""
+    from mrm_hil.control.registry import spec
+
+    out = []
+    for name in controllers:
+        law = spec(name).paper_law()
+        if law is not None and law.intention:
+            out.append(name)
+    return out
+
+
+def stability_markdown(profile: Profile, database, controllers: Sequence[str] | None = None) -> str:
     """Joint-loop eigenvalue analysis of each controller's linear part (mrm_hil.control.stability):
     the linearized joint (rotor, drive spring with structural damping, link, gravity stiffness)
     sampled at the profile's period with the protocol's one period of transport delay, the
@@ -588,7 +628,16 @@ def stability_markdown(profile: Profile, database, controllers: Sequence[str] = 
 
     from mrm_hil.control.controllers import VelocitySource
     from mrm_hil.control.stability import intention_loop_margins, stability_report
+    from mrm_hil.control.controllers import ProposedGains
     from mrm_hil.control.paper import build_core, resolve_gains
+    from mrm_hil.control.registry import spec
+
+    controllers = _analysed(controllers if controllers is not None else _default_controllers())
+    if not controllers:
+        from mrm_hil.errors import ConfigError
+
+        raise ConfigError("stability analysis: none of these controllers is one of the method's interaction laws")
+    laws = {name: spec(name).paper_law() for name in controllers}
 
     dt = profile.period_ns * 1e-9
     poses = stability_poses(profile, database)
@@ -606,12 +655,12 @@ def stability_markdown(profile: Profile, database, controllers: Sequence[str] = 
     variants = []
     for name in controllers:
         variants.append((name, name, None))
-        if name == "proposed":
-            g, _ = resolve_gains(profile, name)
+        if laws[name].gains is ProposedGains:  # the proposed law's variants
+            g, _ = resolve_gains(profile, name, laws[name])
             variants.append((name, "proposed, paper's link-side velocity in s", replace(g, velocity_source=VelocitySource.LINK)))
             variants.append((name, "proposed, kappa = 1 (tau_f_hat feed-forward only)", replace(g, kappa=1.0)))
     for name, label, gains in variants:
-        core = build_core(name, profile, database, gains=gains)
+        core = build_core(name, laws[name], profile, database, gains=gains)
         rep = stability_report(core, poses, stiffness_factors=(0.9, 1.0, 1.1), delay_periods=(1,), dt_s=dt,
                                margins=True, structural_damping_nms_per_rad=damping, link_viscous_nms_per_rad=link_b)
         gm = min(a.gain_margin_upper for a in rep.nominal)
@@ -622,7 +671,7 @@ def stability_markdown(profile: Profile, database, controllers: Sequence[str] = 
         )
     # intention loop (the same estimator for every controller)
     name = controllers[0]
-    core = build_core(name, profile, database)
+    core = build_core(name, laws[name], profile, database)
     est = core.reference.estimator
     ip = core.intention_params
     a_eff = est.effective_admittance()

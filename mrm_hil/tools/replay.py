@@ -27,7 +27,9 @@ would the arm have done".
 
 Errors: LogError for a log that cannot be replayed (unreadable, no /cycle or /can, a stored
 profile or calibration this version cannot read, a field list that differs from what the
-runtime records now); ConfigError for a bad override.
+runtime records now); ConfigError for a bad override and for a logged controller the registry
+cannot build (mrm_hil/control/registry.py: an injected one, an unknown name, a plugin that is
+not importable here); a MODULE:ATTR plugin is imported again (from sys.path).
 """
 
 from __future__ import annotations
@@ -546,6 +548,11 @@ def replay_log(path: str | Path, overrides: Sequence[str] = ()) -> ReplayReport:
     if changes:
         profile = profile.with_overrides(**changes)
     name = meta.get("controller") or profile.control.controller
+    from mrm_hil.control.registry import spec
+
+    # the registry rebuilds the logged controller (a plugin's MODULE:ATTR imported again); an
+    # injected one (calibration's recorder, a test's) or an unknown name: one line, exit 2
+    spec(name, f"{log.path}: cannot replay controller {name!r}")
     try:
         duration_s = float(meta["duration_s"])
         seed = int(meta.get("seed", "0"))
