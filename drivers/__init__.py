@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from importlib.metadata import entry_points
 from typing import Any
 
+import mrm_hil.plugins as plugins  # the one rule for finding a plug-in by name
 from mrm_hil.errors import ProtocolError
 
 ENTRY_POINT_GROUP = "mrm_hil.protocols"
@@ -12,7 +12,7 @@ ENTRY_POINT_GROUP = "mrm_hil.protocols"
 
 def available_protocols() -> list[str]:
     """Names registered in the entry-point group, sorted."""
-    return sorted({ep.name for ep in entry_points(group=ENTRY_POINT_GROUP)})
+    return plugins.names(ENTRY_POINT_GROUP)
 
 
 def load_protocol(name: str) -> Any:
@@ -23,16 +23,13 @@ def load_protocol(name: str) -> Any:
     that fails to import (the original error is chained, never swallowed), and for two
     different plugins registered under one name.
     """
-    matches = entry_points(group=ENTRY_POINT_GROUP).select(name=name)
-    # The same distribution can appear twice (e.g. an editable install plus stale metadata);
-    # the same target is harmless, two different targets are ambiguous.
-    targets = sorted({ep.value for ep in matches})
-    if not targets:
+    try:
+        entry_point = plugins.find_entry_point(ENTRY_POINT_GROUP, name)
+    except plugins.AmbiguousEntryPoint as e:
+        raise ProtocolError(f"protocol {name!r} is registered more than once: {', '.join(e.targets)}") from None
+    if entry_point is None:
         known = ", ".join(available_protocols()) or "none"
         raise ProtocolError(f"unknown protocol {name!r}; known protocols: {known}")
-    if len(targets) > 1:
-        raise ProtocolError(f"protocol {name!r} is registered more than once: {', '.join(targets)}")
-    entry_point = next(ep for ep in matches if ep.value == targets[0])
     try:
         protocol = entry_point.load()
     except Exception as e:

@@ -31,6 +31,25 @@ def compiled_kernels():
     prepare()
 
 
+@pytest.fixture(scope="session", autouse=True)
+def shipped_tables(compiled_kernels):
+    """The torque tables of the shipped plants (mrm2, whose plant mrm2-vm shares, and mrm3) in the
+    calibration folder before any test: a Session never calibrates by itself, and a fresh machine
+    has none. Made by the code under test, once: the xdist workers take turns under a file lock,
+    so the second finds the first's tables."""
+    import fcntl
+
+    from mrm_hil.calibration import ensure_calibration
+    from mrm_hil.control.tables import calibration_dir
+
+    folder = calibration_dir()
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / ".tests.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        for name in ("mrm2", "mrm3"):
+            ensure_calibration(load_profile(name), emulated=True)
+
+
 @pytest.fixture
 def mrm2():
     return load_profile("mrm2")

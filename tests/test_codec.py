@@ -855,10 +855,11 @@ def test_plugin_import_error_is_chained(monkeypatch):
     import importlib.metadata as metadata
 
     import mrm_hil.drivers as drivers
+    import mrm_hil.plugins as plugins
 
     broken = metadata.EntryPoint(name="broken", value="mrm_hil_no_such_module:PROTOCOL",
                                  group=drivers.ENTRY_POINT_GROUP)
-    monkeypatch.setattr(drivers, "entry_points",
+    monkeypatch.setattr(plugins, "entry_points",
                         lambda group: metadata.EntryPoints([broken]))
     with pytest.raises(ProtocolError, match="broken.*failed to load") as info:
         load_protocol("broken")

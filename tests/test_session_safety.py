@@ -108,6 +108,9 @@ def _at(k0, action):
 def test_each_joint_gets_its_own_torque_whatever_its_node_id(mrm2, tmp_path, channel, node_ids):
     joints = [{**j.model_dump(mode="json"), "node_id": n} for j, n in zip(mrm2.joints, node_ids)]
     profile = mrm2.with_overrides(bus={"channel": channel}, joints=joints)
+    from mrm_hil.calibration import ensure_calibration
+
+    ensure_calibration(profile, emulated=True)  # node ids are part of the plant hash: a table of its own
     session, result, path = _run(profile, tmp_path, controller="proposed", duration_s=1.5)
     assert result.exit_code == 0 and "duration" in result.reason, result.reason
     log = _assert_end_record(path, result)

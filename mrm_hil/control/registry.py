@@ -45,9 +45,9 @@ from __future__ import annotations
 import dataclasses
 import importlib
 from dataclasses import dataclass
-from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, Any, Callable, Protocol, Sequence, runtime_checkable
 
+from mrm_hil import plugins
 from mrm_hil.errors import ConfigError, MrmHilError
 
 if TYPE_CHECKING:  # the laws are imported where they are used: listing names (a CLI's help) loads none
@@ -328,7 +328,7 @@ def builtin_names() -> tuple[str, ...]:
 
 def plugin_names() -> tuple[str, ...]:
     """Names registered in the entry-point group (not loaded), built-in names left out, sorted."""
-    return tuple(sorted({ep.name for ep in entry_points(group=ENTRY_POINT_GROUP)} - set(_BY_NAME)))
+    return tuple(name for name in plugins.names(ENTRY_POINT_GROUP) if name not in _BY_NAME)
 
 
 def names() -> tuple[str, ...]:
@@ -393,13 +393,12 @@ def _from_path(name: str, where: str) -> ControllerSpec:
 
 
 def _from_entry_point(name: str, where: str) -> ControllerSpec:
-    matches = entry_points(group=ENTRY_POINT_GROUP).select(name=name)
-    targets = sorted({ep.value for ep in matches})
-    if not targets:
+    try:
+        entry_point = plugins.find_entry_point(ENTRY_POINT_GROUP, name)
+    except plugins.AmbiguousEntryPoint as e:
+        raise ConfigError(f"{where}: registered more than once in {ENTRY_POINT_GROUP}: {', '.join(e.targets)}") from None
+    if entry_point is None:
         raise ConfigError(f"{where}: unknown controller ({_known()})")
-    if len(targets) > 1:
-        raise ConfigError(f"{where}: registered more than once in {ENTRY_POINT_GROUP}: {', '.join(targets)}")
-    entry_point = next(ep for ep in matches if ep.value == targets[0])
     try:
         obj = entry_point.load()
     except Exception as e:
