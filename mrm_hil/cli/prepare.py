@@ -14,12 +14,18 @@ from mrm_hil.cli.progress import progress, say
 _PREPARED = {"done": False}
 
 
+def _warm() -> bool:
+    """The kernels are compiled in this process or cached from an earlier one (then: no more checks)."""
+    if not _PREPARED["done"] and kernels.kernels_cached():
+        _PREPARED["done"] = True
+    return _PREPARED["done"]
+
+
 def prepare() -> float:
     """Compile every kernel now if the cache is cold; returns the seconds it took (0.0 if warm).
 
     Once per process; a failure to write the marker only means that the next run compiles again."""
-    if _PREPARED["done"] or kernels.kernels_cached():
-        _PREPARED["done"] = True
+    if _warm():
         return 0.0
     t0 = time.perf_counter()
     _compile_all()
@@ -36,8 +42,7 @@ def prepare() -> float:
 
 def prepare_kernels() -> None:
     """prepare(), saying what happens and where the cache lives when it compiles (the CLI)."""
-    if _PREPARED["done"] or kernels.kernels_cached():
-        _PREPARED["done"] = True
+    if _warm():
         return
     where = kernels.kernel_cache_dir() or "numba's default folder"
     with progress(f"compiling the numba kernels: once per install, about 20 s (cache: {where})",

@@ -28,7 +28,6 @@ from mrm_hil.compiled_crc import CRC_TABLE, crc_registers
 from mrm_hil.config import Profile
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator import cycle
-from mrm_hil.emulator.integrity import check_plant
 from mrm_hil.emulator.build import build_human, build_plant
 from mrm_hil.fault_specs import FaultKind, FaultSpec
 from mrm_hil.emulator.modules import Module, ModuleArrays
@@ -66,7 +65,6 @@ class EmulatedArm:
         rng = np.random.default_rng([seed, 0xE1])
         human_on = profile.human.present if human is None else human
         self.human = build_human(profile, seed) if human_on else None
-        check_plant(profile)  # a plant whose sub-steps diverge is the profile's error (exit 2), not a bus fault
         self.plant = build_plant(profile, self.human)
         self._substep_ns = int(round(profile.emulator.substep_s * 1e9))
         # the modules' firmware checks its limits this often, in whole sub-steps (at 1 kHz: a period)

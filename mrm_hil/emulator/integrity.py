@@ -1,6 +1,6 @@
 """Whether a profile's emulated arm can be integrated: profile_plant_problem, with the stiffest
-drives its deviations allow. Checked where an emulated arm is built (the session, `mrm-hil
-emulate`, a calibration) and by `mrm-hil profile check`, before anything starts: a real arm's
+drives its deviations allow. Checked once where an emulated arm is built (the session before its
+log exists, so a calibration too; `mrm-hil emulate`) and by `mrm-hil profile check`, before anything starts: a real arm's
 profile is not refused for the emulator's sake."""
 
 from __future__ import annotations

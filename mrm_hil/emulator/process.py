@@ -327,8 +327,10 @@ class Emulator:
 
     def _setup(self) -> None:
         from mrm_hil.emulator.arm import EmulatedArm
+        from mrm_hil.emulator.integrity import check_plant
 
         opts = self.options
+        check_plant(self.profile)  # a plant whose sub-steps diverge is the profile's error (exit 2), not a bus fault
         self.arm = EmulatedArm(self.profile, opts.seed, opts.faults, human=opts.human)
         # faults count from the host session's start: none is live before a host appears
         self.arm.faults = ()
