@@ -30,6 +30,7 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from mrm_hil.protocol.registry import DEFAULT_PROTOCOL
 from mrm_hil.errors import ConfigError, ProtocolError
 
 PositiveFloat = Annotated[float, Field(gt=0)]
@@ -64,14 +65,10 @@ def check_seed(value, option: str) -> int:
     return seed
 
 
-#: Node ids a profile may give (joints and the force sensor): those of the protocol mrmcan
-#: (drivers/mrmcan/codec.py MIN_NODE..MAX_NODE). Its per-node frames are base + node with bases
-#: 0x80 apart (FEEDBACK 0x100, FT_FEEDBACK 0x180, CONTROL 0x200, CONTROL_ACK 0x280, STATUS 0x300)
-#: and TORQUE_CMD 0x080 + (node - 1) // 4, so node 0x80 would be the next base's first id. A joint
-#: sends FEEDBACK, CONTROL_ACK and STATUS, the force sensor only FT_FEEDBACK: no id of a joint can
-#: equal an id of the sensor, whatever their two node numbers (tests/test_profiles.py checks
-#: every pair), so a joint and the sensor may share a node number. What a protocol refuses
-#: beyond this range (e.g. its schedule's limits) is checked at load time by the protocol itself
+#: Node ids a profile may give (joints and the force sensor): 1..127, the node ids of CAN
+#: protocols with 7-bit node numbers in their ids (CANopen, the reference protocol). What a
+#: protocol refuses within this range (its schedule's limits, a node id it cannot carry, a joint
+#: and the sensor on one number) is checked at load time by the protocol itself
 #: (Profile._protocol_takes_the_nodes).
 NODE_ID_MIN = 1
 NODE_ID_MAX = 0x7F
@@ -80,14 +77,14 @@ NODE_ID_MAX = 0x7F
 @functools.cache
 def _installed_protocols() -> tuple[str, ...]:
     # one scan of the entry points per process (~6 ms each): profiles are validated often
-    from mrm_hil.drivers import available_protocols
+    from mrm_hil.protocol.registry import available_protocols
 
     return tuple(available_protocols())
 
 
 @functools.cache
 def _protocol(name: str):
-    from mrm_hil.drivers import load_protocol
+    from mrm_hil.protocol.registry import load_protocol
 
     return load_protocol(name)
 
@@ -104,7 +101,7 @@ class BusConfig(_Model):
                          "unless it ends in \"@lan\", which opens the bus to every host on the LAN")
     bitrate_bps: Annotated[int, Field(ge=10_000, le=1_000_000)] = Field(
         1_000_000, description="bus bit rate; sets the worst-case bus load (`mrm-hil busload`: refused above 100 %)")
-    protocol: str = Field("mrmcan", description="joint-module protocol: the name of an installed protocol (the "
+    protocol: str = Field(DEFAULT_PROTOCOL, description="joint-module protocol: the name of an installed protocol (the "
                           "entry-point group mrm_hil.protocols; mrmcan ships with mrm-hil); an unknown name is refused "
                           "when the profile is loaded")
     receive_window_s: Annotated[float, Field(gt=0, le=0.01)] = Field(
@@ -131,7 +128,12 @@ class BusConfig(_Model):
         # `run` would fail opening it (exit 3) after the profile passed `profile check`: a name
         # nobody installed is the profile's mistake, refused with it (exit 2)
         known = _installed_protocols()
-        if name not in known:
+        if ":" in name:  # MODULE:ATTR, a protocol not packaged (yet): it must load
+            try:
+                _protocol(name)
+            except ProtocolError as e:
+                raise ValueError(str(e)) from None
+        elif name not in known:
             raise ValueError(f"unknown protocol {name!r}; installed protocols: {', '.join(known) or 'none'}")
         return name
 

@@ -11,8 +11,8 @@ import math
 from dataclasses import dataclass, field
 from enum import Enum
 
-from mrm_hil.drivers.mrmcan.codec import FaultCode
 from mrm_hil.errors import ConfigError
+from mrm_hil.protocol.types import DriveFault as FaultCode
 
 
 class FaultKind(str, Enum):
@@ -31,7 +31,7 @@ class FaultKind(str, Enum):
 
 
 _KEYS = {"at": float, "joint": int, "count": int, "duration": float, "rate": float, "code": int, "size": float}
-# what a module can report (STATUS.fault_code), NONE being no fault
+# what a module can report (the project's drive fault codes), NONE being no fault
 _INJECTABLE_CODES = tuple(c for c in FaultCode if c is not FaultCode.NONE)
 
 

@@ -22,6 +22,7 @@ warm; a warm cache costs nothing here (the kernels load lazily as before).
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import os
 import sys
 from pathlib import Path
@@ -29,14 +30,17 @@ from pathlib import Path
 #: Environment variable numba reads for its cache folder (numba.core.config).
 NUMBA_CACHE_ENV = "NUMBA_CACHE_DIR"
 
-#: Modules holding @njit(cache=True) kernels, relative to the package (their sources key the marker).
+#: Modules holding @njit(cache=True) kernels (their sources key the marker), with the compiled
+#: parts of the shipped protocol driver.
 KERNEL_MODULES = (
-    "compiled_crc.py",
-    "host/feedback_cycle.py",
-    "control/intention.py",
-    "emulator/cycle.py",
-    "emulator/human.py",
-    "emulator/plant.py",
+    "mrm_hil.host.feedback_cycle",
+    "mrm_hil.control.intention",
+    "mrm_hil.emulator.cycle",
+    "mrm_hil.emulator.human",
+    "mrm_hil.emulator.plant",
+    "mrm_hil.drivers.mrmcan.compiled_crc",
+    "mrm_hil.drivers.mrmcan.host_compiled",
+    "mrm_hil.drivers.mrmcan.module_compiled",
 )
 
 
@@ -64,9 +68,9 @@ def _sources_key() -> str:
     import numba
 
     digest = hashlib.sha256(f"{numba.__version__} {sys.version_info[:3]}".encode())
-    package = Path(__file__).resolve().parent
     for name in KERNEL_MODULES:
-        digest.update((package / name).read_bytes())
+        spec = importlib.util.find_spec(name)  # the source file, without importing (numba) the module
+        digest.update(Path(spec.origin).read_bytes())
     return digest.hexdigest()[:16]
 
 

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mrm_hil.drivers import available_protocols, load_protocol
+from mrm_hil.protocol.registry import available_protocols, load_protocol
 from mrm_hil.drivers import mrmcan
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.drivers.mrmcan.codec import (
@@ -854,8 +854,8 @@ def test_unknown_protocol_lists_the_known_ones():
 def test_plugin_import_error_is_chained(monkeypatch):
     import importlib.metadata as metadata
 
-    import mrm_hil.drivers as drivers
     import mrm_hil.plugins as plugins
+    import mrm_hil.protocol.registry as drivers
 
     broken = metadata.EntryPoint(name="broken", value="mrm_hil_no_such_module:PROTOCOL",
                                  group=drivers.ENTRY_POINT_GROUP)

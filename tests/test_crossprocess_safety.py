@@ -139,7 +139,7 @@ def test_a_host_listens_for_the_frames_only_a_host_sends(name):
     (TORQUE_CMD, CONTROL, HOST_HEARTBEAT), so a second host's frame reaches it; the modules do
     not listen to one another's answers."""
     from mrm_hil.config import load_profile
-    from mrm_hil.io.transport import host_receive_ids, module_receive_ids
+    from mrm_hil.drivers.mrmcan.host import host_receive_ids, module_receive_ids
 
     profile = load_profile(name)
     host, modules = host_receive_ids(profile), module_receive_ids(profile)

@@ -119,7 +119,8 @@ class _Captured:
             if session.k == 600 and not hasattr(self, "frames"):
                 js = session.joint_state
                 self.frames = list(frames)
-                self.args = (session.k, session._prev_k, session._cmd_counter, session._t_cmd_ns, session.period_ns)
+                self.args = (session.k, session._prev_k, session.period_ns)
+                self.command = (session.link.command_counter, session._t_cmd_ns)
                 self.ints, self.floats, self.glob = js.ints.copy(), js.floats.copy(), session._glob.copy()
             return step(frames)
 
@@ -128,14 +129,20 @@ class _Captured:
         assert session.state.value == "stopped" and self.frames
 
     def run(self, frames, constants=None):
-        """The compiled step on copies of the captured state: (result, ints, floats)."""
+        """The compiled steps (the protocol's decoder, then the host's measurement) on copies of
+        the captured state: (result, ints, floats)."""
         c = constants or self.session._feedback_constants
-        rows = np.zeros((feedback_cycle.FRAME_ROWS, 4), np.int64)
-        for r, f in enumerate(frames):
-            rows[r] = (f.arbitration_id, int.from_bytes(f.data[:7], "little"), f.data[7], f.timestamp_ns)
+        link = self.session.link
+        counter_now, (link.command_counter, t_cmd_ns) = link.command_counter, self.command
+        samples, force = np.zeros((len(c.ints[0]), 4), np.int64), np.zeros(2)
+        try:
+            fresh = link.steady_decode(frames, t_cmd_ns, samples, force)
+        finally:
+            link.command_counter = counter_now
         ints, floats, glob = self.ints.copy(), self.floats.copy(), self.glob.copy()
-        result = feedback_cycle.steady_feedback(rows, len(frames), *self.args, ints, floats, glob, np.zeros(2),
-                                                c.ints, c.floats, c.scalars, c.joint_of_id, c.sensor, c.crc_table)
+        if fresh < 0:
+            return feedback_cycle.FALL_BACK, ints, floats
+        result = feedback_cycle.steady_measurement(samples, *self.args, ints, floats, glob, c.ints, c.floats, c.scalars)
         if result != feedback_cycle.DONE:
             assert (ints == self.ints).all() and np.array_equal(floats, self.floats, equal_nan=True), "changed on fall-back"
         return result, ints, floats

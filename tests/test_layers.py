@@ -1,7 +1,7 @@
 """The layers of mrm_hil hold: `lint-imports` checks pyproject.toml's import-linter contracts (no
 module imports a layer above its own, no import cycle between sibling modules at any level), and
-the protocol drivers import nothing of mrm_hil but its errors and the plug-in finder (they are
-codecs: the ground)."""
+the protocol drivers import nothing of mrm_hil but its errors, the plug-in finder and the protocol
+interface they implement (nothing of the host, the emulator or the profile)."""
 
 from __future__ import annotations
 
@@ -30,6 +30,6 @@ def test_drivers_import_only_the_ground_of_mrm_hil():
             elif isinstance(node, ast.Import):
                 names = [a.name for a in node.names]
             for name in names:
-                if name.startswith("mrm_hil") and not name.startswith(("mrm_hil.errors", "mrm_hil.plugins", "mrm_hil.drivers")):
+                if name.startswith("mrm_hil") and not name.startswith(("mrm_hil.errors", "mrm_hil.plugins", "mrm_hil.protocol", "mrm_hil.drivers")):
                     wrong.append(f"{path.relative_to(ROOT)}:{node.lineno}: imports {name}")
     assert not wrong, "\n".join(wrong)

@@ -26,7 +26,7 @@ def _raw(theta_m: float, q: float, offset: int) -> tuple[int, int]:
 def test_tracker_is_continuous_across_both_wraps_in_both_directions():
     # the link crosses +-pi and the 24-bit motor field wraps many times (100 motor turns per link turn)
     offset = (1 << 32) - 5000  # near the 32-bit boundary too
-    tracker = JointTracker(SPEC)
+    tracker = JointTracker(SPEC, motor_field_bits=24)  # mrmcan carries the low 24 bits
     path = [3.0 + 0.001 * k for k in range(400)] + [3.4 - 0.001 * k for k in range(800)]
     tracker.update(*_raw(path[0] * 100.0, path[0], offset))
     previous = q_previous = None
@@ -42,7 +42,7 @@ def test_homing_makes_the_measured_torsion_the_true_one():
     offset = 987654321
     q_true, torsion_true = -1.5707963, 1.16e-4
     theta_true = 100.0 * (q_true + torsion_true)
-    tracker = JointTracker(SPEC)
+    tracker = JointTracker(SPEC, motor_field_bits=24)  # mrmcan carries the low 24 bits
     motor, link = _raw(theta_true, q_true, offset)
     tracker.update(motor, link)
     q_meas = link_angle_single_turn(SPEC, link)

@@ -527,7 +527,7 @@ def test_a_backlog_whose_counter_comes_round_is_not_a_second_sender(mrm2, tmp_pa
 
     def backlog(k):
         s = holder["s"]
-        base = (s._cmd_counter + 1) % 16  # the counter of the command this cycle sends
+        base = (s.link.command_counter + 1) % 16  # the counter of the command this cycle sends
         frames = [_feedback_like(s, 0, counter=(base + j) % 16) for j in range(16)]
         # the answer to the command 16 back (counter base, other data), then the 15 after it,
         # then (from the real module) the answer to this cycle's command, also counter base

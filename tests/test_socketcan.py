@@ -64,7 +64,8 @@ def _drain(bus) -> None:
 def test_kernel_receive_filters_pass_only_the_profiles_ids(mrm2, peer):
     import can
 
-    from mrm_hil.io.transport import Transport, host_receive_ids
+    from mrm_hil.drivers.mrmcan.host import host_receive_ids
+    from mrm_hil.io.transport import Transport
 
     ids = host_receive_ids(mrm2)
     host = Transport("socketcan", CHANNEL, 1_000_000, time.monotonic_ns, receive_ids=ids)

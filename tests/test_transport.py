@@ -12,6 +12,7 @@ import pytest
 from _waits import free_udp_port, wait_until
 
 from mrm_hil.errors import BusError
+from mrm_hil.drivers.mrmcan.host import host_receive_ids, module_receive_ids
 from mrm_hil.io.transport import (
     CAN_ERR_BUSOFF,
     CAN_ERR_CNT,
@@ -26,8 +27,6 @@ from mrm_hil.io.transport import (
     Transport,
     decode_error_frame,
     default_channel,
-    host_receive_ids,
-    module_receive_ids,
     parse_bus_spec,
     parse_udp_channel,
 )

@@ -11,6 +11,8 @@ from importlib import resources
 from importlib.resources.abc import Traversable
 from types import ModuleType
 
+from mrm_hil.protocol.driver import ProtocolDriver
+
 from . import codec, schedule
 from .codec import (
     FT_SENSOR_NODE,
@@ -43,11 +45,12 @@ from .codec import (
     is_mrmcan_id,
     unwrap_counter,
 )
+from .host import MrmcanHostLink
 from .schedule import BusLoad, BusLoadRow, Direction, FrameSpec, worst_case_bits
 
 
-class MrmcanProtocol:
-    """What the runtime needs to know about mrmcan: its codec, its DBC, its bus schedule."""
+class MrmcanProtocol(ProtocolDriver):
+    """mrmcan for the runtime: its host side, its module side, its DBC, its bus schedule."""
 
     name = "mrmcan"
     version = PROTOCOL_VERSION
@@ -62,6 +65,17 @@ class MrmcanProtocol:
         """The DBC file (package data). A pathlib.Path on a normal or editable install."""
         return resources.files(__name__).joinpath(self.dbc_filename)
 
+    def description_file(self):
+        return self.dbc_path
+
+    def host_link(self, profile) -> MrmcanHostLink:
+        return MrmcanHostLink(profile)
+
+    def module_link(self, profile):
+        from .module import MrmcanModuleLink
+
+        return MrmcanModuleLink(profile)
+
     def dbc_text(self) -> str:
         return self.dbc_path.read_text(encoding="ascii")
 
@@ -70,9 +84,6 @@ class MrmcanProtocol:
 
     def busload(self, n_joints: int, force_sensor: bool, rate_hz: float, bitrate: float, node_ids=None) -> BusLoad:
         return schedule.busload(n_joints, force_sensor, rate_hz, bitrate, node_ids)
-
-    def __repr__(self) -> str:
-        return f"<protocol {self.name} v{self.version}>"
 
 
 PROTOCOL = MrmcanProtocol()

@@ -21,6 +21,7 @@ from enum import IntEnum, IntFlag
 from typing import Callable, Sequence
 
 from mrm_hil.errors import ProtocolError
+from mrm_hil.protocol.types import DriveFault, DriveFlag, DriveState
 
 PROTOCOL_VERSION = 1  # what a module answers to PING (CONTROL_ACK.value)
 
@@ -85,42 +86,14 @@ class ControlResult(IntEnum):
     UNKNOWN_COMMAND = 2
 
 
-class ModuleState(IntEnum):
-    """STATUS.state."""
-
-    BOOT = 0
-    DISABLED = 1
-    ENABLED = 2
-    FAULT = 3
-
-
-class StatusFlag(IntFlag):
-    """FEEDBACK.status and STATUS.flags; bits 6-7 are reserved and must be 0."""
-
-    ENABLED = 1 << 0
-    BRAKE_ENGAGED = 1 << 1
-    FAULT = 1 << 2
-    HOMED = 1 << 3
-    COMMAND_TIMEOUT = 1 << 4
-    TORQUE_LIMITED = 1 << 5
-
+# STATUS.state, FEEDBACK.status / STATUS.flags and STATUS.fault_code carry the project's drive
+# states, flags and fault codes unchanged (mrm_hil/protocol/types.py); bits 6-7 of the flags are
+# reserved and must be 0.
+ModuleState = DriveState
+StatusFlag = DriveFlag
+FaultCode = DriveFault
 
 STATUS_RESERVED_MASK = 0xC0
-
-
-class FaultCode(IntEnum):
-    """STATUS.fault_code."""
-
-    NONE = 0
-    COMMAND_TIMEOUT = 1
-    BAD_COMMAND_FRAMES = 2  # the module's CRC-error limit was reached
-    ENCODER = 3
-    OVER_CURRENT = 4
-    OVER_TEMPERATURE = 5
-    HOST_LOST = 6  # no valid HOST_HEARTBEAT within the module's heartbeat timeout while ENABLED
-    OVERSPEED = 7  # link speed above the module's own speed limit while ENABLED
-    FOREIGN_COMMAND = 8  # a TORQUE_CMD only a second sender can have sent (PROTOCOL.md, Counters)
-    INTERNAL = 16  # injected module fault
 
 
 # Enum lookups by raw value, built once: calling an enum class costs about a microsecond,

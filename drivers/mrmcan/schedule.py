@@ -6,18 +6,15 @@ with a force sensor, one FT_FEEDBACK. STATUS (every 100 ms per module) and HOST_
 CONTROL_ACK are sent on demand (setup, homing, fault reset), not in the control loop, so they
 are not part of the cycle.
 
-Frame lengths follow Linux include/linux/can/length.h: classic CAN, 11-bit id, 8 data bytes is
-111 bits without bit stuffing and 135 bits in the worst stuffing case, both counting the 3-bit
-intermission.
+The bit arithmetic is every protocol's (mrm_hil/protocol/schedule.py).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
-from enum import StrEnum
 
 from mrm_hil.errors import ProtocolError
+from mrm_hil.protocol.schedule import BusLoad, BusLoadRow, Direction, FrameSpec, busload_of_frames, frame_bits, worst_case_bits
 
 from . import codec
 
@@ -29,77 +26,7 @@ MAX_LOAD_FRACTION = 1.00
 STATUS_RATE_HZ = 10.0  # every 100 ms per module
 HOST_HEARTBEAT_RATE_HZ = 10.0
 
-# Field sizes in bits (classic CAN), as counted in Linux include/linux/can/length.h.
-_HEADER_BITS_STANDARD = 19  # SOF 1, id 11, RTR 1, IDE 1, r0 1, DLC 4
-_HEADER_BITS_EXTENDED = 39  # SOF 1, id 11, SRR 1, IDE 1, id extension 18, RTR 1, r1 1, r0 1, DLC 4
-_CRC_FIELD_BITS = 16  # CRC-15 and its delimiter
-_FOOTER_BITS = 9  # ACK slot 1, ACK delimiter 1, end of frame 7
-_INTERMISSION_BITS = 3
-_MAX_CLASSIC_DLC = 8
-
-
-class Direction(StrEnum):
-    HOST_TO_MODULE = "host->module"
-    MODULE_TO_HOST = "module->host"
-
-
-@dataclass(frozen=True, slots=True)
-class FrameSpec:
-    """One frame of the schedule: either sent every cycle (frames_per_cycle) or on its own
-    clock (rate_hz); exactly one of the two is set."""
-
-    name: str  # as in mrmcan.dbc (TORQUE_CMD_G0, FEEDBACK_1, ...)
-    arbitration_id: int
-    dlc: int
-    direction: Direction
-    frames_per_cycle: int | None = None
-    rate_hz: float | None = None
-
-
-@dataclass(frozen=True, slots=True)
-class BusLoadRow:
-    frame: FrameSpec
-    frames_per_cycle: float  # periodic frames: rate_hz / control rate (an average)
-    worst_case_bits_per_frame: int
-    worst_case_bits_per_cycle: float
-
-
-@dataclass(frozen=True, slots=True)
-class BusLoad:
-    rows: tuple[BusLoadRow, ...]
-    rate_hz: float  # control rate
-    bitrate_bps: float
-    frames_per_cycle: float
-    worst_case_bits_per_cycle: float
-    nominal_bits_per_cycle: float  # without bit stuffing: the best case
-    load_fraction: float  # worst case: bits per cycle * rate / bitrate
-    nominal_load_fraction: float
-
-    @property
-    def worst_case_busy_s(self) -> float:
-        """Bus time the frames of one cycle take in the worst case."""
-        return self.worst_case_bits_per_cycle / self.bitrate_bps
-
-
-def frame_bits(dlc: int, extended: bool = False, stuffing: bool = True) -> int:
-    """Length of one classic CAN data frame in bits, intermission included.
-
-    With `stuffing`, the worst case: one stuff bit after every 4 bits of the stuffed part
-    (start of frame to the end of the CRC sequence), the rule of length.h.
-    """
-    if not 0 <= dlc <= _MAX_CLASSIC_DLC:
-        raise ProtocolError(f"classic CAN dlc must be 0..{_MAX_CLASSIC_DLC}, got {dlc}")
-    header = _HEADER_BITS_EXTENDED if extended else _HEADER_BITS_STANDARD
-    stuffed_part = header + 8 * dlc + _CRC_FIELD_BITS
-    if stuffing:
-        stuffed_part += (stuffed_part - 1) // 4
-    return stuffed_part + _FOOTER_BITS + _INTERMISSION_BITS
-
-
-def worst_case_bits(dlc: int, extended: bool = False) -> int:
-    """Worst-case length of a classic CAN frame in bits (stuffing and intermission included):
-    135 for 11-bit id and 8 bytes, 55 for 0 bytes."""
-    return frame_bits(dlc, extended=extended, stuffing=True)
+__all__ = ["BusLoad", "BusLoadRow", "Direction", "FrameSpec", "busload", "cycle_frames", "frame_bits", "worst_case_bits"]
 
 
 def cycle_frames(n_joints: int, force_sensor: bool, node_ids: Sequence[int] | None = None) -> list[FrameSpec]:
@@ -148,29 +75,4 @@ def cycle_frames(n_joints: int, force_sensor: bool, node_ids: Sequence[int] | No
 def busload(n_joints: int, force_sensor: bool, rate_hz: float, bitrate: float,
             node_ids: Sequence[int] | None = None) -> BusLoad:
     """Worst-case bus load of the schedule at control rate `rate_hz` and `bitrate` bit/s."""
-    if not rate_hz > 0 or rate_hz == float("inf"):
-        raise ProtocolError(f"control rate must be a positive finite number of Hz, got {rate_hz!r}")
-    if not bitrate > 0 or bitrate == float("inf"):
-        raise ProtocolError(f"bitrate must be a positive finite number of bit/s, got {bitrate!r}")
-    rows = []
-    frames_total = worst_total = nominal_total = 0.0
-    for frame in cycle_frames(n_joints, force_sensor, node_ids):
-        if frame.frames_per_cycle is not None:
-            per_cycle = float(frame.frames_per_cycle)
-        else:
-            per_cycle = frame.rate_hz / rate_hz
-        bits = worst_case_bits(frame.dlc)
-        rows.append(BusLoadRow(frame, per_cycle, bits, bits * per_cycle))
-        frames_total += per_cycle
-        worst_total += bits * per_cycle
-        nominal_total += frame_bits(frame.dlc, stuffing=False) * per_cycle
-    return BusLoad(
-        rows=tuple(rows),
-        rate_hz=rate_hz,
-        bitrate_bps=bitrate,
-        frames_per_cycle=frames_total,
-        worst_case_bits_per_cycle=worst_total,
-        nominal_bits_per_cycle=nominal_total,
-        load_fraction=worst_total * rate_hz / bitrate,
-        nominal_load_fraction=nominal_total * rate_hz / bitrate,
-    )
+    return busload_of_frames(cycle_frames(n_joints, force_sensor, node_ids), rate_hz, bitrate)

@@ -153,7 +153,7 @@ def profile_check(profile: str = typer.Argument(..., help=PROFILE_HELP)) -> None
     from mrm_hil import calibration as cal
     from mrm_hil.host.busload import busload_of, check_busload
     from mrm_hil.control.registry import load_profile, spec
-    from mrm_hil.drivers import load_protocol
+    from mrm_hil.protocol.registry import load_protocol
     from mrm_hil.calibration import auto_calibration_allowed
     from mrm_hil.control.gains import gains_table
 

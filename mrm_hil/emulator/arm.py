@@ -5,17 +5,19 @@ It is given frames with their session time and answers with frames; it is advanc
 EmulatorNode (emulator/node.py) puts it on a bus, in lock-step or in real time.
 
 Each module: BOOT -> DISABLED at power-up (brake engaged, torque off); ENABLE -> ENABLED, only
-once homed and with a live HOST_HEARTBEAT; a torque is applied only while ENABLED with its enable
+once homed and with a live host heartbeat; a torque is applied only while ENABLED with its enable
 bit set. While ENABLED, a module engages its brake, turns its torque off and goes to FAULT
 (category 0 with brake, independent of the host) when it gets no valid torque command for its
-command timeout (fault code 1), no HOST_HEARTBEAT for its heartbeat timeout (HOST_LOST), when
+command timeout (fault code 1), no host heartbeat for its heartbeat timeout (HOST_LOST), when
 the link turns faster than its own speed limit (OVERSPEED), or when a torque command can only
-come from a second sender (FOREIGN_COMMAND; drivers/mrmcan/PROTOCOL.md, Counters).
+come from a second sender (FOREIGN_COMMAND: an older counter, or the last one with other data).
 
-Two paths, one state (emulator/modules.py): without faults, a torque command, the STATUS frames
-and the module side of a physics step run compiled (emulator/cycle.py); control frames, the
-start-up phases and every frame while faults are injected run in the Python below, the rules
-the compiled path mirrors (tests/test_faults.py compares the two frame for frame).
+The frames are the profile's protocol's (its ModuleLink, mrm_hil/protocol/module.py): this file
+holds the rules, the link only translates. Two paths, one state (emulator/modules.py): without
+faults, a torque command, the state reports and the module side of a physics step run compiled
+(emulator/cycle.py); requests, the start-up phases and every frame while faults are injected run
+in the Python below, the rules the compiled path mirrors (tests/test_faults.py compares the two
+frame for frame).
 """
 
 from __future__ import annotations
@@ -24,20 +26,18 @@ import math
 
 import numpy as np
 
-from mrm_hil.compiled_crc import CRC_TABLE, crc_registers
 from mrm_hil.config import Profile
-from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.emulator import cycle
 from mrm_hil.emulator.build import build_human, build_plant
 from mrm_hil.fault_specs import FaultKind, FaultSpec
 from mrm_hil.emulator.modules import Module, ModuleArrays
 from mrm_hil.errors import ProtocolError
-
-ControlCommand = codec.ControlCommand
-ControlResult = codec.ControlResult
-ModuleState = codec.ModuleState
-StatusFlag = codec.StatusFlag
-FaultCode = codec.FaultCode
+from mrm_hil.protocol.module import DriveRequest, HostAlive, Setpoints
+from mrm_hil.protocol.registry import load_protocol
+from mrm_hil.protocol.types import DriveFault as FaultCode
+from mrm_hil.protocol.types import DriveFlag as StatusFlag
+from mrm_hil.protocol.types import DriveState as ModuleState
+from mrm_hil.protocol.types import Request, RequestResult
 
 STATUS_PERIOD_NS = 100_000_000
 MODULE_SUPERVISION_TICK_NS = 1_000_000  # a drive's firmware loop checks its timeouts and limits every 1 ms
@@ -47,7 +47,6 @@ _FAULT = int(StatusFlag.FAULT)
 _HOMED = int(StatusFlag.HOMED)
 _TIMEOUT = int(StatusFlag.COMMAND_TIMEOUT)
 _LIMITED = int(StatusFlag.TORQUE_LIMITED)
-PROTOCOL_VERSION = 1
 BABBLE_ID = 0x001  # wins arbitration against every frame of the protocol
 BUS_FRAMES_PER_S_AT_1MBIT = 7400  # worst-case 8-byte frames (135 bits) at 1 Mbit/s
 # A human time origin no session reaches (1e9 s): a waiting human (finite, so its sines stay finite)
@@ -86,14 +85,14 @@ class EmulatedArm:
             # an incremental counter powers up at an arbitrary value
             ma.counter_offset[i] = int(rng.integers(0, 1 << 32))
         self.modules = [Module(self._ma, i) for i in range(self.n)]
-        nodes = self._ma.node_id.tolist()
-        self._fb_registers = crc_registers(codec.FEEDBACK_BASE_ID, nodes)
-        self._st_registers = crc_registers(codec.STATUS_BASE_ID, nodes)
-        self._cmd_registers = {  # TORQUE_CMD id -> (group, CRC register after the id)
-            codec.TORQUE_CMD_BASE_ID + g: (g, int(crc_registers(codec.TORQUE_CMD_BASE_ID, [g])[0]))
-            for g in sorted({codec.command_slot(node)[0] for node in nodes})
-        }
-        self._out = np.zeros((self.n, 3), dtype=np.int64)  # the compiled paths' frames: (node, payload, CRC)
+        # the protocol's module side: what a frame asks, and the frames the modules answer with
+        self.link = load_protocol(profile.bus.protocol).module_link(profile)
+        self._counter_modulus = self.link.command_counter_modulus
+        # a torque command as the steady path reads it (per joint), and the compiled paths' rows
+        self._setpoint_nm = np.zeros(self.n)
+        self._setpoint_enable = np.zeros(self.n, np.int64)
+        self._setpoint_addressed = np.zeros(self.n, np.int64)
+        self._rows = np.zeros((self.n, 6), dtype=np.int64)
         self._x, self._aux = self.plant.state_arrays()
         self._tau_buffer, self._brake_buffer = self.plant.input_buffers()
         self._by_node = {m.node_id: i for i, m in enumerate(self.modules)}
@@ -110,7 +109,6 @@ class EmulatedArm:
         self._noise_block = np.zeros((0, 2))
         self._sensor_bias = np.array([fs.bias_drift_n, 2 * math.pi / fs.bias_period_s, phase_x, phase_y,
                                       1.0 if fs.noise_n > 0 else 0.0])
-        self._ft_register = int(crc_registers(codec.FT_FEEDBACK_BASE_ID, [fs.node_id])[0])
         self._hand_force = self.plant.force_array()
         self._warm_up()
         self._fault_state: dict[int, int] = {}  # per fault index: frames affected so far
@@ -124,14 +122,14 @@ class EmulatedArm:
         """Load the compiled cycle and the integrator before any session time runs (their first
         calls cost ~10 ms from numba's cache): on copies, nothing here changes."""
         ints, floats, x, aux = self._ma.ints.copy(), self._ma.floats.copy(), self._x.copy(), self._aux.copy()
-        out = self._out.copy()
-        table = CRC_TABLE
-        register = next(iter(self._cmd_registers.values()), (0, 0))[1]
-        cycle.answer_torque_command(0, 0, register, 0, 0, ints, floats, x, aux, self._fb_registers, table, out)
-        cycle.status_due(0, STATUS_PERIOD_NS, ints, aux, self._st_registers, table, out)
+        rows = self._rows.copy()
+        cycle.accept_setpoints(0, self._counter_modulus, 0, 0, self._setpoint_nm.copy(), self._setpoint_enable.copy(),
+                               np.zeros(self.n, np.int64), ints, floats, x, aux, rows)
+        cycle.status_due(0, STATUS_PERIOD_NS, self.link.status_counter_modulus, ints, aux, rows)
         cycle.module_step(0, ints, floats, x, self._tau_buffer.copy(), self._brake_buffer.copy())
-        cycle.ft_feedback(0, 0.0, np.zeros(2), self._sensor_history.copy(), self._sensor_ints.copy(), np.zeros((1, 2)),
-                          self._sensor_bias.copy(), self._ft_register, table)
+        cycle.sensor_force(0.0, np.zeros(2), self._sensor_history.copy(), self._sensor_ints.copy(), np.zeros((1, 2)),
+                           self._sensor_bias.copy())
+        self.link.warm_up()
         self.plant.warm_up()
 
     # ----------------------------------------------------------------- faults
@@ -179,28 +177,27 @@ class EmulatedArm:
         """Answer one received frame; returns the frames to send."""
         self.frames_in += 1
         if not self.faults:
-            command = self._cmd_registers.get(arbitration_id)
-            if command is not None and len(data) == 8:
-                out = self._answer_torque_command(command, data, now_ns)
-                if out is not None:
-                    self.frames_out += len(out)
-                    return out
+            setpoints = self.link.setpoints_into(arbitration_id, data, self._setpoint_nm, self._setpoint_enable,
+                                                 self._setpoint_addressed)
+            if setpoints is not None:
+                out = self._answer_setpoints(*setpoints, now_ns)
+                self.frames_out += len(out)
+                return out
         t_s = now_ns * 1e-9
         try:
-            frame = codec.decode(arbitration_id, data)
+            frame = self.link.decode(arbitration_id, data)
         except ProtocolError:
             # Modules count bad frames; a module does not answer what it cannot read.
             for m in self.modules:
                 m.rejected_commands += 1
             return []
         out: list[tuple[int, bytes]] = []
-        if isinstance(frame, codec.TorqueCommand):
-            out.extend(self._on_torque_command(frame, int.from_bytes(data[:7], "little"), now_ns, t_s))
-        elif isinstance(frame, codec.Control):
-            i = self._by_node.get(frame.node)
-            if i is not None and not self._silent(i, t_s):
-                out.extend(self._on_control(i, frame, now_ns))
-        elif isinstance(frame, codec.HostHeartbeat):
+        if isinstance(frame, Setpoints):
+            out.extend(self._on_torque_command(frame, now_ns, t_s))
+        elif isinstance(frame, DriveRequest):
+            if not self._silent(frame.joint, t_s):
+                out.extend(self._on_control(frame.joint, frame, now_ns))
+        elif isinstance(frame, HostAlive):
             # both paths: a heartbeat is decoded here with or without faults. Its counter is not
             # checked: a restarted host counts from 0 again, and the heartbeat only says "alive".
             for i, m in enumerate(self.modules):
@@ -209,34 +206,36 @@ class EmulatedArm:
         self.frames_out += len(out)
         return out
 
-    def _on_torque_command(self, cmd, payload: int, now_ns: int, t_s: float) -> list[tuple[int, bytes]]:
+    def _on_torque_command(self, cmd: Setpoints, now_ns: int, t_s: float) -> list[tuple[int, bytes]]:
         # the Python path, taken while faults are injected (handle() answers a fault-free command
         # in emulator/cycle.py): each frame may be dropped, corrupted, delayed, reordered or
-        # duplicated. payload: data bytes 0..6, what an exact duplicate repeats.
+        # duplicated. cmd.key: what an exact duplicate repeats.
         out = []
         babbling = self._babbling(t_s)
         plant = self.plant
         thetas, qs, brakes = plant.theta_m_rad, plant.q_rad, plant.brake_engaged
+        modulus = self._counter_modulus
         for i, m in enumerate(self.modules):
-            group, slot = codec.command_slot(m.node_id)
-            if group != cmd.group:
+            setpoint = cmd.torque_nm.get(i)
+            if setpoint is None:
                 continue
             if self._silent(i, t_s) or self._take(FaultKind.drop_command, i, t_s):
                 continue
-            # Counter rules: drivers/mrmcan/PROTOCOL.md, "Counters" (emulator/cycle.py the same)
+            # Counter rules (emulator/cycle.py the same): newer is 1 .. modulus/2 - 1 ahead (a lost
+            # frame is a gap, not an error); anything after a command timeout's silence is accepted
             last = m.last_cmd_counter
             since_ns = None if last is None else now_ns - m.accepted_cmd_ns
-            if last is None or since_ns > m.timeout_ns or codec.counter_is_newer(cmd.counter, last):
+            if last is None or since_ns > m.timeout_ns or 0 < (cmd.counter - last) % modulus < modulus // 2:
                 m.last_cmd_counter = cmd.counter
-                m.last_cmd_payload = payload
+                m.last_cmd_payload = cmd.key
                 m.last_cmd_ns = m.accepted_cmd_ns = now_ns
                 if m.state is ModuleState.ENABLED:
-                    requested = cmd.torques_nm[slot]
+                    requested, enable = setpoint
                     m.torque_limited = abs(requested) > m.limit_nm
                     m.torque_nm = max(-m.limit_nm, min(m.limit_nm, requested))
-                    m.enable_bit = bool(cmd.enables[slot])
+                    m.enable_bit = bool(enable)
                     m.command_timeout = False
-            elif m.state is ModuleState.ENABLED and (cmd.counter != last or payload != m.last_cmd_payload):
+            elif m.state is ModuleState.ENABLED and (cmd.counter != last or cmd.key != m.last_cmd_payload):
                 m.fail(FaultCode.FOREIGN_COMMAND)  # not the host's: stale, or its counter with other data
             else:
                 m.rejected_commands += 1  # an exact duplicate (a CAN retransmission), or not ENABLED
@@ -258,24 +257,20 @@ class EmulatedArm:
             out.append(self._ft_feedback(cmd.counter))
         return out
 
-    def _answer_torque_command(self, command: tuple[int, int], data: bytes, now_ns: int) -> list | None:
-        """A fault-free TORQUE_CMD, compiled (emulator/cycle.py; tests compare it with the Python
-        path): the FEEDBACK of every module of its group, then FT_FEEDBACK. None for a bad CRC."""
-        group, register = command
+    def _answer_setpoints(self, counter: int, key: int, now_ns: int) -> list:
+        """A fault-free torque command, compiled (emulator/cycle.py; tests compare it with the
+        Python path): the answers of every module it addresses, then the force sensor's."""
         ma = self._ma
-        count = cycle.answer_torque_command(
-            int.from_bytes(data[:7], "little"), data[7], register, group, now_ns, ma.ints, ma.floats,
-            self._x, self._aux, self._fb_registers, CRC_TABLE, self._out,
-        )
-        if count < 0:
-            return None
-        out = _frames(codec.FEEDBACK_BASE_ID, self._out, count)
+        count = cycle.accept_setpoints(counter, self._counter_modulus, key, now_ns, self._setpoint_nm,
+                                       self._setpoint_enable, self._setpoint_addressed, ma.ints, ma.floats, self._x,
+                                       self._aux, self._rows)
+        out = self.link.feedback_rows(self._rows, count, counter)
         if self.sensor_present:
-            out.append(self._ft_feedback((data[6] >> 4) & 0xF))
+            out.append(self._ft_feedback(counter))
         return out
 
     def _feedback(self, i, m: Module, counter: int, t_s: float, theta_m: float, q: float, brake: bool):
-        """One module's FEEDBACK with the encoder faults active at t_s applied."""
+        """One module's answer (its encoders and flags) with the encoder faults active at t_s applied."""
         motor = (math.floor(theta_m * m.counts_per_rev / (2 * math.pi)) + m.counter_offset) % (1 << 32)
         for _, f in self._faults_of(FaultKind.encoder_jump, i, t_s):
             q += f.size_rad
@@ -284,8 +279,7 @@ class EmulatedArm:
         for idx, f in self._faults_of(FaultKind.stuck_encoder, i, t_s):
             # the link encoder freezes at the value it had when the fault began
             link = self._stuck_counts.setdefault(idx, link)
-        frame = codec.encode_feedback(m.node_id, motor, link, counter, self._flags(m, brake))
-        return frame.arbitration_id, frame.data
+        return self.link.feedback(i, motor, link, self._flags(m, brake), counter)
 
     def _flags(self, m: Module, brake: bool) -> int:
         flags = _BRAKE if brake else 0
@@ -308,23 +302,22 @@ class EmulatedArm:
             # numpy's per-call overhead (~3 us) is larger than the draw: draw in blocks, same stream
             self._noise_block = self._sensor_rng.normal(0.0, fs.noise_n, (1024, 2))
             self._sensor_ints[2] = 0
-        payload, crc = cycle.ft_feedback(counter, self.t_ns * 1e-9, self._hand_force, self._sensor_history,
-                                         self._sensor_ints, self._noise_block, self._sensor_bias, self._ft_register,
-                                         CRC_TABLE)
-        if payload < 0:
+        finite, fx, fy = cycle.sensor_force(self.t_ns * 1e-9, self._hand_force, self._sensor_history, self._sensor_ints,
+                                            self._noise_block, self._sensor_bias)
+        if not finite:
             fx, fy = self._sensor_history[self._sensor_ints[1]].tolist()
-            raise ProtocolError(f"FT_FEEDBACK: force not finite (hand force {fx}, {fy} N with the sensor's bias and noise)")
-        return codec.FT_FEEDBACK_BASE_ID + fs.node_id, (payload | crc << 56).to_bytes(8, "little")
+            raise ProtocolError(f"force sensor: force not finite (hand force {fx}, {fy} N with the sensor's bias and noise)")
+        return self.link.force(fx, fy, counter)
 
-    def _on_control(self, i: int, ctl, now_ns: int) -> list[tuple[int, bytes]]:
+    def _on_control(self, i: int, ctl: DriveRequest, now_ns: int) -> list[tuple[int, bytes]]:
         m = self.modules[i]
-        result, value = ControlResult.OK, 0
-        cmd = ctl.command
-        # Commands per state: drivers/mrmcan/PROTOCOL.md, "Module state machine".
+        result, value = RequestResult.OK, 0
+        cmd = ctl.request
+        # Requests per state: the module state machine of the docstring above.
         state = m.state
-        if cmd == ControlCommand.PING:
-            value = PROTOCOL_VERSION
-        elif cmd == ControlCommand.ENABLE:
+        if cmd == Request.PING:
+            value = self.link.protocol_version
+        elif cmd == Request.ENABLE:
             # only a homed module with a live host: nobody but a host that homed it may move it
             last_heartbeat = m.last_heartbeat_ns
             host_alive = last_heartbeat is not None and now_ns - last_heartbeat <= m.heartbeat_timeout_ns
@@ -332,39 +325,38 @@ class EmulatedArm:
                 m.state = ModuleState.ENABLED
                 m.last_cmd_ns = now_ns  # the timeout runs from the enable
             elif state is not ModuleState.ENABLED:
-                result = ControlResult.REJECTED_STATE
-        elif cmd == ControlCommand.DISABLE:
+                result = RequestResult.REJECTED_STATE
+        elif cmd == Request.DISABLE:
             if state is ModuleState.ENABLED:
                 m.brake_engaged_cmd = True  # brake first, then torque off
                 m.state = ModuleState.DISABLED
                 m.enable_bit, m.torque_nm = False, 0.0
             elif state is not ModuleState.DISABLED:
-                result = ControlResult.REJECTED_STATE
-        elif cmd == ControlCommand.FAULT_RESET:
+                result = RequestResult.REJECTED_STATE
+        elif cmd == Request.FAULT_RESET:
             if state is ModuleState.FAULT:
                 if self._fault_persists(m):
-                    result = ControlResult.REJECTED_STATE
+                    result = RequestResult.REJECTED_STATE
                 else:
                     m.state, m.fault_code, m.command_timeout = ModuleState.DISABLED, 0, False
-        elif cmd == ControlCommand.BRAKE_ENGAGE:
+        elif cmd == Request.BRAKE_ENGAGE:
             m.brake_engaged_cmd = True
-        elif cmd == ControlCommand.BRAKE_RELEASE:
+        elif cmd == Request.BRAKE_RELEASE:
             if state is ModuleState.ENABLED:
                 m.brake_engaged_cmd = False
             else:
-                result = ControlResult.REJECTED_STATE  # nothing would hold the arm
-        elif cmd == ControlCommand.SET_HOME:
+                result = RequestResult.REJECTED_STATE  # nothing would hold the arm
+        elif cmd == Request.SET_HOME:
             if state is ModuleState.DISABLED:
                 true_count = math.floor(float(self.plant.theta_m_rad[i]) * m.counts_per_rev / (2 * math.pi))
                 m.counter_offset = (ctl.argument - true_count) % (1 << 32)
                 m.homed = True
                 value = ctl.argument
             else:
-                result = ControlResult.REJECTED_STATE
+                result = RequestResult.REJECTED_STATE
         else:
-            result = ControlResult.UNKNOWN_COMMAND
-        frame = codec.encode_control_ack(m.node_id, cmd, result, value, ctl.counter)
-        return [(frame.arbitration_id, frame.data)]
+            result = RequestResult.UNKNOWN_REQUEST
+        return [self.link.answer(i, cmd, result, value, ctl.ticket)]
 
     def _fault_persists(self, m: Module) -> bool:
         i = self._by_node[m.node_id]
@@ -373,11 +365,10 @@ class EmulatedArm:
     def periodic(self, now_ns: int) -> list[tuple[int, bytes]]:
         """Heartbeat/status frames due at now_ns, and a babbling node's flood."""
         if not self.faults:  # compiled (emulator/cycle.py), the rules below
-            ma = self._ma
-            count = cycle.status_due(now_ns, STATUS_PERIOD_NS, ma.ints, self._aux, self._st_registers, CRC_TABLE,
-                                     self._out)
+            count = cycle.status_due(now_ns, STATUS_PERIOD_NS, self.link.status_counter_modulus, self._ma.ints,
+                                     self._aux, self._rows)
             self.frames_out += count
-            return _frames(codec.STATUS_BASE_ID, self._out, count) if count else []
+            return self.link.status_rows(self._rows, count) if count else []
         t_s = now_ns * 1e-9
         out = []
         brakes = self.plant.brake_engaged
@@ -389,11 +380,8 @@ class EmulatedArm:
             if now_ns >= m.next_status_ns or key != m.last_status_key:
                 m.last_status_key = key
                 m.next_status_ns = now_ns + STATUS_PERIOD_NS
-                m.status_counter = (m.status_counter + 1) % 256
-                frame = codec.encode_status(
-                    m.node_id, m.state, m.fault_code, flags, now_ns // 1_000_000, m.status_counter
-                )
-                out.append((frame.arbitration_id, frame.data))
+                m.status_counter = (m.status_counter + 1) % self.link.status_counter_modulus
+                out.append(self.link.status(i, m.state, m.fault_code, flags, now_ns // 1_000_000, m.status_counter))
         for _, f in self._faults_of(FaultKind.babble, None, t_s) if self.faults else ():
             per_cycle = max(1, int(f.rate_hz * self.period_ns * 1e-9))
             out.extend((BABBLE_ID, bytes([0xFF] * 8)) for _ in range(min(per_cycle, 40)))
@@ -477,8 +465,3 @@ class EmulatedArm:
             p.z_hd,
             p.brake_engaged,
         )
-
-
-def _frames(base_id: int, rows: np.ndarray, count: int) -> list[tuple[int, bytes]]:
-    """(id, data) of the compiled paths' first `count` frames, rows (node, payload, CRC)."""
-    return [(base_id + node, (payload | crc << 56).to_bytes(8, "little")) for node, payload, crc in rows[:count].tolist()]

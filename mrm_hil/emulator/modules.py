@@ -9,10 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.field_rows import FieldRows
+from mrm_hil.protocol.types import DriveState as ModuleState
 
-ModuleState = codec.ModuleState
 _STATES = tuple(ModuleState(v) for v in range(max(ModuleState) + 1))
 
 NO_TIME_NS = np.iinfo(np.int64).min  # last_cmd_ns before the first command (None in Python)

@@ -46,12 +46,12 @@ from typing import Callable
 from mrm_hil import __version__
 from mrm_hil.io.clock import RealTimeClock, wall_time_ns
 from mrm_hil.config import Profile
-from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.fault_specs import FaultKind, FaultSpec, check_faults
 from mrm_hil.errors import LogError, ProtocolError
 from mrm_hil.log import topics
 from mrm_hil.io.realtime import RealtimeOptions, apply_realtime_options
-from mrm_hil.io.transport import Transport, module_receive_ids, parse_bus_spec
+from mrm_hil.io.transport import Transport, parse_bus_spec
+from mrm_hil.protocol.module import HostAlive
 
 HOST_LOST_S = 1.0  # 10 missed HOST_HEARTBEATs (100 ms each): the host session is over
 HEARTBEAT_EVERY_PERIODS = 100  # host/session.py sends HOST_HEARTBEAT at k % 100 == 0
@@ -343,7 +343,7 @@ class Emulator:
         else:
             self.transport = Transport(
                 self.interface, self.channel, self.profile.bus.bitrate_bps, self.clock.now_ns,
-                receive_ids=module_receive_ids(self.profile), zero_copy=opts.zero_copy_bus,
+                receive_ids=self.arm.link.receive_ids, zero_copy=opts.zero_copy_bus,
                 busy_poll=self.profile.bus.busy_poll and self.interface != "virtual",
             )
         # the bus's own warnings (udp_multicast open to the LAN); an injected test double may have none
@@ -517,7 +517,8 @@ class Emulator:
         last = clock.now_ns()
         send = transport.send
         next_poll = 0
-        heartbeat_id = codec.HOST_HEARTBEAT_ID
+        link = arm.link
+        heartbeat_ids, command_ids = link.heartbeat_ids, link.command_ids
         poll_lead_ns = int(self.options.poll_lead_s * 1e9) if transport.busy_poll else 0
         idle_ns = int(idle * 1e9)
         next_cmd_ns: int | None = None  # when the host's next TORQUE_CMD is due (its last + a period)
@@ -538,15 +539,15 @@ class Emulator:
                     # the host's clock is read off the frame's arrival (kernel timestamp where the bus
                     # has one), not off when this loop got to it: a stall here must not move it
                     arrived = min(frame.timestamp_ns, now)
-                    if aid == heartbeat_id:
+                    if aid in heartbeat_ids:
                         try:
-                            hb = codec.decode(aid, frame.data)
-                            events = tracker.heartbeat(hb.counter, arrived)
+                            hb = link.decode(aid, frame.data)
+                            events = tracker.heartbeat(hb.counter, arrived) if isinstance(hb, HostAlive) else tracker.frame(arrived)
                         except ProtocolError:
                             events = tracker.frame(arrived)
                     else:
                         events = tracker.frame(arrived)
-                        if aid & 0x7E0 == codec.TORQUE_CMD_BASE_ID:
+                        if aid in command_ids:
                             next_cmd_ns = arrived + period
                     if events:
                         self._on_host(events, now)

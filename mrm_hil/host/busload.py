@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from mrm_hil.config import Profile, load_profile
-from mrm_hil.drivers import load_protocol
+from mrm_hil.protocol.registry import load_protocol
+from mrm_hil.protocol.schedule import busload_of_frames
 from mrm_hil.errors import ConfigError
 
 WARN_FRACTION = 0.70
@@ -12,10 +13,9 @@ REFUSE_FRACTION = 1.00
 
 def busload_of(profile: Profile):
     protocol = load_protocol(profile.bus.protocol)
-    return protocol.busload(
-        profile.n_joints, profile.emulator.force_sensor.present, profile.control.rate_hz, profile.bus.bitrate_bps,
-        node_ids=[j.node_id for j in profile.joints],
-    )
+    frames = protocol.cycle_frames(profile.n_joints, profile.emulator.force_sensor.present,
+                                   [j.node_id for j in profile.joints])
+    return busload_of_frames(frames, profile.control.rate_hz, profile.bus.bitrate_bps)
 
 
 def profile_busload(name_or_path: str):

@@ -1,15 +1,14 @@
 """The host's steady-state measurement step, compiled (numba).
 
-A running session's cycle normally reads one fresh FEEDBACK frame of every joint (and the force
-sensor's FT_FEEDBACK), all plausible: this kernel decodes them, unwraps the encoders
-(JointTracker), runs the supervisor's per-sample checks (encoder step, torsion, torque
-consistency) and the velocity filters, with the same rules in the same arithmetic as the Python
-path in runtime.Session._process. It works in two passes: the first computes everything and
-checks it; only when the whole cycle is ordinary does the second write the JointState. Anything
-else (a STATUS or CONTROL_ACK frame, a bad CRC, a stale, lost or duplicated answer, an
-implausible sample, a fault flag, a limit, a mismatch above its limit) returns FALL_BACK with
-nothing changed, and the Python path handles the cycle as it always did. Tests run sessions both
-ways and compare the logs record for record.
+A running session's cycle normally brings one fresh sample of every joint (a protocol's compiled
+decoder, HostLink.steady_decode, has put them into an array: motor count, link count, flags,
+arrival), all plausible: this kernel unwraps the encoders (JointTracker), runs the supervisor's
+per-sample checks (encoder step, torsion, torque consistency) and the velocity filters, with the
+same rules in the same arithmetic as the Python path in host/session.py. It works in two passes:
+the first computes everything and checks it; only when the whole cycle is ordinary does the second
+write the JointState. Anything else (a flag, an implausible sample, a limit, a mismatch above its
+limit) returns FALL_BACK with nothing changed, and the Python path handles the cycle as it always
+did. Tests run sessions both ways and compare the logs record for record.
 """
 
 from __future__ import annotations
@@ -19,26 +18,12 @@ import math
 import numpy as np
 from numba import njit
 
-from mrm_hil.compiled_crc import CRC_TABLE, crc, crc_registers
 from mrm_hil.host.joint_state import FLOAT_ROW, INT_ROW, NO_INT
 from mrm_hil.host.supervisor import MISMATCH_FILTER_GAIN
-from mrm_hil.drivers.mrmcan import codec
+from mrm_hil.protocol.types import RUN_FLAGS, RUN_FLAGS_MASK, DriveFlag
 
 DONE, FALL_BACK = 0, 1
-FRAME_ROWS = 64  # more frames than this in one cycle: the Python path
-_FEEDBACK_BASE = codec.FEEDBACK_BASE_ID
-_NODE_MASK = 0x7F
-_ID_BASE_MASK = 0x780
-_F_BRAKE = int(codec.StatusFlag.BRAKE_ENGAGED)
-_F_FAULT = int(codec.StatusFlag.FAULT)
-# running or holding (the only states this step serves): enabled and homed, no brake, fault or timeout
-RUN_FLAGS_MASK = int(codec.StatusFlag.ENABLED | codec.StatusFlag.BRAKE_ENGAGED | codec.StatusFlag.FAULT
-                      | codec.StatusFlag.HOMED | codec.StatusFlag.COMMAND_TIMEOUT)
-RUN_FLAGS = int(codec.StatusFlag.ENABLED | codec.StatusFlag.HOMED)
-_RESERVED = codec.STATUS_RESERVED_MASK
-_FORCE_STEP = codec.FORCE_STEP_N
-_MASK24 = (1 << 24) - 1
-_MASK20 = (1 << 20) - 1
+_F_BRAKE = int(DriveFlag.BRAKE_ENGAGED)
 _TWO_PI = 2.0 * math.pi
 _PI = math.pi
 
@@ -54,83 +39,43 @@ _QX, _QV, _MX, _MV = FLOAT_ROW["q_vel_x_prev"], FLOAT_ROW["q_vel_v"], FLOAT_ROW[
 _U = FLOAT_ROW["u_acting_nm"]
 
 # rows of the per-joint constants (FeedbackConstants)
-C_I_ROWS = ("link_counts_per_rev", "link_zero_count", "crc_register")
+C_I_ROWS = ("link_counts_per_rev", "link_zero_count", "motor_field_modulus")
 C_F_ROWS = ("motor_rad_per_count", "link_rad_per_count", "gear_ratio", "step_rate_rad_s", "step_quantization_rad",
             "max_torsion_rad", "low_stiffness_nm_per_rad", "position_min_rad", "position_max_rad", "speed_limit_rad_s")
-_CPR, _ZERO, _REGISTER = range(3)
+_CPR, _ZERO, _MOTOR_MODULUS = range(3)
 _MRAD, _LRAD, _GEAR, _RATE, _QUANT, _MAX_TORSION, _LOW_K, _POS_MIN, _POS_MAX, _SPEED = range(10)
 # scalars (FeedbackConstants.scalars)
 S_ROWS = ("dt_s", "q_vel_b", "q_vel_gain", "m_vel_b", "m_vel_gain", "mismatch_limit_nm")
 _DT, _QB, _QG, _MB, _MG, _MISMATCH_LIMIT = range(6)
 # glob: the session-wide values of the step (int64)
-G_FRESH_T, G_BLACKOUT, G_SENSOR_FRESH = range(3)
+G_FRESH_T, G_BLACKOUT = range(2)
 
 
 class FeedbackConstants:
     """What the step needs of the profile and the filters, as arrays (built once a session)."""
 
-    def __init__(self, profile, q_vel, m_vel, supervisor, dt_s: float):
+    def __init__(self, profile, q_vel, m_vel, supervisor, dt_s: float, motor_count_bits: int):
         joints = profile.joints
         n = len(joints)
         self.ints = np.zeros((len(C_I_ROWS), n), np.int64)
         self.floats = np.zeros((len(C_F_ROWS), n), np.float64)
-        registers = crc_registers(_FEEDBACK_BASE, [j.node_id for j in joints])
         for i, j in enumerate(joints):
             rate, quantization = supervisor.step_bounds[i]
-            self.ints[:, i] = (1 << j.link_encoder_bits, j.link_encoder_zero_count, registers[i])
+            self.ints[:, i] = (1 << j.link_encoder_bits, j.link_encoder_zero_count, 1 << motor_count_bits)
             self.floats[:, i] = (_TWO_PI / j.motor_encoder_counts_per_rev, _TWO_PI / (1 << j.link_encoder_bits),
                                  j.gear_ratio, rate, quantization, supervisor.max_torsion_rad[i],
                                  supervisor.low_stiffness[i], j.position_min_rad, j.position_max_rad,
                                  j.speed_limit_rad_s)
         self.scalars = np.array([dt_s, q_vel.b, q_vel.gain, m_vel.b, m_vel.gain,
                                  profile.safety.torque_mismatch_limit_nm], np.float64)
-        # FEEDBACK id -> joint index (-1: not a joint of this profile); the force sensor's id, or -1
-        self.joint_of_id = np.full(0x800, -1, np.int64)
-        for i, j in enumerate(joints):
-            self.joint_of_id[_FEEDBACK_BASE + j.node_id] = i
-        fs = profile.emulator.force_sensor
-        sensor_id = codec.FT_FEEDBACK_BASE_ID + fs.node_id if fs.present else -1
-        self.sensor = np.array([sensor_id, crc_registers(codec.FT_FEEDBACK_BASE_ID, [fs.node_id])[0] if fs.present else 0], np.int64)
-        self.crc_table = CRC_TABLE
 
 
 @njit(cache=True)
-def steady_feedback(frames, count, k, prev_k, cmd_counter, t_cmd_ns, period_ns, ints, floats, glob, sensor_out,
-                    c_i, c_f, scalars, joint_of_id, sensor, table):
-    """frames[r] = (id, 56-bit payload, CRC, arrival ns), r < count, of a running or holding
-    session's cycle k (prev_k: the cycle before it; cmd_counter and t_cmd_ns: the command the
-    answers must echo and follow). Returns DONE (the JointState written, glob and sensor_out
-    set) or FALL_BACK (nothing written)."""
+def steady_measurement(samples, k, prev_k, period_ns, ints, floats, glob, c_i, c_f, scalars):
+    """samples[i] = (motor count, link count, flags, arrival ns) of every joint, as a protocol's
+    steady_decode wrote them, in a running or holding session's cycle k (prev_k: the cycle before
+    it). Returns DONE (the JointState written, glob set) or FALL_BACK (nothing written)."""
     n = ints.shape[1]
-    row_of = np.full(n, -1, np.int64)
-    sensor_fresh = False
-    fx = 0.0
-    fy = 0.0
-    for r in range(count):
-        aid = frames[r, 0]
-        payload = frames[r, 1]
-        if aid < 0 or aid >= joint_of_id.shape[0]:
-            return FALL_BACK
-        i = joint_of_id[aid]
-        if i >= 0:
-            if crc(c_i[_REGISTER, i], payload, table) != frames[r, 2]:
-                return FALL_BACK
-            if (payload >> 48) & _RESERVED:
-                return FALL_BACK
-            if ((payload >> 44) & 0xF) != cmd_counter or row_of[i] >= 0 or frames[r, 3] < t_cmd_ns:
-                return FALL_BACK  # stale, reordered or duplicated: counted by the Python path
-            row_of[i] = r
-        elif aid == sensor[0]:
-            if crc(sensor[1], payload, table) != frames[r, 2]:
-                return FALL_BACK
-            if ((payload >> 48) & 0xF) == cmd_counter and frames[r, 3] >= t_cmd_ns:
-                raw_x = payload & 0xFFFF
-                raw_y = (payload >> 16) & 0xFFFF
-                fx = (raw_x - 0x10000 if raw_x >> 15 else raw_x) * _FORCE_STEP
-                fy = (raw_y - 0x10000 if raw_y >> 15 else raw_y) * _FORCE_STEP
-                sensor_fresh = True
-        else:
-            return FALL_BACK  # STATUS, CONTROL_ACK, other nodes, unknown ids
     # pass 1: every joint's new values, checked
     full = np.empty(n, np.int64)
     turns = np.empty(n, np.int64)
@@ -150,20 +95,19 @@ def steady_feedback(frames, count, k, prev_k, cmd_counter, t_cmd_ns, period_ns, 
     mg = scalars[_MG]
     fresh_t = NO_INT
     for i in range(n):
-        r = row_of[i]
-        if r < 0 or not ints[_HOMED, i] or not ints[_SEEN, i] or ints[_FRESH_HOME, i]:
+        if not ints[_HOMED, i] or not ints[_SEEN, i] or ints[_FRESH_HOME, i]:
             return FALL_BACK
-        payload = frames[r, 1]
-        arrival = frames[r, 3]
-        flags = (payload >> 48) & 0xFF
+        arrival = samples[i, 3]
+        flags = samples[i, 2]
         if flags & RUN_FLAGS_MASK != RUN_FLAGS:
             return FALL_BACK  # not enabled, not homed, braked, faulted, timed out: the Python path stops
         # JointTracker.peek
-        delta = ((payload & _MASK24) - ints[_FULL, i]) % (1 << 24)
-        if delta >= 1 << 23:
-            delta -= 1 << 24
+        modulus = c_i[_MOTOR_MODULUS, i]
+        delta = (samples[i, 0] - ints[_FULL, i]) % modulus
+        if delta >= modulus // 2:
+            delta -= modulus
         full[i] = ints[_FULL, i] + delta
-        counts = (((payload >> 24) & _MASK20) - c_i[_ZERO, i]) % c_i[_CPR, i]
+        counts = (samples[i, 1] - c_i[_ZERO, i]) % c_i[_CPR, i]
         s = (counts + 0.5) * c_f[_LRAD, i]
         if s > _PI:
             s -= _TWO_PI
@@ -224,14 +168,13 @@ def steady_feedback(frames, count, k, prev_k, cmd_counter, t_cmd_ns, period_ns, 
             fresh_t = arrival
     # pass 2: the cycle is ordinary; write it
     for i in range(n):
-        r = row_of[i]
-        arrival = frames[r, 3]
+        arrival = samples[i, 3]
         ints[_FULL, i] = full[i]
         ints[_TURNS, i] = turns[i]
         floats[_LINK_LAST, i] = single[i]
         floats[_THETA, i] = theta[i]
         floats[_Q, i] = q[i]
-        ints[_FLAGS, i] = (frames[r, 1] >> 48) & 0xFF
+        ints[_FLAGS, i] = samples[i, 2]
         ints[_OK_K, i] = k
         ints[_IMPLAUSIBLE, i] = 0
         if consistency[i]:
@@ -249,9 +192,6 @@ def steady_feedback(frames, count, k, prev_k, cmd_counter, t_cmd_ns, period_ns, 
             floats[_VEL_LAST_M, i] = theta[i] / c_f[_GEAR, i]
     glob[G_BLACKOUT] = fresh_t - glob[G_FRESH_T] if glob[G_FRESH_T] != NO_INT else 0
     glob[G_FRESH_T] = fresh_t
-    glob[G_SENSOR_FRESH] = 1 if sensor_fresh else 0
-    sensor_out[0] = fx
-    sensor_out[1] = fy
     return DONE
 
 

@@ -1,7 +1,7 @@
 """Host-side reconstruction of joint angles from the two encoders (pure, no I/O).
 
-The module sends the low 24 bits of its 32-bit motor counter and the raw single-turn link count.
-Here they become continuous angles: the motor count is unwrapped to the nearest full count, the
+A drive reports the low bits of its 32-bit motor counter (as many as its protocol carries:
+HostLink.motor_count_bits) and the raw single-turn link count. Here they become continuous angles: the motor count is unwrapped to the nearest full count, the
 link angle is unwrapped across the single-turn boundary, both are centred in their quantization
 step (an encoder floors; adding half a count removes the -1/2 count bias from the torsion), and
 homing fixes the motor counter so that theta_m/gamma - q is the true torsion.
@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from mrm_hil.host.joint_state import JointState, float_or_none, int_or_none
 
 TWO_PI = 2.0 * math.pi
-MOTOR_FIELD_BITS = 24
 MOTOR_COUNTER_BITS = 32
 
 
@@ -73,8 +72,10 @@ class JointTracker:
     Its state is column `index` of a JointState (the runtime's, shared with the compiled
     feedback step), or of one of its own."""
 
-    def __init__(self, spec: EncoderSpec, state: JointState | None = None, index: int = 0):
+    def __init__(self, spec: EncoderSpec, state: JointState | None = None, index: int = 0,
+                 motor_field_bits: int = MOTOR_COUNTER_BITS):
         self.spec = spec
+        self.motor_field_bits = motor_field_bits
         self._state = state if state is not None else JointState(1)
         self._i = index
         self._pending: tuple[int, float, int] = (0, 0.0, 0)
@@ -100,13 +101,13 @@ class JointTracker:
         self._state.motor_full[self._i] = signed32(home_counter_value)
         self._state.tracker_homed[self._i] = True
 
-    def peek(self, raw_motor24: int, raw_link_count: int) -> tuple[float, float]:
+    def peek(self, raw_motor: int, raw_link_count: int) -> tuple[float, float]:
         """(theta_m_rad, q_rad) of a new frame, without accepting it yet (plausibility checks):
         commit() accepts it, a later peek() forgets it."""
         if self._motor_full is None:
-            full = raw_motor24
+            full = raw_motor
         else:
-            full = nearest_unwrap(raw_motor24, MOTOR_FIELD_BITS, self._motor_full)
+            full = nearest_unwrap(raw_motor, self.motor_field_bits, self._motor_full)
         single = link_angle_single_turn(self.spec, raw_link_count)
         turns = self._link_turns
         if self._link_last is not None:
@@ -120,8 +121,8 @@ class JointTracker:
         st, i = self._state, self._i
         st.motor_full[i], st.link_last_rad[i], st.link_turns[i] = self._pending
 
-    def update(self, raw_motor24: int, raw_link_count: int) -> tuple[float, float]:
+    def update(self, raw_motor: int, raw_link_count: int) -> tuple[float, float]:
         """(theta_m_rad, q_rad) for a new frame, accepted; both continuous across wraps."""
-        angles = self.peek(raw_motor24, raw_link_count)
+        angles = self.peek(raw_motor, raw_link_count)
         self.commit()
         return angles

@@ -29,15 +29,17 @@ from mrm_hil.model import compliance, kinematics
 from mrm_hil.control.controllers import ControlInput
 from mrm_hil.control.filters import DifferentiatorVector
 from mrm_hil.host.joint_state import NO_INT, JointState
-from mrm_hil.host.measurement import EncoderSpec, JointTracker, home_count, signed32
+from mrm_hil.host.measurement import EncoderSpec, JointTracker, home_count
 from mrm_hil.host.supervisor import OK, Decision, StopBounds, Supervisor, Verdict
-from mrm_hil.drivers.mrmcan import codec
+from mrm_hil.protocol import host as events
+from mrm_hil.protocol.registry import load_protocol
+from mrm_hil.protocol.types import RUN_FLAGS, RUN_FLAGS_MASK, DriveFlag, DriveState, Request, RequestResult
 from mrm_hil.fault_specs import FaultSpec, check_faults
 from mrm_hil.errors import BusError, LogError, ModuleMissingError, MrmHilError, ProtocolError, SafetyStop
 from mrm_hil.log import topics
 from mrm_hil.log.writer import DEFAULT_BATCH_INTERVAL_NS, LogWriter
 from mrm_hil.io.realtime import RealtimeOptions, apply_realtime_options
-from mrm_hil.io.transport import RawFrame, Transport, host_receive_ids, parse_bus_spec
+from mrm_hil.io.transport import RawFrame, Transport, parse_bus_spec
 
 
 class SessionState(str, Enum):
@@ -98,7 +100,6 @@ LINK_VELOCITY_CORNER_HZ = 50.0  # the link-side velocity filter (q_d)
 MOTOR_VELOCITY_CORNER_HZ = 200.0  # the motor-side velocity filter (theta_m_d / gamma)
 PHASE_BUDGET_S = 5.0  # set-up and stop may take this long beyond the run's duration, no more
 STOP_REST_SPEED_RAD_S = 0.01  # link-referred motor speed below which the arm counts as at rest
-HOST_HEARTBEAT_PERIOD_NS = 100_000_000  # PROTOCOL.md: HOST_HEARTBEAT every 100 ms
 LOCKSTEP_LOG_BATCH_NS = 50_000_000  # log time a batch of records spans in lock-step (see _open_log)
 
 
@@ -164,22 +165,16 @@ class Session:
         # the Python path (host/joint_state.py).
         self.joint_state = js = JointState(self.n)
         self.supervisor = Supervisor(profile, js)
+        # the protocol's host side: the session hands it commands and requests, it hands back
+        # frames to send and events of the frames that arrived (mrm_hil/protocol/host.py)
+        self.link = load_protocol(profile.bus.protocol).host_link(profile)
         self.specs = [
             EncoderSpec(j.motor_encoder_counts_per_rev, j.link_encoder_bits, j.link_encoder_zero_count, j.gear_ratio)
             for j in profile.joints
         ]
-        self.trackers = [JointTracker(s, js, i) for i, s in enumerate(self.specs)]
+        self.trackers = [JointTracker(s, js, i, self.link.motor_count_bits) for i, s in enumerate(self.specs)]
         self.gammas = [j.gear_ratio for j in profile.joints]
         self.limits_nm = [j.torque_limit_nm for j in profile.joints]
-        self.node_index = {j.node_id: i for i, j in enumerate(profile.joints)}
-        # TORQUE_CMD groups and, in each, (slot, joint index) of its nodes: node 4g + s + 1
-        slots_of_group: dict[int, list[tuple[int, int]]] = {}
-        for i, j in enumerate(profile.joints):
-            group, slot = codec.command_slot(j.node_id)
-            slots_of_group.setdefault(group, []).append((slot, i))
-        self._command_groups = tuple((g, tuple(sorted(v))) for g, v in sorted(slots_of_group.items()))
-        self._next_heartbeat_ns = 0
-        self._heartbeat_counter = 0
         self.geometry = nominal_geometry(profile)
         self.sensor_node = profile.emulator.force_sensor.node_id if profile.emulator.force_sensor.present else None
         # Host state of the measurements
@@ -206,10 +201,7 @@ class Session:
         self.u_sent = [0.0] * self.n
         # Phase bookkeeping
         self._phase_k0 = 0
-        self._control_counter = 0
-        self._acks: dict[tuple[int, int], codec.ControlAck] = {}
-        self._sent_controls: dict[tuple[int, int], int] = {}  # (joint, counter) -> command this host sent
-        self._pending_controls: list[tuple[int, int, int, int]] = []
+        self._acks: dict[tuple[int, int], events.Answered] = {}  # (joint, ticket) -> the drive's answer
         self.feedback_ok = [False] * self.n
         self._fresh_home = js.fresh_home
         self._last_ok_k = js.last_ok_k
@@ -217,10 +209,12 @@ class Session:
         self._sample_t_ns = 0
         # glob[G_FRESH_T]: arrival of the last set of new samples of every joint (NO_INT: none);
         # glob[G_BLACKOUT]: the time since the set before it (a period: nothing lost), 0 if none now
-        self._glob = np.array([NO_INT, 0, 0], np.int64)
-        self._sensor_out = np.zeros(2)
-        self._frame_rows = np.zeros((feedback_cycle.FRAME_ROWS, 4), np.int64)
-        self._feedback_constants = feedback_cycle.FeedbackConstants(profile, self.q_vel, self.m_vel, self.supervisor, self.dt_s)
+        self._glob = np.array([NO_INT, 0], np.int64)
+        # what the protocol's compiled decoder writes: every joint's sample, the sensor's force
+        self._samples = np.zeros((self.n, len(events.SAMPLE_COLUMNS)), np.int64)
+        self._force = np.zeros(2)
+        self._feedback_constants = feedback_cycle.FeedbackConstants(profile, self.q_vel, self.m_vel, self.supervisor,
+                                                                    self.dt_s, self.link.motor_count_bits)
         self.compiled_feedback = True  # False: every cycle on the Python path (tests compare the two)
         self._resync_ns = int(profile.control.resync_gap_s * 1e9) if profile.control.resync_gap_s > 0 else None
         self._resync_max_gap = max(1, round(profile.control.resync_gap_s / self.dt_s))
@@ -235,7 +229,7 @@ class Session:
         self._compute_max_ns = 0
         self.f_sensor_fresh = False
         self._last_output = None
-        self._awaiting: dict[int, tuple[int, int]] = {}  # joint -> (command, counter)
+        self._awaiting: dict[int, tuple[int, int]] = {}  # joint -> (request, ticket)
         self._phase_step = 0
         self._run_k0: int | None = None
         self._hold: HoldController | None = None
@@ -252,7 +246,6 @@ class Session:
         self.cycles = 0
         self.skipped = 0
         self.k = 0
-        self._cmd_counter = 15  # the first command carries 0
         self._log: LogWriter | None = None
         self.log_path: Path | None = None
         self._emu = None
@@ -331,7 +324,7 @@ class Session:
             from mrm_hil.control.registry import injected_name
 
             self.controller_name = injected_name(self._injected_controller)
-        receive_ids = host_receive_ids(self.profile)
+        receive_ids = self.link.receive_ids
         self._open_log()
         if self._injected_transport is not None:
             self._transport = self._injected_transport
@@ -348,7 +341,9 @@ class Session:
             )
             sink = self._write_truth if self._log else None
             self._emu = EmulatorNode(arm, emu_transport, sink)
-        self._steady_step([])  # loads the compiled step now, not in a real-time loop (no frames: changes nothing)
+        # loads the compiled steps now, not in a real-time loop (no frames, no homed joint: nothing changes)
+        self._steady_step([])
+        self._steady_measurement()
         if busload_warning:
             self._event("warning", "bus", f"{busload_warning} (keep the worst-case load at or below 70 %)")
         for warning in getattr(self._transport, "warnings", ()):  # e.g. udp_multicast opened to the LAN
@@ -585,27 +580,16 @@ class Session:
     def _write_commands(self, k: int, deadline: int) -> None:
         """The command (it doubles as SYNC: the modules sample when it arrives), then the control
         requests and the heartbeat."""
-        # one count per command sent, not per period: after skipped periods the next command is
-        # 1 ahead, never 8..15, which a module reads as a second sender (PROTOCOL.md, Counters)
-        self._cmd_counter = (self._cmd_counter + 1) % 16
-        u_next, enable_next = self.u_next, self.enable_next
-        for group, slots in self._command_groups:
-            # slot s of group g is node 4g + s + 1 (PROTOCOL.md): placed by node id, never by joint index
-            torques, enables = [0.0] * 4, [False] * 4
-            for slot, i in slots:
-                torques[slot], enables[slot] = u_next[i], enable_next[i]
-            frame, _ = codec.encode_torque_command(torques, enables, self._cmd_counter, group)
+        link = self.link
+        for frame in link.command_frames(self.u_next, self.enable_next):
             self._send(frame)
         self._t_cmd_ns = self._frames_tx[0].timestamp_ns  # no answer to it can have arrived earlier
         self.joint_state.u_acting_nm[:] = self.u_sent  # what drove the plant up to the sample the answers will carry
         self.u_sent = list(self.u_next)
-        self._send_pending_controls()
-        if deadline >= self._next_heartbeat_ns:
-            # by session time, not by period index: skipped periods or a low rate must not starve
-            # the modules' heartbeat consumer (they refuse ENABLE, or fault, without it)
-            self._send(codec.encode_host_heartbeat(1, self._heartbeat_counter))
-            self._heartbeat_counter = (self._heartbeat_counter + 1) % 256
-            self._next_heartbeat_ns = deadline + HOST_HEARTBEAT_PERIOD_NS
+        for frame in link.request_frames():
+            self._send(frame)
+        for frame in link.heartbeat_frames(deadline):
+            self._send(frame)
 
     def _live_status(self, lateness_ns: int, compute_ns: int) -> dict:
         return {
@@ -622,8 +606,8 @@ class Session:
             "feedback_lost": [j.lost_total for j in self.supervisor.counters.joints],
         }
 
-    def _send(self, frame) -> None:
-        raw = self._transport.send(frame.arbitration_id, frame.data)
+    def _send(self, frame: events.OutFrame) -> None:
+        raw = self._transport.send(*frame)
         self._frames_tx.append(raw)
 
     def _receive(self, deadline_ns: int) -> list[RawFrame]:
@@ -632,10 +616,11 @@ class Session:
         # Everything waiting, and while the last command's answers are not all in, until
         # receive_window_s after it went out (normally over: they arrived while the loop slept).
         frames = self._transport.drain()
-        expected = self.n + (1 if self.sensor_node is not None else 0)
-        # only the last command's answers count: an older one (late, or its 4-bit counter aliasing
-        # after a stall) must not end the wait
-        answers = sum(1 for f in frames if _answer_counter(f) == self._cmd_counter and f.timestamp_ns >= self._t_cmd_ns)
+        expected = self.link.answers_per_cycle
+        # only the last command's answers count: an older one (late, or its counter aliasing after
+        # a stall) must not end the wait
+        current, t_cmd = self.link.is_current_answer, self._t_cmd_ns
+        answers = sum(1 for f in frames if current(f.arbitration_id, f.data, f.timestamp_ns, t_cmd))
         window_end = self._t_cmd_ns + int(self.profile.bus.receive_window_s * 1e9)
         while answers < expected:
             remaining = (window_end - self.clock.now_ns()) * 1e-9
@@ -645,7 +630,7 @@ class Session:
             if frame is None:
                 break
             frames.append(frame)
-            if _answer_counter(frame) == self._cmd_counter and frame.timestamp_ns >= self._t_cmd_ns:
+            if current(frame.arbitration_id, frame.data, frame.timestamp_ns, t_cmd):
                 answers += 1
         if answers >= expected:
             frames.extend(self._transport.drain())
@@ -658,31 +643,25 @@ class Session:
         return self._process_python(frames)
 
     def _steady_step(self, frames: list[RawFrame]) -> bool:
-        """The compiled step (host/feedback_cycle.py) on an ordinary cycle; False, with nothing
-        changed, for any other (the Python path then handles it)."""
-        rows = self._frame_rows
-        if len(frames) > feedback_cycle.FRAME_ROWS:
-            return False
-        for r, raw in enumerate(frames):
-            data = raw.data
-            if raw.is_error_frame or len(data) != 8:
-                return False
-            rows[r] = (raw.arbitration_id, int.from_bytes(data[:7], "little"), data[7], raw.timestamp_ns)
-        c = self._feedback_constants
-        js = self.joint_state
-        result = feedback_cycle.steady_feedback(
-            rows, len(frames), self.k, self._prev_k, self._cmd_counter, self._t_cmd_ns, self.period_ns, js.ints,
-            js.floats, self._glob, self._sensor_out, c.ints, c.floats, c.scalars, c.joint_of_id, c.sensor, c.crc_table,
-        )
-        if result != feedback_cycle.DONE:
+        """The compiled steps on an ordinary cycle: the protocol's decoder, then the host's
+        measurement (host/feedback_cycle.py); False, with nothing changed, for any other (the
+        Python path then handles it)."""
+        fresh = self.link.steady_decode(frames, self._t_cmd_ns, self._samples, self._force)
+        if fresh < 0 or self._steady_measurement() != feedback_cycle.DONE:
             return False
         self.feedback_ok = [True] * self.n
-        self.f_sensor_fresh = fresh = bool(self._glob[feedback_cycle.G_SENSOR_FRESH])
-        if fresh:
-            fx, fy = self._sensor_out.tolist()
+        self.f_sensor_fresh = fresh == 1
+        if fresh == 1:
+            fx, fy = self._force.tolist()
             self.f_sensor = (fx, fy)
         self._refresh_measurements()
         return True
+
+    def _steady_measurement(self) -> int:
+        c = self._feedback_constants
+        js = self.joint_state
+        return feedback_cycle.steady_measurement(self._samples, self.k, self._prev_k, self.period_ns, js.ints, js.floats,
+                                                 self._glob, c.ints, c.floats, c.scalars)
 
     def _motor_accel(self) -> list[float]:
         """Link-referred motor acceleration over the last refresh (rad/s^2): for the motor-side
@@ -707,83 +686,14 @@ class Session:
 
     def _process_python(self, frames: list[RawFrame]) -> Decision:
         worst: Decision = OK
-        got = [False] * self.n
-        first_data: list[bytes | None] = [None] * self.n  # the accepted answer of each joint this cycle
-        # an answer of the joint with another counter read after its accepted one: a backlog
-        # (a module or emulator that stalled answers every command it missed, in order)
-        backlog = [False] * self.n
-        corrupt = [False] * self.n
+        got = [False] * self.n  # a sample of the joint accepted this cycle
+        corrupt = [False] * self.n  # the joint's measurement frame was unreadable
         self.f_sensor_fresh = False
-        for raw in frames:
-            if raw.is_error_frame:
-                worst = _worse(worst, self._error_frame(raw))
-                continue
-            try:
-                msg = codec.decode(raw.arbitration_id, raw.data)
-            except ProtocolError:
-                base, node = raw.arbitration_id & 0x780, raw.arbitration_id & 0x7F
-                i = self.node_index.get(node) if base in (0x100, 0x280, 0x300) else None
-                if i is not None:
-                    corrupt[i] = corrupt[i] or base == 0x100
-                    worst = _worse(worst, self.supervisor.crc_error(i))
-                continue  # frames of other nodes (a babbler, unknown ids) are not ours
-            if isinstance(msg, codec.Feedback):
-                i = self.node_index.get(msg.node)
-                if i is None:
-                    continue
-                if msg.counter != self._cmd_counter or raw.timestamp_ns < self._t_cmd_ns:
-                    self.supervisor.frame_rejected(i)  # stale or reordered
-                    backlog[i] = backlog[i] or got[i]
-                    continue
-                if got[i]:
-                    if raw.data == first_data[i] or backlog[i]:
-                        # the same frame twice (duplicated), or the 4-bit counter come round in a
-                        # backlog: the answers to commands k and k + 16 both echo it, with the
-                        # other counters' answers between them (a spoofer's frame comes alone)
-                        self.supervisor.frame_rejected(i)
-                    else:
-                        # One module sends one answer per command: a second, different answer with
-                        # the right counter and CRC is a second sender for this node (a spoofer).
-                        worst = _worse(worst, self.supervisor.foreign_frame(
-                            f"two different FEEDBACK frames of {self.supervisor.names[i]} answer one command"))
-                    continue
-                got[i] = True
-                first_data[i] = raw.data
-                worst = _worse(worst, self._accept_feedback(i, msg, raw.timestamp_ns))
-                if self._last_ok_k[i] == self.k:
-                    self.joint_state.sample_t_ns[i] = raw.timestamp_ns  # its arrival: the time of the sample
-            elif isinstance(msg, codec.FtFeedback):
-                if msg.node == self.sensor_node and msg.counter == self._cmd_counter and raw.timestamp_ns >= self._t_cmd_ns:
-                    self.f_sensor = (msg.fx_n, msg.fy_n)
-                    self.f_sensor_fresh = True
-            elif isinstance(msg, codec.ControlAck):
-                i = self.node_index.get(msg.node)
-                if i is not None:
-                    if self._sent_controls.get((i, msg.counter)) != int(msg.command):
-                        # the module answers a CONTROL this host never sent (e.g. a foreign DISABLE)
-                        worst = _worse(worst, self.supervisor.foreign_frame(
-                            f"{self.supervisor.names[i]} acknowledged CONTROL {_command_name(msg.command)} "
-                            f"(counter {msg.counter}) that this host did not send"))
-                        continue
-                    self._acks[(i, msg.counter)] = msg
-            elif isinstance(msg, codec.Status):
-                i = self.node_index.get(msg.node)
-                if i is not None:
-                    self.fault_codes[i] = int(msg.fault_code)
-                    if msg.state == codec.ModuleState.FAULT and self._module_must_be_healthy():
-                        self.status_flags[i] |= _FAULT_FLAG
-                    elif self._run_flags_required() and msg.state != codec.ModuleState.ENABLED:
-                        worst = _worse(worst, self.supervisor.module_state(
-                            i, int(msg.flags), _RUN_FLAGS, _RUN_FLAGS_MASK, f"{self.state.value} (STATUS says {msg.state.name})"))
-            elif isinstance(msg, (codec.TorqueCommand, codec.Control, codec.HostHeartbeat)):
-                # Only this host sends these, and a CAN node does not receive its own frames: one
-                # that arrives here comes from another sender (a second host, a replay, a spoofer).
-                worst = _worse(worst, self.supervisor.foreign_frame(
-                    f"{_frame_name(msg, raw.arbitration_id)} that this host did not send"))
+        worst = self._absorb(frames, got, corrupt, worst)
         for i in range(self.n):
             if self.status_flags[i] & _FAULT_FLAG and self._module_must_be_healthy():
                 code = self.fault_codes[i]
-                name = codec.FaultCode(code).name if code in _FAULT_NAMES else "unknown"
+                name = self.link.fault_name(code)
                 worst = _worse(worst, self.supervisor.module_fault(i, code, name))
         if self._run_flags_required():
             # running or holding: every module enabled, homed, its brake released, no fault or
@@ -791,7 +701,7 @@ class Session:
             for i in range(self.n):
                 if got[i] and not self.status_flags[i] & _FAULT_FLAG:
                     worst = _worse(worst, self.supervisor.module_state(
-                        i, int(self.status_flags[i]), _RUN_FLAGS, _RUN_FLAGS_MASK, self.state.value))
+                        i, int(self.status_flags[i]), RUN_FLAGS, RUN_FLAGS_MASK, self.state.value))
         for i in range(self.n):
             if got[i]:
                 self.supervisor.feedback_ok(i)
@@ -819,6 +729,42 @@ class Session:
             # the stop is supervised too: it must not move the arm faster or further than it was
             bounds = self._stop_bounds.update(self.k - self._phase_k0, self.q, self.qd)
             worst = _worse(worst, self.supervisor.limits(self.q, self.qd, *bounds))
+        return worst
+
+    def _absorb(self, frames: list[RawFrame], got: list[bool], corrupt: list[bool], worst: Decision) -> Decision:
+        """The protocol's events of the cycle's frames, supervised in their order (the first of two
+        equally severe verdicts names the stop); got, corrupt: per joint, updated."""
+        supervisor = self.supervisor
+        for ev in self.link.absorb(frames, self._t_cmd_ns):
+            kind = type(ev)
+            if kind is events.Sample:
+                i = ev.joint
+                got[i] = True
+                worst = _worse(worst, self._accept_feedback(i, ev, ev.arrival_ns))
+                if self._last_ok_k[i] == self.k:
+                    self.joint_state.sample_t_ns[i] = ev.arrival_ns  # its arrival: the time of the sample
+            elif kind is events.Rejected:
+                supervisor.frame_rejected(ev.joint)  # stale, reordered or duplicated
+            elif kind is events.Corrupt:
+                corrupt[ev.joint] = corrupt[ev.joint] or ev.measurement
+                worst = _worse(worst, supervisor.crc_error(ev.joint))
+            elif kind is events.Foreign:
+                worst = _worse(worst, supervisor.foreign_frame(ev.text))
+            elif kind is events.Force:
+                self.f_sensor = (ev.fx_n, ev.fy_n)
+                self.f_sensor_fresh = True
+            elif kind is events.Answered:
+                self._acks[(ev.joint, ev.ticket)] = ev
+            elif kind is events.BusErrorFrame:
+                worst = _worse(worst, self._error_frame(ev.frame))
+            elif kind is events.ModuleStatus:
+                i = ev.joint
+                self.fault_codes[i] = ev.fault_code
+                if ev.state == DriveState.FAULT and self._module_must_be_healthy():
+                    self.status_flags[i] |= _FAULT_FLAG
+                elif self._run_flags_required() and ev.state != DriveState.ENABLED:
+                    worst = _worse(worst, supervisor.module_state(
+                        i, ev.flags, RUN_FLAGS, RUN_FLAGS_MASK, f"{self.state.value} (the drive reports {ev.state.name})"))
         return worst
 
     def _run_flags_required(self) -> bool:
@@ -871,10 +817,10 @@ class Session:
     def _accept_feedback(self, i: int, msg, arrival_ns: int) -> Decision:
         tracker = self.trackers[i]
         js = self.joint_state
-        flags = int(msg.status_flags)
+        flags = msg.flags
         self.status_flags[i] = flags
         decision = OK
-        theta_m, q = tracker.peek(msg.motor_count24, msg.link_count)
+        theta_m, q = tracker.peek(msg.motor_count, msg.link_count)
         q_last, theta_m_last = float(js.q_rad[i]), float(js.theta_m_rad[i])
         if self._fresh_home[i]:
             self._fresh_home[i] = False
@@ -953,8 +899,8 @@ class Session:
         self.u_next, self.enable_next = [0.0] * self.n, [False] * self.n
         self._awaiting = {}
         for i in range(self.n):
-            self._control(i, codec.ControlCommand.BRAKE_ENGAGE)
-            self._control(i, codec.ControlCommand.DISABLE)
+            self._control(i, Request.BRAKE_ENGAGE)
+            self._control(i, Request.DISABLE)
         self._phase_step, self._step_k = 5, self.k
 
     def _stop_from_setup(self, final: SessionState, exit_code: int, reason: str, cause: tuple = ()) -> None:
@@ -1075,17 +1021,9 @@ class Session:
     def _elapsed_s(self) -> float:
         return (self.k - self._phase_k0) * self.dt_s
 
-    def _control(self, i: int, command: int, argument: int = 0) -> None:
-        self._control_counter = (self._control_counter + 1) % 256
-        self._pending_controls.append((i, command, argument, self._control_counter))
-        self._awaiting[i] = (command, self._control_counter)
-
-    def _send_pending_controls(self) -> None:
-        pending, self._pending_controls = self._pending_controls, []
-        for i, command, argument, counter in pending:
-            node = self.profile.joints[i].node_id
-            self._send(codec.encode_control(node, command, signed32(argument), counter))
-            self._sent_controls[(i, counter)] = int(command)  # an ACK of anything else is foreign
+    def _control(self, i: int, request: Request, argument: int = 0) -> None:
+        """Ask a drive for a bring-up or stop step (sent with this cycle's command)."""
+        self._awaiting[i] = (request, self.link.request(i, request, argument))
 
     def _all_acked(self) -> bool:
         for i, (command, counter) in list(self._awaiting.items()):
@@ -1098,8 +1036,8 @@ class Session:
         failures = []
         for i, (command, counter) in self._awaiting.items():
             ack = self._acks.get((i, counter))
-            if ack is not None and ack.result != codec.ControlResult.OK:
-                failures.append(f"{self.supervisor.names[i]} rejected {codec.ControlCommand(command).name} ({ack.result.name})")
+            if ack is not None and ack.result != RequestResult.OK:
+                failures.append(f"{self.supervisor.names[i]} rejected {Request(command).name} ({ack.result.name})")
         return failures
 
     def _control_all(self, command: int) -> None:
@@ -1126,7 +1064,7 @@ class Session:
 
     def _phase_discover(self) -> None:
         if self._phase_step == 0:
-            self._control_all(codec.ControlCommand.PING)
+            self._control_all(Request.PING)
             self._phase_step = 1
             return
         sensor_ok = self.sensor_node is None or self.f_sensor is not None
@@ -1134,12 +1072,12 @@ class Session:
             self._await_fault_reset()
             return
         if self._all_acked() and all(self.feedback_seen) and sensor_ok:
-            faulted = [i for i in range(self.n) if self.status_flags[i] & codec.StatusFlag.FAULT]
+            faulted = [i for i in range(self.n) if self.status_flags[i] & DriveFlag.FAULT]
             if faulted:
                 # A module left in FAULT (e.g. by its timeout when the last host died) is reset once.
                 self._awaiting = {}
                 for i in faulted:
-                    self._control(i, codec.ControlCommand.FAULT_RESET)
+                    self._control(i, Request.FAULT_RESET)
                 self._phase_step, self._step_k = 2, self.k
                 return
             self._enter(SessionState.homing, "all modules answered")
@@ -1157,12 +1095,12 @@ class Session:
             )
 
     def _await_fault_reset(self) -> None:
-        """Phase steps 2-3 of discovery: the FAULT_RESET answers, then a FEEDBACK answered after
+        """Phase steps 2-3 of discovery: the FAULT_RESET answers, then a sample answered after
         them (the one read with an answer was sampled before the module took the reset)."""
         timeout_s = self._ack_timeout_s
         if self._phase_step == 2:
             if self._all_acked():
-                rejected = [i for i, (c, n) in self._awaiting.items() if self._acks[(i, n)].result != codec.ControlResult.OK]
+                rejected = [i for i, (c, n) in self._awaiting.items() if self._acks[(i, n)].result != RequestResult.OK]
                 if rejected:
                     names = "; ".join(f"{self.supervisor.names[i]} (fault code {self.fault_codes[i]})" for i in rejected)
                     self._refuse(f"{names}: FAULT_RESET refused, the module's fault persists")
@@ -1188,11 +1126,11 @@ class Session:
 
     def _phase_home(self) -> None:
         if self._phase_step == 0:
-            self._control_all(codec.ControlCommand.BRAKE_ENGAGE)
+            self._control_all(Request.BRAKE_ENGAGE)
             self._phase_step = 1
             return
         if self._phase_step == 1:
-            braked = all(f & codec.StatusFlag.BRAKE_ENGAGED for f in self.status_flags)
+            braked = all(f & DriveFlag.BRAKE_ENGAGED for f in self.status_flags)
             if braked and self._all_acked() and self._elapsed_s() >= BRAKE_SETTLE_S:
                 self._awaiting = {}
                 self._home_values = {}
@@ -1201,7 +1139,7 @@ class Session:
                     torsion = compliance.torsion_from_torque(nominal_drive(self.profile, i), tau_g[i])
                     value = home_count(self.specs[i], self.q[i], torsion)
                     self._home_values[i] = value
-                    self._control(i, codec.ControlCommand.SET_HOME, value)
+                    self._control(i, Request.SET_HOME, value)
                 self._phase_step = 2
             elif self._elapsed_s() > BRAKE_SETTLE_S + self._ack_timeout_s:
                 raise SafetyStop("homing: brakes did not report engaged")
@@ -1215,7 +1153,7 @@ class Session:
             self._home_k = self.k
             return
         if self._phase_step == 3 and self.k > self._home_k:
-            if all(f & codec.StatusFlag.HOMED for f in self.status_flags):
+            if all(f & DriveFlag.HOMED for f in self.status_flags):
                 self.theta_m_at_home = list(self.theta_m)
                 self._event("info", "runtime", "homed: torsion " + ", ".join(f"{self.theta_m[i] / self.gammas[i] - self.q[i]:+.3e}" for i in range(self.n)) + " rad")
                 self.m_vel.reset([self.theta_m[i] / self.gammas[i] for i in range(self.n)])
@@ -1228,7 +1166,7 @@ class Session:
 
     def _phase_enable(self) -> None:
         if self._phase_step == 0:
-            self._control_all(codec.ControlCommand.ENABLE)
+            self._control_all(Request.ENABLE)
             self._phase_step = 1
             return
         if self._phase_step == 1:
@@ -1245,12 +1183,12 @@ class Session:
         # hold the arm with torque while the brake is still on, then let the brake go
         self._command_from(self._hold, enable=True)
         if self._phase_step == 2 and (self.k - self._step_k) * self.dt_s >= 0.02:
-            self._control_all(codec.ControlCommand.BRAKE_RELEASE)
+            self._control_all(Request.BRAKE_RELEASE)
             self._brake_release_sent = True
             self._phase_step = 3
             self._step_k = self.k
         elif self._phase_step == 3:
-            released = not any(f & codec.StatusFlag.BRAKE_ENGAGED for f in self.status_flags)
+            released = not any(f & DriveFlag.BRAKE_ENGAGED for f in self.status_flags)
             if released and (self.k - self._step_k) * self.dt_s >= 0.01:
                 self.controller.reset(self._control_input())
                 self._run_k0 = self.k
@@ -1302,7 +1240,7 @@ class Session:
             at_rest = all(abs(v) < STOP_REST_SPEED_RAD_S for v in self.md)
             self._command_from(self._hold, enable=True)
             if at_rest or elapsed >= profile.safety.stop_ramp_s:
-                self._control_all(codec.ControlCommand.BRAKE_ENGAGE)
+                self._control_all(Request.BRAKE_ENGAGE)
                 self._phase_step, self._step_k = 4, self.k
             return
         if self._phase_step == 4:
@@ -1318,7 +1256,7 @@ class Session:
                 self._command_from(self._hold, enable=True, scale=ramp)
                 return
             self.u_next, self.enable_next = [0.0] * self.n, [False] * self.n
-            self._control_all(codec.ControlCommand.DISABLE)
+            self._control_all(Request.DISABLE)
             self._phase_step, self._step_k = 2, self.k
             return
         self.u_next, self.enable_next = [0.0] * self.n, [False] * self.n
@@ -1498,42 +1436,12 @@ class Session:
         }
 
 
-_FAULT_FLAG = int(codec.StatusFlag.FAULT)
-_BRAKE_FLAG = int(codec.StatusFlag.BRAKE_ENGAGED)
-# While running or holding every module reads enabled and homed, with no brake, fault or timeout
-_RUN_FLAGS_MASK, _RUN_FLAGS = feedback_cycle.RUN_FLAGS_MASK, feedback_cycle.RUN_FLAGS
-
-
-def _command_name(command: int) -> str:
-    try:
-        return codec.ControlCommand(command).name
-    except ValueError:
-        return str(command)
-
-
-def _frame_name(msg, arbitration_id: int) -> str:
-    if isinstance(msg, codec.TorqueCommand):
-        return f"TORQUE_CMD group {msg.group} (id 0x{arbitration_id:03X})"
-    if isinstance(msg, codec.Control):
-        return f"CONTROL {_command_name(msg.command)} for node {msg.node} (id 0x{arbitration_id:03X})"
-    return f"HOST_HEARTBEAT (id 0x{arbitration_id:03X})"
-_FAULT_NAMES = {int(c) for c in codec.FaultCode}
+_FAULT_FLAG = int(DriveFlag.FAULT)
+_BRAKE_FLAG = int(DriveFlag.BRAKE_ENGAGED)
 
 
 _SETUP_STATES = (SessionState.discovering, SessionState.homing, SessionState.enabling)
 _SEVERITY = {Verdict.ok: 0, Verdict.hold: 1, Verdict.stop: 2, Verdict.bus_stop: 3}
-
-
-def _answer_counter(raw: RawFrame) -> int | None:
-    """The TORQUE_CMD counter a FEEDBACK / FT_FEEDBACK frame echoes (None for other frames)."""
-    if len(raw.data) < 8:
-        return None
-    base = raw.arbitration_id & 0x780
-    if base == 0x100:
-        return (raw.data[5] >> 4) & 0x0F  # FEEDBACK.counter: bits 44..47
-    if base == 0x180:
-        return raw.data[6] & 0x0F  # FT_FEEDBACK.counter: bits 48..51
-    return None
 
 
 def _worse(a: Decision, b: Decision) -> Decision:

@@ -15,6 +15,7 @@ from enum import Enum
 from mrm_hil.config import ForceReaction, Profile
 from mrm_hil.model import compliance
 from mrm_hil.host.joint_state import JointState
+from mrm_hil.protocol.types import DriveFlag
 
 
 class Verdict(Enum):
@@ -34,8 +35,9 @@ class Decision:
 
 
 OK = Decision(Verdict.ok)
-# status bits as the modules report them (drivers/mrmcan PROTOCOL.md, "Status bits")
-_FLAG_NAMES = ((1, "enabled"), (2, "brake_engaged"), (4, "fault"), (8, "homed"), (16, "command_timeout"))
+# the drive flags a running session requires or forbids, by name (the reasons name them)
+_FLAG_NAMES = tuple((int(f), f.name.lower()) for f in (DriveFlag.ENABLED, DriveFlag.BRAKE_ENGAGED, DriveFlag.FAULT,
+                                                       DriveFlag.HOMED, DriveFlag.COMMAND_TIMEOUT))
 MISMATCH_FILTER_GAIN = 0.05  # first-order low-pass per back-to-back sample: ~20 ms at 1 kHz
 
 
@@ -243,7 +245,7 @@ class Supervisor:
                                       "(module reset, or another sender on the bus)", ("module", i))
 
     def foreign_frame(self, what: str) -> Decision:
-        """A frame only this host may send (a command, a CONTROL, a heartbeat) that it did not send,
+        """A frame only this host may send (a command, a request, a heartbeat) that it did not send,
         or a second answer of one node in one cycle with other data: two senders on the bus."""
         return Decision(Verdict.stop, f"bus: {what}: another sender on the bus", ("bus", -1))
 

@@ -52,7 +52,6 @@ from can.interfaces.udp_multicast.bus import SO_TIMESTAMPNS, GeneralPurposeUdpMu
 from can.interfaces.udp_multicast.utils import is_msgpack_installed
 from can.interfaces.virtual import VirtualBus
 
-from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.errors import BusError
 
 UDP_DEFAULT_PORT = 43113  # python-can's UdpMulticastBus default
@@ -423,26 +422,6 @@ def _format_udp(group: str, port: int) -> str:
 
 def _looks_like_address(channel: str) -> bool:
     return ":" in channel or channel.replace(".", "").isdigit()
-
-
-def host_receive_ids(profile) -> list[int]:
-    """The ids a host listens to for a profile: the answers (FEEDBACK, CONTROL_ACK, STATUS,
-    FT_FEEDBACK), and the frames only a host sends (the modules' ids: TORQUE_CMD, CONTROL,
-    HOST_HEARTBEAT). A node does not receive its own frames, so one of those that arrives comes
-    from a second sender, which the runtime stops for."""
-    nodes = [j.node_id for j in profile.joints]
-    ids = [0x100 + n for n in nodes] + [0x280 + n for n in nodes] + [0x300 + n for n in nodes]
-    fs = profile.emulator.force_sensor
-    if fs.present:
-        ids.append(0x180 + fs.node_id)
-    return ids + module_receive_ids(profile)
-
-
-def module_receive_ids(profile) -> list[int]:
-    """The ids the modules of a profile listen to: TORQUE_CMD groups, CONTROL, HOST_HEARTBEAT."""
-    nodes = [j.node_id for j in profile.joints]
-    groups = sorted({codec.command_slot(n)[0] for n in nodes})
-    return [0x080 + g for g in groups] + [0x200 + n for n in nodes] + [0x700]
 
 
 _ECHO_TTL_NS = 1_000_000_000  # an own frame not looped back within 1 s is forgotten

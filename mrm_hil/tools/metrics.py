@@ -131,10 +131,10 @@ def _histogram(values_us: np.ndarray) -> dict:
 
 def measured_busload(log, duration_s: float, bitrate_bps: float) -> dict:
     """Bus load the log's /can frames imply (worst-case stuffing), babblers included."""
-    from mrm_hil.drivers.mrmcan.schedule import worst_case_bits
+    from mrm_hil.protocol.schedule import worst_case_bits
 
     n = sum(1 for _ in log.raw_messages(topics.TOPIC_CAN))
-    # every frame of the protocol (and of the emulated babbler) carries 8 bytes
+    # counted as classic 8-byte frames with 11-bit ids (the reference protocol's, the emulated babbler's)
     bits = n * worst_case_bits(8)
     return {"frames": n, "load_worst_case": bits / duration_s / bitrate_bps if duration_s > 0 else None}
 

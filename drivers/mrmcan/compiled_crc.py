@@ -1,4 +1,4 @@
-"""The mrmcan frame CRC (drivers/mrmcan/codec.py) for the compiled cycles of both sides.
+"""The mrmcan frame CRC (codec.py) for the compiled paths of both sides (host_compiled.py, module_compiled.py).
 
 Frames travel there as their 56-bit payload (data bytes 0..6, little-endian) and their CRC byte
 (byte 7), apart: a 64-bit word would not fit numba's int64 with the CRC's top bit set.
@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from mrm_hil.drivers.mrmcan import codec
+from . import codec
 
 CRC_TABLE = np.array(codec._CRC_TABLE, dtype=np.int64)
 

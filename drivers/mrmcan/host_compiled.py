@@ -1,0 +1,74 @@
+"""mrmcan's decoder of an ordinary running cycle, compiled (numba): the fast half of MrmcanHostLink.
+
+The frames of a cycle travel as rows (id, 56-bit payload, CRC byte, arrival ns). An ordinary cycle
+holds one readable, current FEEDBACK of every joint and perhaps the force sensor's FT_FEEDBACK;
+its samples go into the host's array and the host's compiled measurement step takes them. Anything
+else (STATUS, CONTROL_ACK, a bad CRC, a reserved bit, a stale, lost or duplicated answer, an
+unknown id) returns FALL_BACK with nothing written, and MrmcanHostLink.absorb reads the cycle.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from . import codec
+from .compiled_crc import crc
+
+DONE, FALL_BACK = 0, -1
+FRAME_ROWS = 64  # more frames than this in one cycle: absorb
+_RESERVED = codec.STATUS_RESERVED_MASK
+_FORCE_STEP = codec.FORCE_STEP_N
+_MASK24 = (1 << 24) - 1
+_MASK20 = (1 << 20) - 1
+
+
+@njit(cache=True)
+def steady_decode(frames, count, cmd_counter, t_cmd_ns, joint_of_id, registers, sensor, table, samples, force):
+    """frames[r] = (id, payload, CRC, arrival ns), r < count. Returns 1 (sensor fresh) or 0 with
+    samples[i] = (motor count 24 bits, link count, flags, arrival) of every joint and force = (fx, fy)
+    if fresh, or FALL_BACK with nothing written. sensor = (FT_FEEDBACK id or -1, its CRC register)."""
+    n = samples.shape[0]
+    row_of = np.full(n, -1, np.int64)
+    sensor_fresh = 0
+    fx = 0.0
+    fy = 0.0
+    for r in range(count):
+        aid = frames[r, 0]
+        payload = frames[r, 1]
+        if aid < 0 or aid >= joint_of_id.shape[0]:
+            return FALL_BACK
+        i = joint_of_id[aid]
+        if i >= 0:
+            if crc(registers[i], payload, table) != frames[r, 2]:
+                return FALL_BACK
+            if (payload >> 48) & _RESERVED:
+                return FALL_BACK
+            if ((payload >> 44) & 0xF) != cmd_counter or row_of[i] >= 0 or frames[r, 3] < t_cmd_ns:
+                return FALL_BACK  # stale, reordered or duplicated: absorb counts it
+            row_of[i] = r
+        elif aid == sensor[0]:
+            if crc(sensor[1], payload, table) != frames[r, 2]:
+                return FALL_BACK
+            if ((payload >> 48) & 0xF) == cmd_counter and frames[r, 3] >= t_cmd_ns:
+                raw_x = payload & 0xFFFF
+                raw_y = (payload >> 16) & 0xFFFF
+                fx = (raw_x - 0x10000 if raw_x >> 15 else raw_x) * _FORCE_STEP
+                fy = (raw_y - 0x10000 if raw_y >> 15 else raw_y) * _FORCE_STEP
+                sensor_fresh = 1
+        else:
+            return FALL_BACK  # STATUS, CONTROL_ACK, other nodes, unknown ids
+    for i in range(n):
+        if row_of[i] < 0:
+            return FALL_BACK
+    for i in range(n):
+        r = row_of[i]
+        payload = frames[r, 1]
+        samples[i, 0] = payload & _MASK24
+        samples[i, 1] = (payload >> 24) & _MASK20
+        samples[i, 2] = (payload >> 48) & 0xFF
+        samples[i, 3] = frames[r, 3]
+    if sensor_fresh:
+        force[0] = fx
+        force[1] = fy
+    return sensor_fresh

@@ -1,0 +1,36 @@
+"""The protocol object a plug-in registers: its name, its two sides, its bus schedule and its
+description file."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from pathlib import Path
+
+from mrm_hil.protocol.schedule import FrameSpec
+
+
+class ProtocolDriver(ABC):
+    """What a protocol plug-in registers in the entry-point group "mrm_hil.protocols"."""
+
+    name: str
+    version: int = 1
+
+    @abstractmethod
+    def host_link(self, profile):
+        """A new mrm_hil.protocol.host.HostLink for one session of `profile`."""
+
+    @abstractmethod
+    def module_link(self, profile):
+        """A new mrm_hil.protocol.module.ModuleLink: the emulated modules' side, for `profile`."""
+
+    @abstractmethod
+    def cycle_frames(self, n_joints: int, force_sensor: bool, node_ids=None) -> list[FrameSpec]:
+        """The bus schedule: every frame of a control cycle and of the protocol's own clocks.
+        ProtocolError for node ids the protocol cannot carry."""
+
+    def description_file(self) -> Path | None:
+        """The protocol's description for third-party tools (a DBC, an EDS), if it has one."""
+        return None
+
+    def __repr__(self) -> str:
+        return f"<protocol {self.name} v{self.version}>"
