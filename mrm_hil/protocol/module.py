@@ -118,7 +118,7 @@ class ModuleLink(ABC):
 
     def feedback_rows(self, rows: np.ndarray, count: int, counter: int) -> list[OutFrame]:
         """feedback() of rows[k] = (joint, motor count, link count, flags), k < count."""
-        return [self.feedback(j, motor, link, flags, counter) for j, motor, link, flags in rows[:count].tolist()]
+        return [self.feedback(j, motor, link, flags, counter) for j, motor, link, flags in rows[:count, :4].tolist()]
 
     def status_rows(self, rows: np.ndarray, count: int) -> list[OutFrame]:
         """status() of rows[k] = (joint, state, fault code, flags, uptime ms, counter), k < count."""
