@@ -43,9 +43,10 @@ def _session(profile, tmp_path, name, faults, compiled, controller="proposed"):
     path = tmp_path / f"{name}.mcap"
     session = Session(profile, SessionOptions(controller=controller, duration_s=0.9, lockstep=True, log_path=path, seed=4,
                                               faults=tuple(parse_fault(f) for f in faults)))
-    session.compiled_feedback = compiled
+    m = session.measurement
+    m.compiled_feedback = compiled
     steady = [0]
-    step, process = session._steady_step, session._process
+    step, process = m.steady_step, m.process
     states = []
 
     def counted(frames):
@@ -57,13 +58,12 @@ def _session(profile, tmp_path, name, faults, compiled, controller="proposed"):
         # everything the step writes, every cycle (the log shows only some of it: the supervisor's
         # counters and filtered mismatch, the force sensor's value, the filters' inner state)
         decision = process(frames)
-        js = session.joint_state
-        states.append((decision, session.q, session.theta_m, session.qd, session.md, session.feedback_ok,
-                       session.f_sensor, session.f_sensor_fresh, session._blackout_ns, js.ints.tolist(),
-                       repr(js.floats.tolist())))
+        js = m.joint_state
+        states.append((decision, m.q, m.theta_m, m.qd, m.md, m.feedback_ok, m.f_sensor, m.f_sensor_fresh, m.blackout_ns,
+                       js.ints.tolist(), repr(js.floats.tolist())))
         return decision
 
-    session._steady_step, session._process = counted, process_and_keep_state
+    m.steady_step, m.process = counted, process_and_keep_state
     result = session.run()
     return result, open_log(path), steady[0], states
 
@@ -113,26 +113,26 @@ class _Captured:
 
     def __init__(self, profile):
         self.session = session = Session(profile, SessionOptions(controller="pd", duration_s=0.7, lockstep=True, seed=4))
-        step = session._steady_step
+        step = session.measurement.steady_step
 
         def capture(frames):
             if session.k == 600 and not hasattr(self, "frames"):
-                js = session.joint_state
+                js = session.measurement.joint_state
                 self.frames = list(frames)
-                self.args = (session.k, session._prev_k, session.period_ns)
-                self.command = (session.link.command_counter, session._t_cmd_ns)
-                self.ints, self.floats, self.glob = js.ints.copy(), js.floats.copy(), session._glob.copy()
+                self.args = (session.k, session.prev_k, session.period_ns)
+                self.command = (session.hardware.link.command_counter, session.hardware.command_ns)
+                self.ints, self.floats, self.glob = js.ints.copy(), js.floats.copy(), session.measurement.glob.copy()
             return step(frames)
 
-        session._steady_step = capture
+        session.measurement.steady_step = capture
         assert session.run().exit_code == 0
         assert session.state.value == "stopped" and self.frames
 
     def run(self, frames, constants=None):
         """The compiled steps (the protocol's decoder, then the host's measurement) on copies of
         the captured state: (result, ints, floats)."""
-        c = constants or self.session._feedback_constants
-        link = self.session.link
+        c = constants or self.session.measurement.feedback_constants
+        link = self.session.hardware.link
         counter_now, (link.command_counter, t_cmd_ns) = link.command_counter, self.command
         samples, force = np.zeros((len(c.ints[0]), 4), np.int64), np.zeros(2)
         try:
@@ -198,7 +198,7 @@ def test_encoder_step_bound_is_the_supervisors(captured):
     link_per_rad = (1 << j.link_encoder_bits) / (2 * math.pi)
     motor_per_rad = j.gear_ratio * j.motor_encoder_counts_per_rev / (2 * math.pi)
     allowed = 4 * j.speed_limit_rad_s * captured.session.dt_s + 2 / link_per_rad
-    c = copy.deepcopy(captured.session._feedback_constants)
+    c = copy.deepcopy(captured.session.measurement.feedback_constants)
     c.floats[feedback_cycle.C_F_ROWS.index("speed_limit_rad_s"), 0] = 1e9
     results = {}
     for link_factor, motor_factor in ((0.9, 0.9), (1.1, 0.9), (0.9, 1.1)):
@@ -215,6 +215,6 @@ def test_position_and_speed_limits_hand_the_cycle_back(captured):
     q = floats[FLOAT_ROW["q_rad"], 0]
     v = floats[FLOAT_ROW["q_vel_v"], 0]
     for row, value in (("position_max_rad", q - 1e-6), ("position_min_rad", q + 1e-6), ("speed_limit_rad_s", abs(v) * 0.99)):
-        c = copy.deepcopy(captured.session._feedback_constants)
+        c = copy.deepcopy(captured.session.measurement.feedback_constants)
         c.floats[feedback_cycle.C_F_ROWS.index(row), 0] = value
         assert captured.run(captured.frames, c)[0] == feedback_cycle.FALL_BACK, row

@@ -250,7 +250,7 @@ def test_metadata_that_does_not_parse_is_a_one_line_log_error(tmp_path):
 
 _FAILING_RUN = textwrap.dedent("""
     import sys
-    from mrm_hil.host import session as runtime
+    from mrm_hil.host import measuring
     from mrm_hil.errors import ConfigError
 
     mode = sys.argv[1]
@@ -258,7 +258,7 @@ _FAILING_RUN = textwrap.dedent("""
     def fail(self, frames):  # raised by the set-up after the log is open
         raise ConfigError("injected: the compiled step refuses") if mode == "config" else RuntimeError("injected")
 
-    runtime.Session._steady_step = fail
+    measuring.Measurement.steady_step = fail
     from mrm_hil.cli import main
 
     sys.argv = ["mrm-hil", *sys.argv[2:]]
@@ -307,7 +307,9 @@ def test_an_exception_out_of_the_session_is_the_exit_code_of_its_end_record(mrm2
     def refuse(self, frames):
         raise ConfigError("injected after the log opened")
 
-    monkeypatch.setattr(Session, "_steady_step", refuse)
+    from mrm_hil.host.measuring import Measurement
+
+    monkeypatch.setattr(Measurement, "steady_step", refuse)
     path = tmp_path / "raised.mcap"
     profile = mrm2.with_overrides(bus={"channel": channel})
     with pytest.raises(ConfigError):

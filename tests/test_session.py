@@ -158,7 +158,7 @@ def test_a_feedback_blackout_holds_the_command_instead_of_winding_the_controller
                                               log_path=path))
     result = session.run()
     assert result.exit_code == 0, result.reason
-    assert 3 * 39 <= session.command_held_cycles <= 3 * 41
+    assert 3 * 39 <= session.commander.command_held_cycles <= 3 * 41
     cyc = open_log(path).columns(topics.TOPIC_CYCLE)
     running = np.asarray(cyc["state"]) == SessionState.running.value
     err = np.asarray(cyc["q_rad"])[running] - np.asarray(cyc["q_hat_rad"])[running]

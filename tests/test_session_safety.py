@@ -37,7 +37,7 @@ def _run(profile, tmp_path, name="s", controller="pd", duration_s=0.8, faults=()
 
 def _assert_arm_safe(session):
     """Every emulated module braked, not enabled, applying no torque."""
-    arm = session._emu.arm
+    arm = session.emulator.node.arm
     for m in arm.modules:
         assert m.state is not ModuleState.ENABLED, f"node {m.node_id} still enabled"
         assert m.brake_engaged_cmd, f"node {m.node_id}: brake not commanded"
@@ -160,7 +160,8 @@ class _RunawayHold(HoldController):
 ])
 def test_a_stop_that_accelerates_the_arm_escalates_to_brakes_and_torque_off(mrm2, tmp_path, channel, monkeypatch,
                                                                             push_nm, caught_by):
-    import mrm_hil.host.session as runtime
+    import mrm_hil.host.phases as phases
+    import mrm_hil.host.reactions as reactions
 
     duration_s = 0.5
     run_k0 = {}
@@ -172,7 +173,8 @@ def test_a_stop_that_accelerates_the_arm_escalates_to_brakes_and_torque_off(mrm2
         _RunawayHold.push_from_k = run_k0["k"] + int(duration_s * 1000)  # the stop's first cycle
         return out
 
-    monkeypatch.setattr(runtime, "HoldController", _RunawayHold)
+    monkeypatch.setattr(phases, "HoldController", _RunawayHold)  # the hold of the enable and of the stop
+    monkeypatch.setattr(reactions, "HoldController", _RunawayHold)
     profile = mrm2.with_overrides(bus={"channel": channel})
     if caught_by.startswith("speed"):  # joint 2 a low speed limit (as the fault table's speed row)
         joints = [j.model_dump(mode="json") for j in profile.joints]
@@ -206,7 +208,7 @@ def test_a_stop_that_accelerates_the_arm_escalates_to_brakes_and_torque_off(mrm2
     assert (0x04, 2) in _tx_controls(log) and (0x02, 2) in _tx_controls(log)  # BRAKE_ENGAGE, DISABLE
     _assert_arm_safe(session)
     # the brakes bring the arm to rest (it may still slide on them when the session ends)
-    arm = session._emu.arm
+    arm = session.emulator.node.arm
     arm.advance_to(arm.t_ns + 300_000_000)
     assert max(abs(v) for v in arm.plant.qd_rad_s) < 0.01
 
@@ -232,19 +234,19 @@ def test_a_module_lost_during_the_stop_escalates_to_brakes_and_torque_off(mrm2, 
 def test_sigint_during_set_up_ends_the_session_there_with_the_brakes_never_released(mrm2, tmp_path, channel, phase):
     profile = mrm2.with_overrides(bus={"channel": channel})
 
-    class Signalled(Session):
-        sent = False
-
-        def _phase_logic(self):
-            # a real SIGINT, through the handler the session installs, in the phase under test;
-            # in enabling: while the torque holds the arm and the brake is still engaged
-            if not self.sent and self.state.value == phase and (phase != "enabling" or self._phase_step == 2):
-                self.sent = True
-                signal.raise_signal(signal.SIGINT)
-            super()._phase_logic()
-
     path = tmp_path / "sig.mcap"
-    session = Signalled(profile, SessionOptions(controller="pd", duration_s=0.8, lockstep=True, log_path=path))
+    session = Session(profile, SessionOptions(controller="pd", duration_s=0.8, lockstep=True, log_path=path))
+    phases, step, sent = session.phases, session.phases.step, []
+
+    def signalled_step():
+        # a real SIGINT, through the handler the session installs, in the phase under test;
+        # in enabling: while the torque holds the arm and the brake is still engaged
+        if not sent and phases.state.value == phase and (phase != "enabling" or phases.phase_step == 2):
+            sent.append(True)
+            signal.raise_signal(signal.SIGINT)
+        step()
+
+    phases.step = signalled_step
     result = session.run()
     assert result.exit_code == 0, result.reason
     assert f"stop requested (SIGINT) during {phase}" in result.reason
@@ -263,7 +265,7 @@ def test_a_dead_log_writer_ends_in_a_controlled_stop_with_exit_5(mrm2, tmp_path,
     holder = {}
 
     def kill_writer(k):
-        log = holder["s"]._log
+        log = holder["s"].log
         os.kill(log.writer_pid, signal.SIGKILL)
         log._proc.wait(30)  # dead before the next hand-over: that one fails, deterministically
 
@@ -296,14 +298,16 @@ def test_an_exception_in_the_controller_ends_in_a_controlled_stop_and_says_so(mr
 
 def test_an_exception_while_measuring_cuts_torque_at_once(mrm2, tmp_path, channel, monkeypatch):
     profile = mrm2.with_overrides(bus={"channel": channel})
-    original = Session._process
+    from mrm_hil.host.measuring import Measurement
+
+    original = Measurement.process
 
     def broken(self, frames):
-        if self.k == AT_K:
+        if self.s.k == AT_K:
             raise ValueError("codec bug (test double)")
         return original(self, frames)
 
-    monkeypatch.setattr(Session, "_process", broken)
+    monkeypatch.setattr(Measurement, "process", broken)
     session, result, path = _run(profile, tmp_path)
     assert result.exit_code == 4 and "ValueError: codec bug" in result.reason
     log = _assert_end_record(path, result)
@@ -318,7 +322,7 @@ def test_an_exception_in_the_emulator_ends_the_session_with_exit_3(mrm2, tmp_pat
     holder = {}
 
     def break_emulator(k):
-        arm = holder["s"]._emu.arm
+        arm = holder["s"].emulator.node.arm
 
         def advance_to(t_ns):
             raise FloatingPointError("plant diverged (test double)")
@@ -347,7 +351,7 @@ def test_bus_off_says_nothing_can_be_sent_and_the_end_record_has_exit_3(mrm2, tm
     log = _assert_end_record(path, result)
     assert log.topic_counts[topics.TOPIC_CYCLE] == result.cycles
     # the modules' own timeout, the last line, has done its work by the time the emulator stopped
-    arm = session._emu.arm
+    arm = session.emulator.node.arm
     arm.advance_to(arm.t_ns + 50_000_000)
     _assert_arm_safe(session)
 
@@ -362,7 +366,7 @@ def test_a_module_that_leaves_its_running_state_is_a_fault(mrm2, tmp_path, chann
     profile = mrm2.with_overrides(bus={"channel": channel})
     holder = {}
     session = Session(profile, SessionOptions(controller="pd", duration_s=0.8, lockstep=True, log_path=tmp_path / "m.mcap"),
-                      core_hook=_at(AT_K, lambda k: change(holder["s"]._emu.arm.modules[1])))
+                      core_hook=_at(AT_K, lambda k: change(holder["s"].emulator.node.arm.modules[1])))
     holder["s"] = session
     result = session.run()
     assert result.exit_code == 4, result.reason
@@ -415,13 +419,13 @@ def test_a_module_whose_fault_persists_is_refused_with_its_code(mrm2, tmp_path, 
 # ------------------------------------------------------------------ 7. bus integrity, host side
 def _feedback_like(session, i, link_offset_counts=0, counter=None):
     """A FEEDBACK of joint i with a valid CRC and the counter the host expects next."""
-    js = session.joint_state
-    spec = session.specs[i]
+    js = session.measurement.joint_state
+    spec = session.measurement.specs[i]
     motor = int(js.motor_full[i]) & 0xFFFFFF
     modulus = spec.link_counts_per_rev
     link = (int(np.floor(float(js.q_rad[i]) / (2 * np.pi) * modulus)) + spec.link_zero_count + link_offset_counts) % modulus
     counter = session.k % 16 if counter is None else counter
-    return codec.encode_feedback(session.profile.joints[i].node_id, motor, link, counter, int(session.status_flags[i]))
+    return codec.encode_feedback(session.profile.joints[i].node_id, motor, link, counter, int(session.measurement.status_flags[i]))
 
 
 @pytest.mark.parametrize("attack", ["spoofed-feedback", "replayed-feedback", "torque-command", "disable",
@@ -527,7 +531,7 @@ def test_a_backlog_whose_counter_comes_round_is_not_a_second_sender(mrm2, tmp_pa
 
     def backlog(k):
         s = holder["s"]
-        base = (s.link.command_counter + 1) % 16  # the counter of the command this cycle sends
+        base = (s.hardware.link.command_counter + 1) % 16  # the counter of the command this cycle sends
         frames = [_feedback_like(s, 0, counter=(base + j) % 16) for j in range(16)]
         # the answer to the command 16 back (counter base, other data), then the 15 after it,
         # then (from the real module) the answer to this cycle's command, also counter base

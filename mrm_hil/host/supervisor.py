@@ -347,3 +347,12 @@ class StopBounds:
                     self.high[i] = q
         return self.speed_limit, list(zip(self.low, self.high))
 
+
+_SEVERITY = {Verdict.ok: 0, Verdict.hold: 1, Verdict.stop: 2, Verdict.bus_stop: 3}
+
+
+def worse(a: Decision, b: Decision) -> Decision:
+    """The more severe of two decisions; of two equally severe, the first (it names the stop)."""
+    if b.verdict is Verdict.ok:  # the common case, first
+        return a
+    return b if _SEVERITY[b.verdict] > _SEVERITY[a.verdict] else a

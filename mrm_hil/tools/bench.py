@@ -256,37 +256,31 @@ def io_floor(interface: str, channel: str, n_joints: int = 2, sensor: bool = Tru
 
 
 # ============================================================================ sessions
-def _timed_session_class():
-    """Session with its per-cycle hand-over to the log writer timed (benchmark only)."""
-    from mrm_hil.host.session import Session
+def _timed(session) -> bool:
+    """Time a session's per-cycle hand-over to the log writer (session.log_cost_ns), and its wait
+    for (and reading of) the answers and each frame handed to the bus (session.receive_ns, by
+    period index): wrappers on this one session's parts (benchmark only). False if the session has
+    no such parts to time."""
+    hardware = session.hardware
+    if not all(callable(getattr(o, name, None)) for o, name in ((session, "_write_cycle"), (hardware, "read"),
+                                                               (hardware, "_send"))):
+        return False
+    session.log_cost_ns, session.receive_ns = [], []
 
-    class TimedSession(Session):
-        log_cost_ns: list
-        receive_ns: list
-
-        def _write_cycle(self, *args, **kwargs):  # noqa: D401 - same signature as the runtime's
+    def timed(fn, into, keyed):
+        def wrapper(*args, **kwargs):
             t0 = time.perf_counter_ns()
             try:
-                return super()._write_cycle(*args, **kwargs)
+                return fn(*args, **kwargs)
             finally:
-                self.log_cost_ns.append(time.perf_counter_ns() - t0)
+                dt = time.perf_counter_ns() - t0
+                into.append((session.k, dt) if keyed else dt)
+        return wrapper
 
-        def _receive(self, *args, **kwargs):  # the time spent waiting for (and reading) the answers
-            t0 = time.perf_counter_ns()
-            try:
-                return super()._receive(*args, **kwargs)
-            finally:
-                self.receive_ns.append((self.k, time.perf_counter_ns() - t0))
-
-        def _send(self, *args, **kwargs):  # a frame handed to the bus (udp: ~90 us a datagram here)
-            t0 = time.perf_counter_ns()
-            try:
-                return super()._send(*args, **kwargs)
-            finally:
-                self.receive_ns.append((self.k, time.perf_counter_ns() - t0))
-
-    has_hook = all(hasattr(Session, name) for name in ("_write_cycle", "_receive", "_send"))
-    return TimedSession, has_hook
+    session._write_cycle = timed(session._write_cycle, session.log_cost_ns, False)
+    hardware.read = timed(hardware.read, session.receive_ns, True)  # the wait for the answers and their reading
+    hardware._send = timed(hardware._send, session.receive_ns, True)  # a frame handed to the bus (udp: ~90 us a datagram here)
+    return True
 
 
 def check_log_records(log_path: Path, result) -> dict:
@@ -392,7 +386,7 @@ def session_benchmark(interface: str, controller: str = "proposed", duration_s: 
     rate_hz overrides the profile's control rate (host and emulator process), spin_window_s the
     loop's spin window (>= the period: it never sleeps)."""
     from mrm_hil.io.realtime import RealtimeOptions
-    from mrm_hil.host.session import SessionOptions
+    from mrm_hil.host.session import Session, SessionOptions
 
     tmpdir = tmp or Path(tempfile.mkdtemp(prefix="mrm-bench-"))
     profile = load_profile(profile_name)
@@ -418,13 +412,11 @@ def session_benchmark(interface: str, controller: str = "proposed", duration_s: 
         from mrm_hil.calibration import ensure_calibration
 
         ensure_calibration(profile, emulated=True)  # the table first (a session never calibrates)
-    TimedSession, has_hook = _timed_session_class()
     log_path = tmpdir / f"session-{interface}.mcap"
     options = SessionOptions(controller=controller, duration_s=duration_s, bus=bus, log_path=log_path, seed=seed,
                              realtime=RealtimeOptions(timer_slack_1ns=True))
-    session = TimedSession(profile, options)
-    session.log_cost_ns = []
-    session.receive_ns = []
+    session = Session(profile, options)
+    has_hook = _timed(session)
     t0 = time.perf_counter()
     try:
         result = session.run()

@@ -480,31 +480,6 @@ def _scalar_dev(x: Any, y: Any) -> float | None:
 # ----------------------------------------------------------------------------- entry point
 
 
-def _session_class():
-    from mrm_hil.host.session import Session
-
-    class ReplaySession(Session):
-        """A Session whose log writer is the comparator.
-
-        Workaround until Session takes a log writer as a hook: the runtime builds its record
-        types in _open_log and writes through self._log; this override does the same with the
-        comparator in place of the MCAP writer (record types built exactly as the runtime does).
-        """
-
-        _replay_sink: _Comparator
-
-        def _open_log(self) -> None:  # noqa: D401 - see class doc
-            terms = self.controller.log_fields()
-            record_types = topics.session_record_types(
-                self.n, terms, truth=False, cartesian_dim=3 if self.n == 3 else 2
-            )
-            self._replay_sink.bind(record_types)
-            self._log = self._replay_sink
-            self.log_path = None
-
-    return ReplaySession
-
-
 def _load_profile(log: LogFile):
     from mrm_hil.config import Profile
 
@@ -608,9 +583,15 @@ def replay_log(path: str | Path, overrides: Sequence[str] = ()) -> ReplayReport:
         seed=seed,
         calibration=_load_calibration(log),
     )
-    session_cls = _session_class()
-    session = session_cls(profile, options, clock=clock, transport=transport, period_plan=plan())
-    session._replay_sink = comparator
+    from mrm_hil.host.session import Session
+
+    def comparing_sink(record_types, metadata, attachments):
+        # the comparator takes the records the session writes, built exactly as the runtime builds them
+        comparator.bind(record_types)
+        return comparator
+
+    session = Session(profile, options, clock=clock, transport=transport, period_plan=plan(),
+                      log_sink_factory=comparing_sink)
     try:
         result = session.run()
         report.replayed_state = result.state.value
