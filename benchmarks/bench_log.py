@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 from mrm_hil.log import Field, InlineLogWriter, LogWriter, session_record_types
-from mrm_hil.log.writer import _Encoder
+from mrm_hil.log.mcap_file import _Encoder
 
 MS = 1_000_000
 EXTRA = tuple(Field(f"term{i}", "double", unit="N*m") for i in range(20))

@@ -2,7 +2,7 @@
 
 ``run_calibration(profile)`` drives the arm (emulated, or real) without a human under joint
 position control through one trajectory, as a lock-step :class:`~mrm_hil.host.session.Session` with an
-injected controller (the core :class:`~mrm_hil.control.controllers.JointPD` in a recording adapter),
+injected controller (the core :class:`~mrm_hil.control.joint_pd.JointPD` in a recording adapter),
 so it goes over the same protocol, homing and emulator as every session:
 
 1. **Static holds** at poses spread over the joint ranges (:func:`default_plan`; joint-1
@@ -12,7 +12,7 @@ so it goes over the same protocol, homing and emulator as every session:
    averaged over the last ``hold_average_s`` of the dwell. The reference torque is the
    rigid-body gravity torque g(q) of the nominal model: at rest the link carries exactly its
    weight (the link side has no Coulomb friction; the motor's stiction acts on the motor side).
-   :class:`~mrm_hil.control.estimator.StiffnessIdentifier` fits per joint the compliance scale
+   :class:`~mrm_hil.control.stiffness.StiffnessIdentifier` fits per joint the compliance scale
    (k_f0 and k_w0 together: the low-torque stiffness), c_f where the torque range resolves it,
    and the torsion offset (the homing's motor-to-link offset error).
 2. **Workspace sweep** around the handshake workspace: a smooth Lissajous motion
@@ -21,11 +21,11 @@ so it goes over the same protocol, homing and emulator as every session:
    torque is re-estimated offline from the recorded torsion with the *identified* drive law and
    offsets (the same estimator as the runtime: eq. 13 with two fixed-point passes), the model
    inertial torque M(q) q_ref_dd + C(q, q_d) q_d is removed, and the residual against g(q) is
-   fitted on a grid (:meth:`~mrm_hil.control.estimator.TorqueDatabase.from_samples`), one table per
+   fitted on a grid (:meth:`~mrm_hil.control.torque_table.TorqueDatabase.from_samples`), one table per
    direction of each joint's velocity (index (q, sgn q_d), blended across |q_d| < 0.02 rad/s).
    Outside the box the table continues at its edge (clamped).
 
-The result is one :class:`~mrm_hil.control.estimator.TorqueDatabase` tagged with the profile's
+The result is one :class:`~mrm_hil.control.torque_table.TorqueDatabase` tagged with the profile's
 ``plant_hash`` and carrying the identified drives, the torsion offsets and a JSON report; the
 runtime refuses it for any other plant hash. Default file: ``profile.calibration_path`` if the
 profile names one (``{name}`` and ``{plant_hash}`` are substituted; a relative path is relative
@@ -51,14 +51,11 @@ import numpy as np
 from mrm_hil.config import Profile
 from mrm_hil.model import compliance, kinematics
 from mrm_hil.model.compliance import DriveParams
-from mrm_hil.control.controllers import (
-    HoldTrajectory,
-    JointPD,
-    JointPDGains,
-    MinimumJerkTrajectory,
-    Trajectory,
-)
-from mrm_hil.control.estimator import StiffnessFit, StiffnessIdentifier, TorqueDatabase, TorqueEstimator
+from mrm_hil.control.trajectories import HoldTrajectory, MinimumJerkTrajectory, Trajectory
+from mrm_hil.control.joint_pd import JointPD, JointPDGains
+from mrm_hil.control.stiffness import StiffnessFit, StiffnessIdentifier
+from mrm_hil.control.torque_table import TorqueDatabase
+from mrm_hil.control.estimator import TorqueEstimator
 # the table files are the controllers' (control/tables.py); named here too, where users find them
 from mrm_hil.control.tables import (  # noqa: F401
     calibration_dir,

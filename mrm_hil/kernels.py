@@ -38,6 +38,7 @@ KERNEL_MODULES = (
     "mrm_hil.emulator.cycle",
     "mrm_hil.emulator.human",
     "mrm_hil.emulator.plant",
+    "mrm_hil.emulator.plant_kernels",
     "mrm_hil.drivers.mrmcan.compiled_crc",
     "mrm_hil.drivers.mrmcan.host_compiled",
     "mrm_hil.drivers.mrmcan.module_compiled",

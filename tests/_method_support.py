@@ -18,8 +18,8 @@ import numpy as np
 from mrm_hil.calibration import CalibrationResult, PiecewiseTrajectory, run_calibration
 from mrm_hil.config import Profile, load_profile
 from mrm_hil.model import kinematics
-from mrm_hil.control.controllers import HoldTrajectory, MinimumJerkTrajectory
-from mrm_hil.control.estimator import TorqueDatabase
+from mrm_hil.control.trajectories import HoldTrajectory, MinimumJerkTrajectory
+from mrm_hil.control.torque_table import TorqueDatabase
 from mrm_hil.emulator.human import HumanParams
 from mrm_hil.log import topics
 from mrm_hil.log.reader import open_log

@@ -23,7 +23,8 @@ import pytest
 from mrm_hil.config import load_profile
 from mrm_hil.model import compliance, kinematics
 from mrm_hil.model.compliance import DriveParams
-from mrm_hil.control.controllers import DISMC, ControlInput, MotorParams, ProposedController
+from mrm_hil.control.baselines import DISMC
+from mrm_hil.control.controllers import ControlInput, MotorParams, ProposedController
 from mrm_hil.control.intention import IntentionReference
 from mrm_hil.model.kinematics import ArmGeometry
 from mrm_hil.host.supervisor import Supervisor, Verdict

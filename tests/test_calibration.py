@@ -21,7 +21,7 @@ from mrm_hil.control.factory import make_controller
 from mrm_hil.control.paper import estimate_fields
 from mrm_hil.model import compliance
 from mrm_hil.control.controllers import ControlInput
-from mrm_hil.control.estimator import TorqueDatabase
+from mrm_hil.control.torque_table import TorqueDatabase
 from mrm_hil.emulator.build import true_drives
 from mrm_hil.errors import ConfigError
 from mrm_hil.control import paper, registry
@@ -126,7 +126,7 @@ def test_calibration_reports_where_it_is_for_the_progress_bar():
 def test_three_joint_wrist_stiffness_is_reported_unobservable():
     """mrm3's wrist carries < 0.3 N*m of gravity: its stiffness is not identifiable from holds;
     the fit keeps the nominal law and says why (synthetic holds, no session)."""
-    from mrm_hil.control.estimator import StiffnessIdentifier
+    from mrm_hil.control.stiffness import StiffnessIdentifier
     from mrm_hil.model.nominal import nominal_geometry
     from mrm_hil.control.paper import nominal_drives
     from mrm_hil.model import kinematics

@@ -11,22 +11,10 @@ from hypothesis import given, settings, strategies as st
 
 from mrm_hil.model import compliance, kinematics
 from mrm_hil.model.compliance import DriveParams
-from mrm_hil.control.controllers import (
-    DISMC,
-    DRC,
-    ControlInput,
-    ControlOutput,
-    DISMCGains,
-    JointPD,
-    MinimumJerkTrajectory,
-    MotorParams,
-    ProposedController,
-    ProposedGains,
-    VelocitySource,
-    WaypointTrajectory,
-    calibration_waypoints,
-    force_dead_zone,
-)
+from mrm_hil.control.baselines import DISMC, DRC, DISMCGains
+from mrm_hil.control.controllers import ControlInput, ControlOutput, MotorParams, ProposedController, ProposedGains, VelocitySource, force_dead_zone
+from mrm_hil.control.joint_pd import JointPD
+from mrm_hil.control.trajectories import MinimumJerkTrajectory, WaypointTrajectory, calibration_waypoints
 from mrm_hil.control.filters import DEFAULT_LINK_VELOCITY_CUTOFF_HZ, DEFAULT_MOTOR_VELOCITY_CUTOFF_HZ, DifferentiatorVector
 from mrm_hil.control.intention import IntentionParams
 from mrm_hil.model.kinematics import ArmGeometry

@@ -11,16 +11,9 @@ from hypothesis import strategies as st
 
 from mrm_hil.model import compliance, kinematics
 from mrm_hil.model.compliance import DriveParams
-from mrm_hil.control.estimator import (
-    DatabaseRecorder,
-    InteractionEstimator,
-    InverseDynamics,
-    StiffnessIdentifier,
-    TorqueDatabase,
-    TorqueEstimator,
-    interaction_force,
-    interaction_torque,
-)
+from mrm_hil.control.torque_table import DatabaseRecorder, TorqueDatabase
+from mrm_hil.control.estimator import InteractionEstimator, InverseDynamics, TorqueEstimator, interaction_force, interaction_torque
+from mrm_hil.control.stiffness import StiffnessIdentifier
 from mrm_hil.model.kinematics import ArmGeometry
 from mrm_hil.errors import ConfigError
 

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from mrm_hil.model.compliance import DriveParams
-from mrm_hil.control.controllers import DISMC, DRC, JointPD, MotorParams, ProposedController, ProposedGains, VelocitySource
+from mrm_hil.control.baselines import DISMC, DRC
+from mrm_hil.control.joint_pd import JointPD
+from mrm_hil.control.controllers import MotorParams, ProposedController, ProposedGains, VelocitySource
 from mrm_hil.control.filters import FilteredDifferentiator
 from mrm_hil.control.intention import IntentionEstimator, IntentionParams
 from mrm_hil.model.kinematics import ArmGeometry

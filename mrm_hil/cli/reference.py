@@ -379,7 +379,7 @@ def profile_markdown() -> str:
         "(mrm_hil/control/registry.py, the one table of them: the built-in ones below, an installed plugin's, or a "
         "plugin's MODULE:ATTR as a quoted key, `[controllers.\"pkg.mod:MyController\"]`, whose keys are the fields "
         "of its gains model); each key below may be set (`run --controller NAME` refuses any other key, and so does "
-        "`profile check`). Their meaning: the gains dataclasses in mrm_hil/control/controllers.py, IntentionParams in "
+        "`profile check`). Their meaning: the gains dataclasses in mrm_hil/control/controllers.py (proposed), baselines.py (drc, dismc) and joint_pd.py, IntentionParams in "
         "mrm_hil/control/intention.py, run's pd in mrm_hil/control/pd.py; the defaults are the runtime's (the laws' "
         "defaults in mrm_hil/control/paper.py, docs/METHOD.md \"Tuning\") over the dataclasses'.",
     ]

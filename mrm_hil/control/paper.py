@@ -19,7 +19,7 @@ profile, calibration)`` is what the registry's factories call. It builds the cor
   name (booleans as 0/1); an unknown key is a ConfigError naming ``controllers.NAME.key``.
   ``f_safe_n`` defaults to the profile's ``safety.force_safe_n``.
 
-Calibration (``calibration`` argument): a :class:`~mrm_hil.control.estimator.TorqueDatabase` (what
+Calibration (``calibration`` argument): a :class:`~mrm_hil.control.torque_table.TorqueDatabase` (what
 replay passes: the log's ``calibration.npz``), raw npz bytes, a path, or None. None loads the
 table of the profile from its default path (:func:`mrm_hil.control.tables.calibration_path`);
 when there is none, a ConfigError "no calibration table for profile X: run `mrm-hil calibrate X`".
@@ -42,19 +42,11 @@ from pathlib import Path
 
 from mrm_hil.config import Profile
 from mrm_hil.model import compliance, kinematics
-from mrm_hil.control.controllers import (
-    DISMC,
-    DRC,
-    ControlOutput,
-    DISMCGains,
-    DRCGains,
-    JointPD,
-    JointPDGains,
-    MotorParams,
-    ProposedController,
-    ProposedGains,
-)
-from mrm_hil.control.estimator import InverseDynamics, TorqueDatabase, dls_transpose
+from mrm_hil.control.baselines import DISMC, DRC, DISMCGains, DRCGains
+from mrm_hil.control.controllers import ControlOutput, MotorParams, ProposedController, ProposedGains
+from mrm_hil.control.joint_pd import JointPD, JointPDGains
+from mrm_hil.control.estimator import InverseDynamics, dls_transpose
+from mrm_hil.control.torque_table import TorqueDatabase
 from mrm_hil.control.filters import DEFAULT_FORCE_CUTOFF_HZ, LowPassVector
 from mrm_hil.control.intention import IntentionParams
 from mrm_hil.errors import ConfigError

@@ -4,7 +4,7 @@ The registry (:mod:`mrm_hil.control.registry`) names it; this module is the law 
 model (:class:`PdGains`: stiffness_nm_per_rad, damping_nm_s_per_rad), how a profile's table sets
 them, and :class:`JointPdController`. It needs no torque table and estimates nothing (the four
 estimate fields are logged as NaN, q_hat_rad as the pose it holds). The method's other PD (the
-core :class:`~mrm_hil.control.controllers.JointPD` with kp/kd gains and the estimator chain) is
+core :class:`~mrm_hil.control.joint_pd.JointPD` with kp/kd gains and the estimator chain) is
 :class:`mrm_hil.control.paper.PdEstimatorController`, a different law under a different name.
 """
 

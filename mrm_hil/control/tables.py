@@ -16,7 +16,7 @@ import secrets
 from pathlib import Path
 
 from mrm_hil.config import Profile
-from mrm_hil.control.estimator import TorqueDatabase
+from mrm_hil.control.torque_table import TorqueDatabase
 from mrm_hil.errors import ConfigError
 
 

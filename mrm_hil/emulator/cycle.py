@@ -16,7 +16,7 @@ import math
 import numpy as np
 from numba import njit
 
-from mrm_hil.emulator import plant
+from mrm_hil.emulator import plant_kernels
 from mrm_hil.emulator.modules import NO_COUNTER, NO_TIME_NS, ROW
 from mrm_hil.protocol.types import DriveFault, DriveFlag, DriveState
 
@@ -48,7 +48,7 @@ _HB_TIMEOUT, _LAST_PAYLOAD, _ACCEPTED_NS, _LAST_HB = (ROW[k] for k in (
     "heartbeat_timeout_ns", "last_cmd_payload", "accepted_cmd_ns", "last_heartbeat_ns"))
 _DAMPING, _LIMIT, _TORQUE = ROW["silence_damping"], ROW["limit_nm"], ROW["torque_nm"]
 _SPEED_LIMIT = ROW["speed_limit_rad_s"]
-_BRAKE_ACTUAL = plant._A_BACT
+_BRAKE_ACTUAL = plant_kernels._A_BACT
 
 
 @njit(cache=True)

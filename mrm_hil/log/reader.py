@@ -49,7 +49,8 @@ from mcap.records import (
 
 from mrm_hil.errors import LogError
 from mrm_hil.log.schema import RecordType, record_type_from_json
-from mrm_hil.log.writer import END_METADATA, MCAP_MAGIC, RESERVED_PREFIX, SESSION_METADATA
+from mrm_hil.log.writer import END_METADATA, RESERVED_PREFIX, SESSION_METADATA
+from mrm_hil.log.mcap_file import MCAP_MAGIC
 
 __all__ = ["open_log", "LogFile"]
 

@@ -497,7 +497,7 @@ def _load_calibration(log: LogFile):
     data = log.attachments.get("calibration.npz")
     if data is None:
         return None
-    from mrm_hil.control.estimator import TorqueDatabase
+    from mrm_hil.control.torque_table import TorqueDatabase
 
     try:
         return TorqueDatabase.from_bytes(data)
