@@ -117,7 +117,7 @@ def test_modules_brake_and_drop_torque_when_the_host_stops_sending(mrm2):
         t += period
         arm.advance_to(t)
         thd = arm.plant.theta_m_d_rad_s
-        samples.append((t - t_stop, [m.applied_torque(thd[i], t) for i, m in enumerate(arm.modules)], list(arm.plant.brake_engaged),
+        samples.append((t - t_stop, [arm.applied_torque(i, t, thd[i]) for i in range(arm.n)], list(arm.plant.brake_engaged),
                         np.abs(arm.plant.qd_rad_s).max()))
     torque_off_at = next(dt for dt, tau, _, _ in samples if all(v == 0.0 for v in tau))
     braked_at = next(dt for dt, _, brk, _ in samples if all(brk))
@@ -147,11 +147,10 @@ def test_a_silent_host_gets_damping_then_the_timeout_even_inside_one_long_advanc
     assert all(mod.state is codec.ModuleState.ENABLED for mod in arm.modules)
     frame, _ = codec.encode_torque_command([0.0, 0.2], [True, True], 1)  # spins the elbow up
     arm.handle(*_frame(frame), t)
-    m = arm.modules[1]
-    assert m.applied_torque(50.0, t + period) == pytest.approx(0.2)  # within the silence window
+    assert arm.applied_torque(1, t + period, 50.0) == pytest.approx(0.2)  # within the silence window
     damping = profile.joints[1].silence_damping_nm_s_per_rad / profile.joints[1].gear_ratio ** 2
     late = t + int(profile.joints[1].silence_damping_after_s * 1e9) + period
-    assert m.applied_torque(50.0, late) == pytest.approx(0.2 - damping * 50.0)
+    assert arm.applied_torque(1, late, 50.0) == pytest.approx(0.2 - damping * 50.0)
     timeout_ns = int(profile.joints[1].command_timeout_s * 1e9)
     arm.advance_to(t + timeout_ns + 50 * period)  # one call across the whole silence
     assert all(mod.state is codec.ModuleState.FAULT and mod.command_timeout for mod in arm.modules)

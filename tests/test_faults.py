@@ -237,10 +237,9 @@ def test_a_bad_fault_in_the_profile_names_the_field(mrm2):
         mrm2.with_overrides(emulator={"faults": ["meteor:at=1"]})
 
 
-def test_fault_free_frames_are_those_of_the_fault_path(tmp_path, mrm2):
-    # Without faults the emulated modules answer a command on a path of their own (every cycle
-    # of a normal session); a fault that never becomes active sends everything through the
-    # fault path instead: the bus and the physics must not tell the two apart.
+def test_an_idle_fault_layer_changes_nothing_on_the_bus_or_in_the_physics(tmp_path, mrm2):
+    # a fault that never becomes active has the fault layer consulted on every frame, report and
+    # physics step (emulator/faults.py): the bus and the physics must not tell it from no faults
     logs = []
     for name, faults in (("plain", ()), ("inactive", (parse_fault("corrupt:at=1000,joint=1"),))):
         path = tmp_path / f"{name}.mcap"

@@ -1,11 +1,13 @@
-"""The emulated modules' compiled fault-free cycle (emulator/cycle.py) against the Python path.
+"""An idle fault layer (emulator/faults.py) changes nothing the emulated modules do.
 
-Two arms from one profile and seed: one without faults (compiled path), one with a fault that
-never becomes active (every frame through the Python path of emulator/arm.py). Fed the same
-frames, advanced the same way, they must answer with the same bytes, keep the same module state
-(every field of emulator/modules.py) and the same physics, through host heartbeats, commands that
-are exact duplicates, lost, over the torque limit or without their enable bit, a silence long
-enough for the damping, a command timeout, and a second sender's command. tests/test_module_safety.py compares them rule by rule as well.
+Two arms from one profile and seed: one without faults, one with a fault that never becomes
+active (the fault layer consulted on every frame, every report and every physics step). Fed the
+same frames, advanced the same way, they must answer with the same bytes, keep the same module
+state (every field of emulator/modules.py) and the same physics, through host heartbeats,
+commands that are exact duplicates, lost, over the torque limit or without their enable bit, a
+silence long enough for the damping, a command timeout, and a second sender's command.
+tests/test_module_safety.py runs its rules both ways as well. (Until issue 16's step 7 the fault
+path was a Python twin of emulator/cycle.py; this test compared the two.)
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ def _control(arm_pair, node, command, argument, counter, t_ns):
     return [arm.handle(frame.arbitration_id, frame.data, t_ns) for arm in arm_pair]
 
 
-def test_compiled_cycle_answers_and_moves_as_the_python_path(mrm2):
+def test_an_idle_fault_layer_changes_no_answer_state_or_physics(mrm2):
     fast = EmulatedArm(mrm2, 3)
     slow = EmulatedArm(mrm2, 3, faults=(parse_fault("corrupt:at=1000,joint=1"),))
     pair = (fast, slow)

@@ -21,8 +21,8 @@ State = codec.ModuleState
 Code = codec.FaultCode
 MS = 1_000_000
 HEARTBEAT_PERIOD_NS = 100 * MS  # the host's (PROTOCOL.md)
-PATHS = ("compiled", "python")
-# a fault that never becomes active: every frame takes the Python path (tests/test_module_cycle.py)
+PATHS = ("no-faults", "idle-fault-layer")
+# a fault that never becomes active: the fault layer is consulted on every frame (tests/test_module_cycle.py)
 INACTIVE_FAULT = "corrupt:at=1000,joint=1"
 FIELDS = tuple(f for f in INT_FIELDS | FLOAT_FIELDS if not f.startswith("status_key_")) + ("last_status_key",)
 
@@ -37,7 +37,7 @@ class Bench:
 
     def __init__(self, path: str):
         self.profile = _profile()
-        faults = () if path == "compiled" else (parse_fault(INACTIVE_FAULT),)
+        faults = () if path == "no-faults" else (parse_fault(INACTIVE_FAULT),)
         self.arm = EmulatedArm(self.profile, 1, faults=faults)
         self.period_ns = self.profile.period_ns
         self.nodes = [j.node_id for j in self.profile.joints]
@@ -422,7 +422,7 @@ def test_a_modules_timeout_does_not_depend_on_how_often_the_host_advances_it(pat
         joints = [{**j.model_dump(mode="json"), "command_timeout_s": timeout_s, "heartbeat_timeout_s": 1.0}
                   for j in bench.profile.joints]
         bench.profile = bench.profile.with_overrides(control={"rate_hz": 10.0}, joints=joints)
-        faults = () if path == "compiled" else (parse_fault(INACTIVE_FAULT),)
+        faults = () if path == "no-faults" else (parse_fault(INACTIVE_FAULT),)
         bench.arm = EmulatedArm(bench.profile, 1, faults=faults)
         start(bench)
         assert bench.control(Command.BRAKE_RELEASE) == [Result.OK] * 2

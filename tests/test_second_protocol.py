@@ -67,9 +67,9 @@ def test_a_lockstep_session_of_mrm2_runs_through_the_toy_protocol(channel, tmp_p
     assert all(lost == 0 for lost in result.stats["feedback_lost"])
 
 
-def test_lost_answers_through_the_toy_protocol_take_both_python_paths(channel, tmp_path):
-    # an injected fault sends the emulator's frames through its Python path, and a cycle without
-    # an answer sends the host's through its own: both speak the toy protocol
+def test_lost_answers_through_the_toy_protocol_take_the_fault_layer_and_the_hosts_python_path(channel, tmp_path):
+    # an injected fault drops the toy's answers in the emulator's fault layer, and a cycle without
+    # an answer goes through the host's Python path: both speak the toy protocol
     _, result, _ = _toy_session(channel, tmp_path, [parse_fault("drop-feedback:joint=1,at=1.0,count=2")])
     assert (result.exit_code, result.state.value) == (0, "stopped"), result.reason
     assert result.stats["feedback_lost"] == [2, 0]

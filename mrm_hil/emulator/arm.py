@@ -13,11 +13,11 @@ the link turns faster than its own speed limit (OVERSPEED), or when a torque com
 come from a second sender (FOREIGN_COMMAND: an older counter, or the last one with other data).
 
 The frames are the profile's protocol's (its ModuleLink, mrm_hil/protocol/module.py): this file
-holds the rules, the link only translates. Two paths, one state (emulator/modules.py): without
-faults, a torque command, the state reports and the module side of a physics step run compiled
-(emulator/cycle.py); requests, the start-up phases and every frame while faults are injected run
-in the Python below, the rules the compiled path mirrors (tests/test_faults.py compares the two
-frame for frame).
+holds the rules, the link only translates. One implementation of each: a torque command, the
+state reports and the module side of a physics step run compiled (emulator/cycle.py), with or
+without injected faults, which one layer applies as data between the modules and the bus
+(emulator/faults.py); requests (enable, home, brakes, ...) are the Python below. The modules'
+state is one store (emulator/modules.py).
 """
 
 from __future__ import annotations
@@ -29,26 +29,17 @@ import numpy as np
 from mrm_hil.config import Profile
 from mrm_hil.emulator import cycle
 from mrm_hil.emulator.build import build_human, build_plant
-from mrm_hil.fault_specs import FaultKind, FaultSpec
+from mrm_hil.emulator.faults import FaultLayer
+from mrm_hil.fault_specs import FaultSpec
 from mrm_hil.emulator.modules import Module, ModuleArrays
 from mrm_hil.errors import ProtocolError
 from mrm_hil.protocol.module import DriveRequest, HostAlive, Setpoints
 from mrm_hil.protocol.registry import load_protocol
-from mrm_hil.protocol.types import DriveFault as FaultCode
-from mrm_hil.protocol.types import DriveFlag as StatusFlag
 from mrm_hil.protocol.types import DriveState as ModuleState
 from mrm_hil.protocol.types import Request, RequestResult
 
 STATUS_PERIOD_NS = 100_000_000
 MODULE_SUPERVISION_TICK_NS = 1_000_000  # a drive's firmware loop checks its timeouts and limits every 1 ms
-_ENABLED = int(StatusFlag.ENABLED)
-_BRAKE = int(StatusFlag.BRAKE_ENGAGED)
-_FAULT = int(StatusFlag.FAULT)
-_HOMED = int(StatusFlag.HOMED)
-_TIMEOUT = int(StatusFlag.COMMAND_TIMEOUT)
-_LIMITED = int(StatusFlag.TORQUE_LIMITED)
-BABBLE_ID = 0x001  # wins arbitration against every frame of the protocol
-BUS_FRAMES_PER_S_AT_1MBIT = 7400  # worst-case 8-byte frames (135 bits) at 1 Mbit/s
 # A human time origin no session reaches (1e9 s): a waiting human (finite, so its sines stay finite)
 HUMAN_WAITING_ORIGIN_S = 1e9
 
@@ -59,7 +50,6 @@ class EmulatedArm:
     def __init__(self, profile: Profile, seed: int, faults: tuple[FaultSpec, ...] = (), human: bool | None = None):
         self.profile = profile
         self.n = profile.n_joints
-        self.faults = faults
         self.period_ns = profile.period_ns
         rng = np.random.default_rng([seed, 0xE1])
         human_on = profile.human.present if human is None else human
@@ -111,9 +101,8 @@ class EmulatedArm:
                                       1.0 if fs.noise_n > 0 else 0.0])
         self._hand_force = self.plant.force_array()
         self._warm_up()
-        self._fault_state: dict[int, int] = {}  # per fault index: frames affected so far
-        self._stuck_counts: dict[int, int] = {}
-        self._jumped: set[int] = set()
+        self._faults = FaultLayer(faults)  # injected faults, applied between the modules and the bus
+        self._silent_mask = np.zeros(self.n, np.int64)
         self._last_applied = [0.0] * self.n
         self.frames_in = 0
         self.frames_out = 0
@@ -125,7 +114,7 @@ class EmulatedArm:
         rows = self._rows.copy()
         cycle.accept_setpoints(0, self._counter_modulus, 0, 0, self._setpoint_nm.copy(), self._setpoint_enable.copy(),
                                np.zeros(self.n, np.int64), ints, floats, x, aux, rows)
-        cycle.status_due(0, STATUS_PERIOD_NS, self.link.status_counter_modulus, ints, aux, rows)
+        cycle.status_due(0, STATUS_PERIOD_NS, self.link.status_counter_modulus, ints, aux, np.zeros(self.n, np.int64), rows)
         cycle.module_step(0, ints, floats, x, self._tau_buffer.copy(), self._brake_buffer.copy())
         cycle.sensor_force(0.0, np.zeros(2), self._sensor_history.copy(), self._sensor_ints.copy(), np.zeros((1, 2)),
                            self._sensor_bias.copy())
@@ -133,56 +122,32 @@ class EmulatedArm:
         self.plant.warm_up()
 
     # ----------------------------------------------------------------- faults
+    @property
+    def faults(self) -> tuple[FaultSpec, ...]:
+        return self._faults.faults
+
+    @faults.setter
+    def faults(self, faults) -> None:
+        self._faults.faults = tuple(faults)
+
     def set_faults(self, faults: tuple[FaultSpec, ...]) -> None:
         """Replace the injected faults (a separate emulator re-times them per host session)."""
-        self.faults = tuple(faults)
-        self.reset_faults()
+        self._faults = FaultLayer(faults)
 
     def reset_faults(self) -> None:
         """Forget what the faults did so far (counts used, frozen encoders, held frames)."""
-        self._fault_state.clear()
-        self._stuck_counts.clear()
-        self._jumped.clear()
-        for m in self.modules:
-            m.held_frames = []
-
-    def _faults_of(self, kind: FaultKind, joint_index: int | None, t_s: float):
-        if not self.faults:
-            return
-        for idx, f in enumerate(self.faults):
-            if f.kind is kind and (joint_index is None or f.joint - 1 == joint_index) and f.active(t_s):
-                yield idx, f
-
-    def _take(self, kind: FaultKind, joint_index: int, t_s: float) -> bool:
-        """True if a counted fault of this kind consumes this frame."""
-        for idx, f in self._faults_of(kind, joint_index, t_s):
-            used = self._fault_state.get(idx, 0)
-            if used < f.count:
-                self._fault_state[idx] = used + 1
-                return True
-        return False
-
-    def _silent(self, i: int, t_s: float) -> bool:
-        if not self.faults:
-            return False
-        return any(True for _ in self._faults_of(FaultKind.never_appear, i, t_s)) or any(
-            True for _ in self._faults_of(FaultKind.silence, i, t_s)
-        )
-
-    def _babbling(self, t_s: float) -> bool:
-        return any(f.rate_hz >= BUS_FRAMES_PER_S_AT_1MBIT for _, f in self._faults_of(FaultKind.babble, None, t_s))
+        self._faults.reset()
 
     # -------------------------------------------------------------- protocol
     def handle(self, arbitration_id: int, data: bytes, now_ns: int) -> list[tuple[int, bytes]]:
         """Answer one received frame; returns the frames to send."""
         self.frames_in += 1
-        if not self.faults:
-            setpoints = self.link.setpoints_into(arbitration_id, data, self._setpoint_nm, self._setpoint_enable,
-                                                 self._setpoint_addressed)
-            if setpoints is not None:
-                out = self._answer_setpoints(*setpoints, now_ns)
-                self.frames_out += len(out)
-                return out
+        setpoints = self.link.setpoints_into(arbitration_id, data, self._setpoint_nm, self._setpoint_enable,
+                                             self._setpoint_addressed)
+        if setpoints is not None:
+            out = self._answer_setpoints(*setpoints, now_ns)
+            self.frames_out += len(out)
+            return out
         t_s = now_ns * 1e-9
         try:
             frame = self.link.decode(arbitration_id, data)
@@ -192,109 +157,45 @@ class EmulatedArm:
                 m.rejected_commands += 1
             return []
         out: list[tuple[int, bytes]] = []
-        if isinstance(frame, Setpoints):
-            out.extend(self._on_torque_command(frame, now_ns, t_s))
+        faults = self._faults
+        if isinstance(frame, Setpoints):  # a protocol whose setpoints_into left it to decode
+            self._setpoint_addressed[:] = 0
+            for i, (tau, on) in frame.torque_nm.items():
+                self._setpoint_nm[i], self._setpoint_enable[i], self._setpoint_addressed[i] = tau, on, 1
+            out.extend(self._answer_setpoints(frame.counter, frame.key, now_ns))
         elif isinstance(frame, DriveRequest):
-            if not self._silent(frame.joint, t_s):
+            if not (self.faults and faults.silent(frame.joint, t_s)):
                 out.extend(self._on_control(frame.joint, frame, now_ns))
         elif isinstance(frame, HostAlive):
-            # both paths: a heartbeat is decoded here with or without faults. Its counter is not
-            # checked: a restarted host counts from 0 again, and the heartbeat only says "alive".
+            # Its counter is not checked: a restarted host counts from 0 again, and the heartbeat
+            # only says "alive".
             for i, m in enumerate(self.modules):
-                if not self._silent(i, t_s):
+                if not (self.faults and faults.silent(i, t_s)):
                     m.last_heartbeat_ns = now_ns
         self.frames_out += len(out)
         return out
 
-    def _on_torque_command(self, cmd: Setpoints, now_ns: int, t_s: float) -> list[tuple[int, bytes]]:
-        # the Python path, taken while faults are injected (handle() answers a fault-free command
-        # in emulator/cycle.py): each frame may be dropped, corrupted, delayed, reordered or
-        # duplicated. cmd.key: what an exact duplicate repeats.
-        out = []
-        babbling = self._babbling(t_s)
-        plant = self.plant
-        thetas, qs, brakes = plant.theta_m_rad, plant.q_rad, plant.brake_engaged
-        modulus = self._counter_modulus
-        for i, m in enumerate(self.modules):
-            setpoint = cmd.torque_nm.get(i)
-            if setpoint is None:
-                continue
-            if self._silent(i, t_s) or self._take(FaultKind.drop_command, i, t_s):
-                continue
-            # Counter rules (emulator/cycle.py the same): newer is 1 .. modulus/2 - 1 ahead (a lost
-            # frame is a gap, not an error); anything after a command timeout's silence is accepted
-            last = m.last_cmd_counter
-            since_ns = None if last is None else now_ns - m.accepted_cmd_ns
-            if last is None or since_ns > m.timeout_ns or 0 < (cmd.counter - last) % modulus < modulus // 2:
-                m.last_cmd_counter = cmd.counter
-                m.last_cmd_payload = cmd.key
-                m.last_cmd_ns = m.accepted_cmd_ns = now_ns
-                if m.state is ModuleState.ENABLED:
-                    requested, enable = setpoint
-                    m.torque_limited = abs(requested) > m.limit_nm
-                    m.torque_nm = max(-m.limit_nm, min(m.limit_nm, requested))
-                    m.enable_bit = bool(enable)
-                    m.command_timeout = False
-            elif m.state is ModuleState.ENABLED and (cmd.counter != last or cmd.key != m.last_cmd_payload):
-                m.fail(FaultCode.FOREIGN_COMMAND)  # not the host's: stale, or its counter with other data
-            else:
-                m.rejected_commands += 1  # an exact duplicate (a CAN retransmission), or not ENABLED
-            fb = self._feedback(i, m, cmd.counter, t_s, thetas[i], qs[i], brakes[i])
-            if m.held_frames:  # a delayed or reordered frame from an earlier cycle goes out now
-                out.extend(m.held_frames)
-                m.held_frames = []
-            if babbling or self._take(FaultKind.drop_feedback, i, t_s):
-                continue
-            if self._take(FaultKind.corrupt, i, t_s):
-                fb = (fb[0], bytes([fb[1][0] ^ 0x01]) + fb[1][1:])
-            if self._take(FaultKind.delay, i, t_s) or self._take(FaultKind.reorder, i, t_s):
-                m.held_frames.append(fb)
-                continue
-            out.append(fb)
-            if self._take(FaultKind.duplicate, i, t_s):
-                out.append(fb)
-        if self.sensor_present and not babbling:
-            out.append(self._ft_feedback(cmd.counter))
-        return out
-
     def _answer_setpoints(self, counter: int, key: int, now_ns: int) -> list:
-        """A fault-free torque command, compiled (emulator/cycle.py; tests compare it with the
-        Python path): the answers of every module it addresses, then the force sensor's."""
+        """A readable torque command (the per-joint arrays hold it), taken by the modules it
+        addresses (emulator/cycle.py, compiled: the counter rules, the torques, the samples),
+        answered by each, then by the force sensor; with faults, through the fault layer."""
         ma = self._ma
+        faults = self._faults if self.faults else None
+        babbling = False
+        if faults is not None:
+            t_s = now_ns * 1e-9
+            babbling = faults.babbling(t_s)
+            faults.deaf(self._setpoint_addressed, t_s)
+            faults.set_encoders(ma, self._setpoint_addressed, t_s)
         count = cycle.accept_setpoints(counter, self._counter_modulus, key, now_ns, self._setpoint_nm,
                                        self._setpoint_enable, self._setpoint_addressed, ma.ints, ma.floats, self._x,
                                        self._aux, self._rows)
         out = self.link.feedback_rows(self._rows, count, counter)
-        if self.sensor_present:
+        if faults is not None:
+            out = faults.answers(ma, self._rows[:count, 0].tolist(), out, t_s, babbling)
+        if self.sensor_present and not babbling:
             out.append(self._ft_feedback(counter))
         return out
-
-    def _feedback(self, i, m: Module, counter: int, t_s: float, theta_m: float, q: float, brake: bool):
-        """One module's answer (its encoders and flags) with the encoder faults active at t_s applied."""
-        motor = (math.floor(theta_m * m.counts_per_rev / (2 * math.pi)) + m.counter_offset) % (1 << 32)
-        for _, f in self._faults_of(FaultKind.encoder_jump, i, t_s):
-            q += f.size_rad
-        link_modulus = 1 << m.link_bits
-        link = (math.floor(q * link_modulus / (2 * math.pi)) + m.link_zero) % link_modulus
-        for idx, f in self._faults_of(FaultKind.stuck_encoder, i, t_s):
-            # the link encoder freezes at the value it had when the fault began
-            link = self._stuck_counts.setdefault(idx, link)
-        return self.link.feedback(i, motor, link, self._flags(m, brake), counter)
-
-    def _flags(self, m: Module, brake: bool) -> int:
-        flags = _BRAKE if brake else 0
-        state = m.state
-        if state is ModuleState.ENABLED:
-            flags |= _ENABLED
-        elif state is ModuleState.FAULT:
-            flags |= _FAULT
-        if m.homed:
-            flags |= _HOMED
-        if m.command_timeout:
-            flags |= _TIMEOUT
-        if m.torque_limited:
-            flags |= _LIMITED
-        return flags
 
     def _ft_feedback(self, counter: int) -> tuple[int, bytes]:
         fs = self._fs
@@ -359,32 +260,21 @@ class EmulatedArm:
         return [self.link.answer(i, cmd, result, value, ctl.ticket)]
 
     def _fault_persists(self, m: Module) -> bool:
-        i = self._by_node[m.node_id]
-        return any(True for _ in self._faults_of(FaultKind.module_fault, i, self.t_ns * 1e-9))
+        return self._faults.module_fault(self._by_node[m.node_id], self.t_ns * 1e-9) is not None
 
     def periodic(self, now_ns: int) -> list[tuple[int, bytes]]:
-        """Heartbeat/status frames due at now_ns, and a babbling node's flood."""
-        if not self.faults:  # compiled (emulator/cycle.py), the rules below
-            count = cycle.status_due(now_ns, STATUS_PERIOD_NS, self.link.status_counter_modulus, self._ma.ints,
-                                     self._aux, self._rows)
-            self.frames_out += count
-            return self.link.status_rows(self._rows, count) if count else []
+        """The state reports due at now_ns (compiled, emulator/cycle.py), and a babbling node's flood."""
         t_s = now_ns * 1e-9
-        out = []
-        brakes = self.plant.brake_engaged
-        for i, m in enumerate(self.modules):
-            if self._silent(i, t_s):
-                continue
-            flags = self._flags(m, brakes[i])
-            key = (m.state, m.fault_code, flags)
-            if now_ns >= m.next_status_ns or key != m.last_status_key:
-                m.last_status_key = key
-                m.next_status_ns = now_ns + STATUS_PERIOD_NS
-                m.status_counter = (m.status_counter + 1) % self.link.status_counter_modulus
-                out.append(self.link.status(i, m.state, m.fault_code, flags, now_ns // 1_000_000, m.status_counter))
-        for _, f in self._faults_of(FaultKind.babble, None, t_s) if self.faults else ():
-            per_cycle = max(1, int(f.rate_hz * self.period_ns * 1e-9))
-            out.extend((BABBLE_ID, bytes([0xFF] * 8)) for _ in range(min(per_cycle, 40)))
+        silent = self._silent_mask
+        if self.faults:
+            for i in range(self.n):
+                silent[i] = self._faults.silent(i, t_s)
+        count = cycle.status_due(now_ns, STATUS_PERIOD_NS, self.link.status_counter_modulus, self._ma.ints, self._aux,
+                                 silent, self._rows)
+        out = self.link.status_rows(self._rows, count) if count else []
+        if self.faults:
+            out.extend(self._faults.babble(self.period_ns, t_s))
+            silent[:] = 0
         self.frames_out += len(out)
         return out
 
@@ -413,40 +303,24 @@ class EmulatedArm:
             self._advance_once(self.t_ns + tick)
         self._advance_once(t_ns)
 
+    def applied_torque(self, i: int, t_ns: int, theta_m_d_rad_s: float) -> float:
+        """The motor torque module i applies at t_ns (the compiled cycle's rule)."""
+        return cycle.applied_torque(self._ma.ints, self._ma.floats, i, t_ns, theta_m_d_rad_s)
+
     def _advance_once(self, t_ns: int) -> None:
-        if not self.faults:  # compiled (emulator/cycle.py), the rules below
-            ma = self._ma
-            cycle.module_step(self.t_ns, ma.ints, ma.floats, self._x, self._tau_buffer, self._brake_buffer)
-            steps = (t_ns - self.t_ns) // self._substep_ns
-            if steps > 0:
-                self._last_applied = self._tau_buffer.tolist()
-                self.plant.advance_buffered(steps * self._substep_ns * 1e-9)
-                self.t_ns += steps * self._substep_ns
-            return
-        t_s = self.t_ns * 1e-9
-        qd = self.plant.qd_rad_s  # the link speed, as the module's speed monitor sees it (ideal)
-        for i, m in enumerate(self.modules):
-            for _, f in self._faults_of(FaultKind.module_fault, i, t_s) if self.faults else ():
-                if m.state is not ModuleState.FAULT:
-                    m.fail(f.code)
-            if m.state is not ModuleState.ENABLED:
-                continue
-            if m.last_cmd_ns is not None and self.t_ns - m.last_cmd_ns > m.timeout_ns:
-                m.fail(FaultCode.COMMAND_TIMEOUT)
-                m.command_timeout = True
-            elif m.last_heartbeat_ns is None or self.t_ns - m.last_heartbeat_ns > m.heartbeat_timeout_ns:
-                m.fail(FaultCode.HOST_LOST)
-            elif not abs(qd[i]) <= m.speed_limit_rad_s:  # NaN too
-                m.fail(FaultCode.OVERSPEED)
+        if self.faults:  # an injected module fault: the module fails before its own supervision
+            t_s = self.t_ns * 1e-9
+            for i, m in enumerate(self.modules):
+                code = self._faults.module_fault(i, t_s)
+                if code is not None and m.state is not ModuleState.FAULT:
+                    m.fail(code)
+        ma = self._ma
+        cycle.module_step(self.t_ns, ma.ints, ma.floats, self._x, self._tau_buffer, self._brake_buffer)
         steps = (t_ns - self.t_ns) // self._substep_ns
-        if steps <= 0:
-            return
-        thd = self.plant.theta_m_d_rad_s
-        torques = [m.applied_torque(thd[i], self.t_ns) for i, m in enumerate(self.modules)]
-        brakes = [m.brake_engaged_cmd for m in self.modules]
-        self._last_applied = torques
-        self.plant.advance(steps * self._substep_ns * 1e-9, torques, brakes)
-        self.t_ns += steps * self._substep_ns
+        if steps > 0:
+            self._last_applied = self._tau_buffer.tolist()
+            self.plant.advance_buffered(steps * self._substep_ns * 1e-9)
+            self.t_ns += steps * self._substep_ns
 
     def truth(self) -> tuple:
         """Ground truth for /truth, in the field order of log.topics.truth_record_type."""

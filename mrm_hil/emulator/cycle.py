@@ -1,9 +1,10 @@
 """The emulated modules' per-cycle work without faults, compiled (numba): taking a torque command
 (its counter rules) and sampling the encoders for the answers, the periodic state reports, the
 module side of a physics step (command timeout, host heartbeat, speed limit, applied torques), and
-the force sensor's reading (both paths). The same rules, in the same arithmetic, as the Python
-paths of EmulatedArm, which handle everything else (requests, faults); tests compare the two
-frame for frame. Frames are the protocol's (its ModuleLink encodes these kernels' rows).
+the force sensor's reading: the only implementation of the modules' rules for these, with and
+without injected faults (emulator/faults.py sets the encoder faults' rows and masks the modules
+that hear nothing). Requests (enable, home, ...) are EmulatedArm's Python. Frames are the
+protocol's (its ModuleLink encodes these kernels' rows).
 
 Module state is ModuleArrays.ints / .floats (emulator/modules.py: its rows), the plant's state its
 arrays x and aux (emulator/plant.py): few arguments, as each costs numba's dispatch ~0.1-0.2 us.
@@ -47,6 +48,7 @@ _TIMED_OUT, _REJECTED, _STATUS_COUNTER, _NEXT_STATUS, _KEY_STATE, _KEY_FAULT, _K
 _HB_TIMEOUT, _LAST_PAYLOAD, _ACCEPTED_NS, _LAST_HB = (ROW[k] for k in (
     "heartbeat_timeout_ns", "last_cmd_payload", "accepted_cmd_ns", "last_heartbeat_ns"))
 _DAMPING, _LIMIT, _TORQUE = ROW["silence_damping"], ROW["limit_nm"], ROW["torque_nm"]
+_JUMP, _STUCK, _STUCK_COUNT = ROW["link_jump_rad"], ROW["link_stuck"], ROW["link_stuck_count"]
 _SPEED_LIMIT = ROW["speed_limit_rad_s"]
 _BRAKE_ACTUAL = plant_kernels._A_BACT
 
@@ -89,7 +91,7 @@ def accept_setpoints(counter, modulus, key, now_ns, torque, enable, addressed, i
     for i in range(n):
         if not addressed[i]:
             continue
-        # counter rules (EmulatedArm._on_torque_command the same): newer (within half the
+        # counter rules: newer (within half the
         # counter's modulus ahead), or anything after a command timeout's silence, is accepted
         last = ints[_LAST_COUNTER, i]
         since_ns = 0 if last == NO_COUNTER else now_ns - ints[_ACCEPTED_NS, i]
@@ -111,9 +113,19 @@ def accept_setpoints(counter, modulus, key, now_ns, torque, enable, addressed, i
             ints[_REJECTED, i] += 1  # an exact duplicate (a CAN retransmission), or not ENABLED
         motor = (np.int64(math.floor(x[2 * n + i] * ints[_CPR, i] / _TWO_PI)) + ints[_OFFSET, i]) % (np.int64(1) << 32)
         modulus_link = np.int64(1) << ints[_LINK_BITS, i]
-        link = (np.int64(math.floor(x[i] * modulus_link / _TWO_PI)) + ints[_LINK_ZERO, i]) % modulus_link
+        q = x[i]
+        jump = floats[_JUMP, i]
+        if jump != 0.0:  # an injected encoder jump (emulator/faults.py)
+            q = q + jump
+        link = (np.int64(math.floor(q * modulus_link / _TWO_PI)) + ints[_LINK_ZERO, i]) % modulus_link
         if link < 0:
             link += modulus_link
+        stuck = ints[_STUCK, i]
+        if stuck == 2:  # an injected stuck encoder: frozen at this count from now on
+            ints[_STUCK_COUNT, i] = link
+            ints[_STUCK, i] = 1
+        elif stuck == 1:
+            link = ints[_STUCK_COUNT, i]
         if motor < 0:
             motor += np.int64(1) << 32
         rows[count, 0] = i
@@ -125,12 +137,15 @@ def accept_setpoints(counter, modulus, key, now_ns, torque, enable, addressed, i
 
 
 @njit(cache=True)
-def status_due(now_ns, period_ns, modulus, ints, aux, rows):
+def status_due(now_ns, period_ns, modulus, ints, aux, silent, rows):
     """The state reports due at now_ns (period_ns since the last, or state, fault code or flags
-    changed) as rows[k] = (joint, state, fault code, flags, uptime ms, counter); returns how many."""
+    changed) as rows[k] = (joint, state, fault code, flags, uptime ms, counter); returns how many.
+    A silent module (an injected fault) reports nothing and keeps its report state."""
     count = 0
     uptime = now_ns // 1_000_000
     for i in range(ints.shape[1]):
+        if silent[i]:
+            continue
         flags = _flags(ints, i, aux[i, _BRAKE_ACTUAL])
         state = ints[_STATE, i]
         fault = ints[_FAULT_CODE, i]
@@ -171,17 +186,24 @@ def module_step(t_ns, ints, floats, x, tau_out, brake_out):
         elif not abs(x[n + i]) <= floats[_SPEED_LIMIT, i]:  # NaN too
             _fail(ints, floats, i, _OVERSPEED_CODE)
     for i in range(n):
-        tau = 0.0
-        if ints[_STATE, i] == _ENABLED and ints[_ENABLE, i]:
-            tau = floats[_TORQUE, i]
-            last = ints[_LAST_NS, i]
-            damping = floats[_DAMPING, i]
-            if damping > 0.0 and last != NO_TIME_NS and t_ns - last > ints[_SILENCE_NS, i]:
-                tau -= damping * x[3 * n + i]
-                lim = floats[_LIMIT, i]
-                tau = max(-lim, min(lim, tau))
-        tau_out[i] = tau
+        tau_out[i] = applied_torque(ints, floats, i, t_ns, x[3 * n + i])
         brake_out[i] = 1.0 if ints[_BRAKE_CMD, i] else 0.0
+
+
+@njit(cache=True)
+def applied_torque(ints, floats, i, t_ns, theta_m_d_rad_s):
+    """The torque module i applies at t_ns: its command while ENABLED with its enable bit, less
+    the silence damping of theta_m_d once the host has been silent for silence_ns (clamped)."""
+    if ints[_STATE, i] != _ENABLED or not ints[_ENABLE, i]:
+        return 0.0
+    tau = floats[_TORQUE, i]
+    last = ints[_LAST_NS, i]
+    damping = floats[_DAMPING, i]
+    if damping > 0.0 and last != NO_TIME_NS and t_ns - last > ints[_SILENCE_NS, i]:
+        tau -= damping * theta_m_d_rad_s
+        lim = floats[_LIMIT, i]
+        tau = max(-lim, min(lim, tau))
+    return tau
 
 
 @njit(cache=True)

@@ -1,8 +1,8 @@
 """The emulated joint modules' state: one numpy array per field, one index per module.
 
-The compiled cycle (emulator/cycle.py) reads and writes these arrays directly; the Python paths
-of EmulatedArm (control frames, faults, the start-up phases) see one module through a Module,
-whose attributes are views of its index. One store, so the two paths never disagree.
+The compiled cycle (emulator/cycle.py) reads and writes these arrays directly; EmulatedArm's
+Python (requests, the fault layer's module faults) sees one module through a Module, whose
+attributes are views of its index. One store.
 """
 
 from __future__ import annotations
@@ -51,12 +51,17 @@ INT_FIELDS = {
     "status_key_state": "int",
     "status_key_fault": "int",
     "status_key_flags": "int",
+    # the link encoder's injected fault (emulator/faults.py): 0 none, 1 frozen at link_stuck_count,
+    # 2 frozen from this answer on (the cycle writes the count it reads into link_stuck_count)
+    "link_stuck": "int",
+    "link_stuck_count": "int",
 }
 FLOAT_FIELDS = {
     "silence_damping": "float",  # motor side, N*m*s/rad of theta_m_d
     "limit_nm": "float",
     "speed_limit_rad_s": "float",  # link side: faults the module above it while ENABLED
     "torque_nm": "float",
+    "link_jump_rad": "float",  # added to the link angle its encoder reads (an injected encoder jump)
 }
 ROW = {name: k for k, name in enumerate(INT_FIELDS)} | {name: k for k, name in enumerate(FLOAT_FIELDS)}
 
@@ -105,12 +110,11 @@ def _view(name: str, kind: str) -> property:
 class Module:
     """One module of a ModuleArrays, attribute by attribute (the Python paths' view)."""
 
-    __slots__ = ("_a", "_i", "held_frames")
+    __slots__ = ("_a", "_i")
 
     def __init__(self, arrays: ModuleArrays, i: int):
         self._a = arrays
         self._i = i
-        self.held_frames: list = []  # frames a delay/reorder fault holds back (Python paths only)
 
     @property
     def last_status_key(self) -> tuple:
@@ -122,16 +126,6 @@ class Module:
     def last_status_key(self, key: tuple) -> None:
         a, i = self._a, self._i
         a.status_key_state[i], a.status_key_fault[i], a.status_key_flags[i] = (int(v) for v in key) if key else (-1, -1, -1)
-
-    def applied_torque(self, theta_m_d_rad_s: float, now_ns: int) -> float:
-        if self.state is not ModuleState.ENABLED or not self.enable_bit:
-            return 0.0
-        tau = self.torque_nm
-        last = self.last_cmd_ns
-        if self.silence_damping > 0.0 and last is not None and now_ns - last > self.silence_ns:
-            tau -= self.silence_damping * theta_m_d_rad_s
-            tau = max(-self.limit_nm, min(self.limit_nm, tau))
-        return tau
 
     def fail(self, code: int) -> None:
         self.state = ModuleState.FAULT

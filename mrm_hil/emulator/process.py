@@ -581,16 +581,7 @@ def now_in_window(now_ns: int, due_ns: int, lead_ns: int, late_ns: int) -> bool:
 
 def _reset_fault_state(arm) -> None:
     """A new host session gets its faults afresh (counts, stuck values, jumps)."""
-    reset = getattr(arm, "reset_faults", None)
-    if callable(reset):
-        reset()
-        return
-    for name, empty in (("_fault_state", dict), ("_stuck_counts", dict), ("_jumped", set)):
-        if hasattr(arm, name):
-            setattr(arm, name, empty())
-    for m in getattr(arm, "modules", ()):
-        if hasattr(m, "held_frames"):
-            m.held_frames = []
+    arm.reset_faults()
 
 
 def describe_result(result: EmulateResult) -> str:
