@@ -61,6 +61,15 @@ class MrmcanHostLink(HostLink):
             group, slot = codec.command_slot(j.node_id)
             slots_of_group.setdefault(group, []).append((slot, i))
         self._command_groups = tuple((g, tuple(sorted(v))) for g, v in sorted(slots_of_group.items()))
+        # the compiled encoder's: each joint's group (its index in _command_ids) and slot
+        groups = [g for g, _ in self._command_groups]
+        self._command_ids = [codec.TORQUE_CMD_BASE_ID + g for g in groups]
+        self._command_registers = crc_registers(codec.TORQUE_CMD_BASE_ID, groups)
+        self._group_index = np.array([groups.index(codec.command_slot(j.node_id)[0]) for j in joints], np.int64)
+        self._slot = np.array([codec.command_slot(j.node_id)[1] for j in joints], np.int64)
+        self._torque = np.zeros(len(joints))
+        self._enable = np.zeros(len(joints), np.int64)
+        self._command_rows = np.zeros((len(groups), 2), np.int64)
         self.command_counter = 15  # the first command carries 0
         self._control_counter = 0
         self._pending: list[OutFrame] = []
@@ -85,7 +94,14 @@ class MrmcanHostLink(HostLink):
         # one count per command sent, not per period: after skipped periods the next command is
         # 1 ahead, never 8..15, which a module reads as a second sender (PROTOCOL.md, Counters)
         self.command_counter = counter = (self.command_counter + 1) % 16
-        frames = []
+        self._torque[:] = torque_nm
+        self._enable[:] = enable
+        out = self._command_rows
+        if host_compiled.command_payloads(self._torque, self._enable, self._group_index, self._slot, counter,
+                                          self._command_registers, CRC_TABLE, out) == 0:
+            return [(aid, (payload | crc << 56).to_bytes(8, "little"))
+                    for aid, (payload, crc) in zip(self._command_ids, out.tolist())]
+        frames = []  # a torque that is not finite: the codec's encoder refuses it, naming it
         for group, slots in self._command_groups:
             # slot s of group g is node 4g + s + 1 (PROTOCOL.md): placed by node id, never by joint index
             torques, enables = [0.0] * 4, [False] * 4

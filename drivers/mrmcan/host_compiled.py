@@ -1,4 +1,5 @@
-"""mrmcan's decoder of an ordinary running cycle, compiled (numba): the fast half of MrmcanHostLink.
+"""mrmcan's host side compiled (numba): the decoder of an ordinary running cycle and the cycle's
+TORQUE_CMD frames, the fast half of MrmcanHostLink.
 
 The frames of a cycle travel as rows (id, 56-bit payload, CRC byte, arrival ns). An ordinary cycle
 holds one readable, current FEEDBACK of every joint and perhaps the force sensor's FT_FEEDBACK;
@@ -8,6 +9,8 @@ unknown id) returns FALL_BACK with nothing written, and MrmcanHostLink.absorb re
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numba import njit
@@ -72,3 +75,34 @@ def steady_decode(frames, count, cmd_counter, t_cmd_ns, joint_of_id, registers, 
         force[0] = fx
         force[1] = fy
     return sensor_fresh
+
+
+_TORQUE_STEP = codec.TORQUE_STEP_NM
+_TORQUE_LIMIT = codec.TORQUE_RAW_LIMIT
+
+
+@njit(cache=True)
+def command_payloads(torque, enable, group_index, slot, counter, registers, table, out):
+    """Every TORQUE_CMD of one cycle: out[g] = (payload, CRC) of group g (group_index[i], slot[i]:
+    where joint i's torque goes), torques rounded to the 0.0005 N·m step and clamped as
+    codec.encode_torque_command does. Returns 0, or -1 for a torque that is not finite (nothing
+    usable written: the codec's encoder then names it)."""
+    for g in range(out.shape[0]):
+        out[g, 0] = 0
+    for i in range(torque.shape[0]):
+        t = torque[i]
+        if not math.isfinite(t):
+            return -1
+        raw = round(t / _TORQUE_STEP)
+        if raw > _TORQUE_LIMIT:
+            raw = _TORQUE_LIMIT
+        elif raw < -_TORQUE_LIMIT:
+            raw = -_TORQUE_LIMIT
+        g = group_index[i]
+        out[g, 0] |= (raw & 0xFFF) << (12 * slot[i])
+        if enable[i]:
+            out[g, 0] |= 1 << (48 + slot[i])
+    for g in range(out.shape[0]):
+        out[g, 0] |= (counter & 0xF) << 52
+        out[g, 1] = crc(registers[g], out[g, 0], table)
+    return 0
