@@ -30,8 +30,8 @@ from pathlib import Path
 #: Environment variable numba reads for its cache folder (numba.core.config).
 NUMBA_CACHE_ENV = "NUMBA_CACHE_DIR"
 
-#: Modules holding @njit(cache=True) kernels (their sources key the marker), with the compiled
-#: parts of the shipped protocol driver.
+#: Modules holding @njit(cache=True) kernels (their sources key the marker, with those the default
+#: protocol names: ProtocolDriver.kernel_modules).
 KERNEL_MODULES = (
     "mrm_hil.host.feedback_cycle",
     "mrm_hil.control.intention",
@@ -39,9 +39,6 @@ KERNEL_MODULES = (
     "mrm_hil.emulator.human",
     "mrm_hil.emulator.plant",
     "mrm_hil.emulator.plant_kernels",
-    "mrm_hil.drivers.mrmcan.compiled_crc",
-    "mrm_hil.drivers.mrmcan.host_compiled",
-    "mrm_hil.drivers.mrmcan.module_compiled",
 )
 
 
@@ -69,7 +66,9 @@ def _sources_key() -> str:
     import numba
 
     digest = hashlib.sha256(f"{numba.__version__} {sys.version_info[:3]}".encode())
-    for name in KERNEL_MODULES:
+    from mrm_hil.protocol.registry import DEFAULT_PROTOCOL, load_protocol
+
+    for name in KERNEL_MODULES + tuple(getattr(load_protocol(DEFAULT_PROTOCOL), "kernel_modules", ())):
         spec = importlib.util.find_spec(name)  # the source file, without importing (numba) the module
         digest.update(Path(spec.origin).read_bytes())
     return digest.hexdigest()[:16]

@@ -14,6 +14,9 @@ class ProtocolDriver(ABC):
 
     name: str
     version: int = 1
+    #: modules of the plug-in holding numba kernels with cache=True (the CLI compiles them before a
+    #: loop starts, and their sources say when the cache must be made again)
+    kernel_modules: tuple[str, ...] = ()
 
     @abstractmethod
     def host_link(self, profile):
