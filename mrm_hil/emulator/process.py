@@ -51,6 +51,7 @@ from mrm_hil.errors import LogError, ProtocolError
 from mrm_hil.log import topics
 from mrm_hil.io.realtime import RealtimeOptions, apply_realtime_options
 from mrm_hil.io.transport import Transport, parse_bus_spec
+from mrm_hil.emulator.node import EmulatorNode, LoopHooks
 from mrm_hil.protocol.module import HostAlive
 
 HOST_LOST_S = 1.0  # 10 missed HOST_HEARTBEATs (100 ms each): the host session is over
@@ -346,6 +347,7 @@ class Emulator:
                 receive_ids=self.arm.link.receive_ids, zero_copy=opts.zero_copy_bus,
                 busy_poll=self.profile.bus.busy_poll and self.interface != "virtual",
             )
+        self.node = EmulatorNode(self.arm, self.transport)  # the one real-time loop (emulator/node.py)
         # the bus's own warnings (udp_multicast open to the LAN); an injected test double may have none
         for warning in getattr(self.transport, "warnings", ()):
             self._warnings.append(warning)
@@ -508,70 +510,67 @@ class Emulator:
 
     # -------------------------------------------------------------------- loop
     def _loop(self) -> None:
-        arm, transport, tracker, stats = self.arm, self.transport, self.tracker, self.loop_stats
-        clock = self.clock
-        idle = self.options.idle_timeout_s
-        period = self.period_ns
-        end_ns = None if self.options.duration_s is None else int(self.options.duration_s * 1e9) + clock.now_ns()
-        truth_on = self.options.truth_path is not None
-        last = clock.now_ns()
-        send = transport.send
-        next_poll = 0
-        link = arm.link
-        heartbeat_ids, command_ids = link.heartbeat_ids, link.command_ids
-        poll_lead_ns = int(self.options.poll_lead_s * 1e9) if transport.busy_poll else 0
-        idle_ns = int(idle * 1e9)
-        next_cmd_ns: int | None = None  # when the host's next TORQUE_CMD is due (its last + a period)
-        while not self._stop.is_set():
-            if poll_lead_ns and next_cmd_ns is not None and now_in_window(clock.now_ns(), next_cmd_ns, poll_lead_ns, idle_ns):
-                frame = transport.receive(idle, poll=True)
-            else:
-                frame = transport.receive(idle, poll=False)
-            now = clock.now_ns()
-            if stats.gap(now, now - last):
-                s = tracker.session
-                self._event(s, "stall", f"emulator loop stalled {(now - last) / 1e6:.1f} ms", now)
-            last = now
-            arm.advance_to(now)
-            while frame is not None:
-                if not frame.is_error_frame:
-                    aid = frame.arbitration_id
-                    # the host's clock is read off the frame's arrival (kernel timestamp where the bus
-                    # has one), not off when this loop got to it: a stall here must not move it
-                    arrived = min(frame.timestamp_ns, now)
-                    if aid in heartbeat_ids:
-                        try:
-                            hb = link.decode(aid, frame.data)
-                            events = tracker.heartbeat(hb.counter, arrived) if isinstance(hb, HostAlive) else tracker.frame(arrived)
-                        except ProtocolError:
-                            events = tracker.frame(arrived)
-                    else:
-                        events = tracker.frame(arrived)
-                        if aid in command_ids:
-                            next_cmd_ns = arrived + period
-                    if events:
-                        self._on_host(events, now)
-                    for out_id, data in arm.handle(aid, frame.data, now):
-                        send(out_id, data)
-                frame = transport.receive(0.0)
-                if frame is not None:
-                    now = clock.now_ns()  # each frame is answered with the plant as it is when handled
-                    arm.advance_to(now)
-            for out_id, data in arm.periodic(now):
-                send(out_id, data)
-            s = tracker.session
-            if truth_on and s is not None and now >= self._next_truth_ns and self._writer is not None:
-                if arm.t_ns > self._last_truth_t:  # the plant moved on since the last sample
-                    self._last_truth_t = arm.t_ns
-                    self._write_truth(s, now)
-                self._next_truth_ns = (now // period + 1) * period  # once a period; after a stall, no catch-up
-            if now >= next_poll:
-                next_poll = now + 50_000_000
-                events = tracker.poll(now)
-                if events:
-                    self._on_host(events, now)
-                if end_ns is not None and now >= end_ns:
-                    self.request_stop(f"duration {self.options.duration_s:g} s reached")
+        self.node.run(self.clock.now_ns, self._stop, self.options.idle_timeout_s, hooks=_ProcessHooks(self))
+
+
+class _ProcessHooks(LoopHooks):
+    """The emulator process's part of the real-time loop: host sessions followed by their frames
+    and heartbeat, busy polling ahead of the next command, its own truth files, stall events, the
+    duration."""
+
+    def __init__(self, emulator: "Emulator"):
+        self.e = emulator
+        opts = emulator.options
+        transport = emulator.transport
+        self._receive = transport.receive
+        self._link = link = emulator.arm.link
+        self._heartbeat_ids, self._command_ids = link.heartbeat_ids, link.command_ids
+        self._poll_lead_ns = int(opts.poll_lead_s * 1e9) if transport.busy_poll else 0
+        self._idle_ns = int(opts.idle_timeout_s * 1e9)
+        self._next_cmd_ns: int | None = None  # when the host's next command is due (its last + a period)
+        self._next_poll_ns = 0
+        self._end_ns = None if opts.duration_s is None else int(opts.duration_s * 1e9) + emulator.clock.now_ns()
+
+    def receive(self, idle_timeout_s: float):
+        poll = bool(self._poll_lead_ns and self._next_cmd_ns is not None and now_in_window(
+            self.e.clock.now_ns(), self._next_cmd_ns, self._poll_lead_ns, self._idle_ns))
+        return self._receive(idle_timeout_s, poll=poll)
+
+    def woke(self, now_ns: int, since_last_ns: int) -> None:
+        e = self.e
+        if e.loop_stats.gap(now_ns, since_last_ns):
+            e._event(e.tracker.session, "stall", f"emulator loop stalled {since_last_ns / 1e6:.1f} ms", now_ns)
+
+    def frame(self, frame, arrived_ns: int, now_ns: int) -> None:
+        e, aid, tracker = self.e, frame.arbitration_id, self.e.tracker
+        if aid in self._heartbeat_ids:
+            try:
+                hb = self._link.decode(aid, frame.data)
+                events = tracker.heartbeat(hb.counter, arrived_ns) if isinstance(hb, HostAlive) else tracker.frame(arrived_ns)
+            except ProtocolError:
+                events = tracker.frame(arrived_ns)
+        else:
+            events = tracker.frame(arrived_ns)
+            if aid in self._command_ids:
+                self._next_cmd_ns = arrived_ns + e.period_ns
+        if events:
+            e._on_host(events, now_ns)
+
+    def tick(self, now_ns: int) -> None:
+        e = self.e
+        s = e.tracker.session
+        if e.options.truth_path is not None and s is not None and now_ns >= e._next_truth_ns and e._writer is not None:
+            if e.arm.t_ns > e._last_truth_t:  # the plant moved on since the last sample
+                e._last_truth_t = e.arm.t_ns
+                e._write_truth(s, now_ns)
+            e._next_truth_ns = (now_ns // e.period_ns + 1) * e.period_ns  # once a period; after a stall, no catch-up
+        if now_ns >= self._next_poll_ns:
+            self._next_poll_ns = now_ns + 50_000_000
+            events = e.tracker.poll(now_ns)
+            if events:
+                e._on_host(events, now_ns)
+            if self._end_ns is not None and now_ns >= self._end_ns:
+                e.request_stop(f"duration {e.options.duration_s:g} s reached")
 
 
 def now_in_window(now_ns: int, due_ns: int, lead_ns: int, late_ns: int) -> bool:
