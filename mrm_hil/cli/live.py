@@ -260,9 +260,13 @@ def print_run_summary(summary: dict, file: IO[str] | None = None) -> None:
     Console(file=file).print(table)
 
 
-def _fmt(value) -> str:
+def format_value(value) -> str:
+    """A figure as the summaries print it: floats to 4 significant digits, lists joined."""
     if isinstance(value, float):
         return f"{value:.4g}"
     if isinstance(value, list):
-        return ", ".join(_fmt(v) for v in value)
+        return ", ".join(format_value(v) for v in value)
     return str(value)
+
+
+_fmt = format_value

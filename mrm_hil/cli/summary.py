@@ -5,6 +5,9 @@ from __future__ import annotations
 from rich.console import Console
 from rich.table import Table
 
+from mrm_hil.cli.live import format_value as _fmt
+from mrm_hil.cli.live import print_run_summary
+
 
 def session_summary(result) -> dict:
     from mrm_hil.tools.metrics import inspect_log
@@ -31,18 +34,8 @@ def session_summary(result) -> dict:
     return summary
 
 
-def _fmt(value) -> str:
-    if isinstance(value, float):
-        return f"{value:.4g}"
-    if isinstance(value, list):
-        return ", ".join(_fmt(v) for v in value)
-    return str(value)
-
-
 def print_summary(summary: dict) -> None:
     """The end-of-run table, grouped: outcome, loop timing, bus and safety, log, metrics."""
-    from mrm_hil.cli.live import print_run_summary
-
     print_run_summary(summary)
 
 
