@@ -246,7 +246,7 @@ def print_run_summary(summary: dict, file: IO[str] | None = None) -> None:
     for key in ("feedback_lost", "frames_rejected", "crc_errors", "implausible_samples", "torque_saturated_cycles",
                 "nonfinite_outputs", "max_estimated_force_n"):
         if key in stats:
-            table.add_row(key.replace("_", " "), _fmt(stats[key]))
+            table.add_row(key.replace("_", " "), format_value(stats[key]))
     section("log")
     table.add_row("path", str(summary.get("log")))
     table.add_row("dropped records", str(summary.get("dropped_records")))
@@ -256,7 +256,7 @@ def print_run_summary(summary: dict, file: IO[str] | None = None) -> None:
     if metrics:
         section("metrics")
         for key, value in metrics.items():
-            table.add_row(key, _fmt(value))
+            table.add_row(key, format_value(value))
     Console(file=file).print(table)
 
 
@@ -268,5 +268,3 @@ def format_value(value) -> str:
         return ", ".join(format_value(v) for v in value)
     return str(value)
 
-
-_fmt = format_value

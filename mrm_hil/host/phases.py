@@ -52,8 +52,6 @@ class PhaseMachine(Reactions):
         self.phase_step = 0  # the phase's own step
         self.step_k = 0  # the period index the step began at
         self.home_k = 0
-        self.home_values: dict[int, int] = {}
-        self.theta_m_at_home: list[float] | None = None
         self.awaiting: dict[int, tuple[int, int]] = {}  # joint -> (request, ticket)
         self.run_k0: int | None = None
         self.hold: HoldController | None = None
@@ -199,12 +197,10 @@ class PhaseMachine(Reactions):
             braked = all(f & DriveFlag.BRAKE_ENGAGED for f in self.m.status_flags)
             if braked and self.all_acked() and self.elapsed_s() >= BRAKE_SETTLE_S:
                 self.awaiting = {}
-                self.home_values = {}
                 tau_g = kinematics.gravity_torque(self.c.geometry, self.m.q)
                 for i in range(self.n):
                     torsion = compliance.torsion_from_torque(nominal_drive(self.profile, i), tau_g[i])
                     value = home_count(self.m.specs[i], self.m.q[i], torsion)
-                    self.home_values[i] = value
                     self.control(i, Request.SET_HOME, value)
                 self.phase_step = 2
             elif self.elapsed_s() > BRAKE_SETTLE_S + self.ack_timeout_s:
@@ -217,7 +213,6 @@ class PhaseMachine(Reactions):
             return
         if self.phase_step == 3 and self.s.k > self.home_k:
             if all(f & DriveFlag.HOMED for f in self.m.status_flags):
-                self.theta_m_at_home = list(self.m.theta_m)
                 self.s.log_event("info", "runtime", "homed: torsion " + ", ".join(f"{self.m.theta_m[i] / self.m.gammas[i] - self.m.q[i]:+.3e}" for i in range(self.n)) + " rad")
                 self.m.homed()
                 self.enter(SessionState.enabling, "motor-to-link offsets set")
