@@ -6,7 +6,8 @@ import math
 
 from hypothesis import given, strategies as st
 
-from mrm_hil.host.measurement import EncoderSpec, JointTracker, home_count, link_angle_single_turn, nearest_unwrap
+from mrm_hil.host.measurement import EncoderSpec, JointTracker, home_count
+from mrm_hil.host.sample_rules import unwrap_sample
 
 SPEC = EncoderSpec(motor_counts_per_rev=16384, link_bits=19, link_zero_count=123457, gear_ratio=100.0)
 
@@ -14,7 +15,8 @@ SPEC = EncoderSpec(motor_counts_per_rev=16384, link_bits=19, link_zero_count=123
 @given(st.integers(-(1 << 40), 1 << 40), st.integers(-(1 << 22) + 1, (1 << 22) - 1))
 def test_nearest_unwrap_recovers_any_step_under_half_the_range(previous, step):
     new = previous + step
-    assert nearest_unwrap(new & 0xFFFFFF, 24, previous) == new
+    full = unwrap_sample(new & 0xFFFFFF, 0, previous, float("nan"), 0, 1 << 24, 0, 1 << 19, 1e-3, 1e-5)[0]
+    assert full == new
 
 
 def _raw(theta_m: float, q: float, offset: int) -> tuple[int, int]:
@@ -44,8 +46,7 @@ def test_homing_makes_the_measured_torsion_the_true_one():
     theta_true = 100.0 * (q_true + torsion_true)
     tracker = JointTracker(SPEC, motor_field_bits=24)  # mrmcan carries the low 24 bits
     motor, link = _raw(theta_true, q_true, offset)
-    tracker.update(motor, link)
-    q_meas = link_angle_single_turn(SPEC, link)
+    q_meas = tracker.update(motor, link)[1]  # the first sample: the single-turn link angle
     value = home_count(SPEC, q_meas, torsion_true)
     # the module latches `value` as its counter: offset' = value - floor(theta * cpr / 2pi)
     true_counts = math.floor(theta_true * SPEC.motor_counts_per_rev / (2 * math.pi))

@@ -2,9 +2,9 @@
 
 A running session's cycle normally brings one fresh sample of every joint (a protocol's compiled
 decoder, HostLink.steady_decode, has put them into an array: motor count, link count, flags,
-arrival), all plausible: this kernel unwraps the encoders (JointTracker), runs the supervisor's
-per-sample checks (encoder step, torsion, torque consistency) and the velocity filters, with the
-same rules in the same arithmetic as the Python path in host/session.py. It works in two passes:
+arrival), all plausible: this kernel unwraps the encoders, runs the supervisor's per-sample checks
+(encoder step, torsion, torque consistency, limits) and the velocity filters, with the rules of
+host/sample_rules.py, which the Python path (host/measuring.py) calls too. It works in two passes:
 the first computes everything and checks it; only when the whole cycle is ordinary does the second
 write the JointState. Anything else (a flag, an implausible sample, a limit, a mismatch above its
 limit) returns FALL_BACK with nothing changed, and the Python path handles the cycle as it always
@@ -19,13 +19,12 @@ import numpy as np
 from numba import njit
 
 from mrm_hil.host.joint_state import FLOAT_ROW, INT_ROW, NO_INT
-from mrm_hil.host.supervisor import MISMATCH_FILTER_GAIN
+from mrm_hil.host import sample_rules as rules
 from mrm_hil.protocol.types import RUN_FLAGS, RUN_FLAGS_MASK, DriveFlag
 
 DONE, FALL_BACK = 0, 1
 _F_BRAKE = int(DriveFlag.BRAKE_ENGAGED)
 _TWO_PI = 2.0 * math.pi
-_PI = math.pi
 
 # JointState rows
 _FULL, _TURNS, _HOMED = INT_ROW["motor_full"], INT_ROW["link_turns"], INT_ROW["tracker_homed"]
@@ -101,68 +100,32 @@ def steady_measurement(samples, k, prev_k, period_ns, ints, floats, glob, c_i, c
         flags = samples[i, 2]
         if flags & RUN_FLAGS_MASK != RUN_FLAGS:
             return FALL_BACK  # not enabled, not homed, braked, faulted, timed out: the Python path stops
-        # JointTracker.peek
-        modulus = c_i[_MOTOR_MODULUS, i]
-        delta = (samples[i, 0] - ints[_FULL, i]) % modulus
-        if delta >= modulus // 2:
-            delta -= modulus
-        full[i] = ints[_FULL, i] + delta
-        counts = (samples[i, 1] - c_i[_ZERO, i]) % c_i[_CPR, i]
-        s = (counts + 0.5) * c_f[_LRAD, i]
-        if s > _PI:
-            s -= _TWO_PI
-        single[i] = s
-        t = ints[_TURNS, i]
-        last = floats[_LINK_LAST, i]
-        if last == last:
-            step = s - last
-            t += -1 if step > _PI else (1 if step < -_PI else 0)
-        turns[i] = t
-        theta[i] = (full[i] + 0.5) * c_f[_MRAD, i]
-        q[i] = s + _TWO_PI * t
-        # Supervisor.encoder_step
+        full[i], single[i], turns[i], theta[i], q[i] = rules.unwrap_sample(
+            samples[i, 0], samples[i, 1], ints[_FULL, i], floats[_LINK_LAST, i], ints[_TURNS, i],
+            c_i[_MOTOR_MODULUS, i], c_i[_ZERO, i], c_i[_CPR, i], c_f[_MRAD, i], c_f[_LRAD, i])
         gear = c_f[_GEAR, i]
-        elapsed_s = (k - ints[_OK_K, i]) * dt_s
-        if ints[_SAMPLE_T, i] != NO_INT:
-            elapsed_s = max(elapsed_s, (arrival - ints[_SAMPLE_T, i]) * 1e-9)
-        allowed = c_f[_RATE, i] * elapsed_s + c_f[_QUANT, i]
-        if abs(q[i] - floats[_Q, i]) > allowed or abs((theta[i] - floats[_THETA, i]) / gear) > allowed:
+        elapsed_s = rules.sample_elapsed_s(k, ints[_OK_K, i], dt_s, ints[_SAMPLE_T, i], arrival)
+        if rules.implausible_step(q[i] - floats[_Q, i], (theta[i] - floats[_THETA, i]) / gear, c_f[_RATE, i],
+                                  c_f[_QUANT, i], elapsed_s) != rules.STEP_PLAUSIBLE:
             return FALL_BACK
-        # Supervisor.torsion and .torque_consistency
         torsion = theta[i] / gear - q[i]
         if abs(torsion) > c_f[_MAX_TORSION, i]:
             return FALL_BACK
         m = floats[_MISMATCH, i]
         if not flags & _F_BRAKE and ints[_OK_K, i] == k - 1 and prev_k == k - 1:
-            m += MISMATCH_FILTER_GAIN * ((c_f[_LOW_K, i] * torsion - gear * floats[_U, i]) - m)
+            m = rules.filtered_mismatch(m, c_f[_LOW_K, i], torsion, gear, floats[_U, i])
             if abs(m) > scalars[_MISMATCH_LIMIT]:
                 return FALL_BACK
             consistency[i] = True
         mismatch[i] = m
-        # Session._update_velocities: the filters over the time since the joint's last sample
-        xq = q[i]
-        xm = theta[i] / gear
-        a_qx = floats[_QX, i]
-        a_qv = floats[_QV, i]
-        a_mx = floats[_MX, i]
-        a_mv = floats[_MV, i]
+        qx[i], qv[i] = floats[_QX, i], floats[_QV, i]
+        mx[i], mv[i] = floats[_MX, i], floats[_MV, i]
         if arrival != ints[_VEL_T, i]:
-            pq = floats[_VEL_LAST_Q, i]
-            pm = floats[_VEL_LAST_M, i]
-            if pq == pq and ints[_VEL_T, i] != NO_INT:
-                gap = max(1, round((arrival - ints[_VEL_T, i]) / period_ns))
-                for j in range(1, min(gap, 1000)):
-                    a = j / gap
-                    a_qx, a_qv = _differentiate(a_qx, a_qv, pq + (xq - pq) * a, qb, qg)
-                    a_mx, a_mv = _differentiate(a_mx, a_mv, pm + (xm - pm) * a, mb, mg)
-            a_qx, a_qv = _differentiate(a_qx, a_qv, xq, qb, qg)
-            a_mx, a_mv = _differentiate(a_mx, a_mv, xm, mb, mg)
-        qx[i] = a_qx
-        qv[i] = a_qv
-        mx[i] = a_mx
-        mv[i] = a_mv
-        # Supervisor.limits
-        if not c_f[_POS_MIN, i] <= q[i] <= c_f[_POS_MAX, i] or abs(a_qv) > c_f[_SPEED, i]:
+            qx[i], qv[i] = rules.advance_velocity(qx[i], qv[i], floats[_VEL_LAST_Q, i], ints[_VEL_T, i], q[i],
+                                                  arrival, period_ns, qb, qg)
+            mx[i], mv[i] = rules.advance_velocity(mx[i], mv[i], floats[_VEL_LAST_M, i], ints[_VEL_T, i],
+                                                  theta[i] / gear, arrival, period_ns, mb, mg)
+        if rules.limit_violation(q[i], qv[i], c_f[_POS_MIN, i], c_f[_POS_MAX, i], c_f[_SPEED, i]) != rules.WITHIN_LIMITS:
             return FALL_BACK
         if fresh_t == NO_INT or arrival < fresh_t:
             fresh_t = arrival
@@ -193,11 +156,3 @@ def steady_measurement(samples, k, prev_k, period_ns, ints, floats, glob, c_i, c
     glob[G_BLACKOUT] = fresh_t - glob[G_FRESH_T] if glob[G_FRESH_T] != NO_INT else 0
     glob[G_FRESH_T] = fresh_t
     return DONE
-
-
-@njit(cache=True)
-def _differentiate(x_prev, v, x, b, gain):
-    """DifferentiatorVector.update_channel on one channel's (previous sample, velocity)."""
-    if x_prev != x_prev:
-        return x, v
-    return x, b * v + gain * (x - x_prev)

@@ -1,10 +1,11 @@
 """Host-side reconstruction of joint angles from the two encoders (pure, no I/O).
 
 A drive reports the low bits of its 32-bit motor counter (as many as its protocol carries:
-HostLink.motor_count_bits) and the raw single-turn link count. Here they become continuous angles: the motor count is unwrapped to the nearest full count, the
-link angle is unwrapped across the single-turn boundary, both are centred in their quantization
-step (an encoder floors; adding half a count removes the -1/2 count bias from the torsion), and
-homing fixes the motor counter so that theta_m/gamma - q is the true torsion.
+HostLink.motor_count_bits) and the raw single-turn link count. Here they become continuous
+angles (the rule: host/sample_rules.py unwrap_sample): the motor count is unwrapped to the
+nearest full count, the link angle across the single-turn boundary, both are centred in their
+quantization step (an encoder floors; adding half a count removes the -1/2 count bias from the
+torsion), and homing fixes the motor counter so that theta_m/gamma - q is the true torsion.
 """
 
 from __future__ import annotations
@@ -12,19 +13,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from mrm_hil.host.joint_state import JointState, float_or_none, int_or_none
+from mrm_hil.host import sample_rules
+from mrm_hil.host.joint_state import JointState
 
 TWO_PI = 2.0 * math.pi
 MOTOR_COUNTER_BITS = 32
-
-
-def nearest_unwrap(raw: int, bits: int, previous_full: int) -> int:
-    """The integer closest to previous_full whose low `bits` bits equal raw."""
-    modulus = 1 << bits
-    delta = (raw - previous_full) % modulus
-    if delta >= modulus // 2:
-        delta -= modulus
-    return previous_full + delta
 
 
 @dataclass(frozen=True)
@@ -45,13 +38,6 @@ class EncoderSpec:
     @property
     def motor_rad_per_count(self) -> float:
         return TWO_PI / self.motor_counts_per_rev
-
-
-def link_angle_single_turn(spec: EncoderSpec, raw_link_count: int) -> float:
-    """Link angle in (-pi, pi] from a raw absolute count, centred in its count."""
-    counts = (raw_link_count - spec.link_zero_count) % spec.link_counts_per_rev
-    angle = (counts + 0.5) * spec.link_rad_per_count
-    return angle - TWO_PI if angle > math.pi else angle
 
 
 def home_count(spec: EncoderSpec, q_rad: float, torsion_rad: float) -> int:
@@ -81,18 +67,6 @@ class JointTracker:
         self._pending: tuple[int, float, int] = (0, 0.0, 0)
 
     @property
-    def _motor_full(self) -> int | None:
-        return int_or_none(self._state.motor_full[self._i])
-
-    @property
-    def _link_last(self) -> float | None:
-        return float_or_none(self._state.link_last_rad[self._i])
-
-    @property
-    def _link_turns(self) -> int:
-        return int(self._state.link_turns[self._i])
-
-    @property
     def homed(self) -> bool:
         return bool(self._state.tracker_homed[self._i])
 
@@ -104,17 +78,13 @@ class JointTracker:
     def peek(self, raw_motor: int, raw_link_count: int) -> tuple[float, float]:
         """(theta_m_rad, q_rad) of a new frame, without accepting it yet (plausibility checks):
         commit() accepts it, a later peek() forgets it."""
-        if self._motor_full is None:
-            full = raw_motor
-        else:
-            full = nearest_unwrap(raw_motor, self.motor_field_bits, self._motor_full)
-        single = link_angle_single_turn(self.spec, raw_link_count)
-        turns = self._link_turns
-        if self._link_last is not None:
-            step = single - self._link_last
-            turns += -1 if step > math.pi else (1 if step < -math.pi else 0)
+        st, i, spec = self._state, self._i, self.spec
+        full, single, turns, theta_m, q = sample_rules.unwrap_sample(
+            raw_motor, raw_link_count, int(st.motor_full[i]), float(st.link_last_rad[i]), int(st.link_turns[i]),
+            1 << self.motor_field_bits, spec.link_zero_count, spec.link_counts_per_rev, spec.motor_rad_per_count,
+            spec.link_rad_per_count)
         self._pending = (full, single, turns)
-        return (full + 0.5) * self.spec.motor_rad_per_count, single + TWO_PI * turns
+        return theta_m, q
 
     def commit(self) -> None:
         """Accept the frame of the last peek()."""

@@ -3,8 +3,9 @@ torsion and status, supervised sample by sample (the supervisor's per-sample che
 the frames came).
 
 An ordinary running cycle takes the compiled steps (the protocol's decoder, then
-host/feedback_cycle.py); any other cycle the Python path below, which is what those steps
-mirror (tests/test_feedback_cycle.py compares the two record for record). The session reads the
+host/feedback_cycle.py); any other cycle the Python path below, which supervises event by event
+and calls the same per-sample rules (host/sample_rules.py) the compiled step runs
+(tests/test_feedback_cycle.py compares the two record for record). The session reads the
 results as fresh objects every cycle (q, qd, theta_m, md, torsion_rad, f_sensor, feedback_ok);
 it reads, for its context, the session's period index and phase (running, stopping, ...).
 """
@@ -14,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from mrm_hil.control.filters import DifferentiatorVector
-from mrm_hil.host import feedback_cycle
+from mrm_hil.host import feedback_cycle, sample_rules
 from mrm_hil.host.joint_state import NO_INT
 from mrm_hil.host.measurement import EncoderSpec, JointTracker
 from mrm_hil.host.states import RUNNING_STATES as _RUNNING
@@ -254,27 +255,22 @@ class Measurement:
         return OK
 
     def _update_velocities(self) -> None:
-        """Velocity filters over the time that really passed between samples, per joint: a joint
-        without a new sample holds its velocity; its next sample is spread over the time since its
-        last one (skipped periods, lost frames, a stall inside a cycle) by linear interpolation,
-        instead of being differentiated over one period (a 79 ms stall at 0.28 rad/s read 4 rad/s)."""
-        period = self.period_ns
+        """Velocity filters over the time that really passed between samples, per joint
+        (sample_rules.advance_velocity): a joint without a new sample holds its velocity."""
         js = self.joint_state
+        q_vel, m_vel = self.q_vel, self.m_vel
         for i in range(self.n):
             t = int(js.sample_t_ns[i])
             vel_t = int(js.vel_t_ns[i])
             if t == NO_INT or t == vel_t:
                 continue
             xq, xm = float(js.q_rad[i]), float(js.theta_m_rad[i]) / self.gammas[i]
-            pq, pm = float(js.vel_last_q_rad[i]), float(js.vel_last_m_rad[i])
-            if pq == pq and vel_t != NO_INT:  # NaN: no sample seen yet
-                gap = max(1, round((t - vel_t) / period))
-                for j in range(1, min(gap, 1000)):
-                    a = j / gap
-                    self.q_vel.update_channel(i, pq + (xq - pq) * a)
-                    self.m_vel.update_channel(i, pm + (xm - pm) * a)
-            self.q_vel.update_channel(i, xq)
-            self.m_vel.update_channel(i, xm)
+            js.q_vel_x_prev[i], js.q_vel_v[i] = sample_rules.advance_velocity(
+                float(js.q_vel_x_prev[i]), float(js.q_vel_v[i]), float(js.vel_last_q_rad[i]), vel_t, xq, t,
+                self.period_ns, q_vel.b, q_vel.gain)
+            js.m_vel_x_prev[i], js.m_vel_v[i] = sample_rules.advance_velocity(
+                float(js.m_vel_x_prev[i]), float(js.m_vel_v[i]), float(js.vel_last_m_rad[i]), vel_t, xm, t,
+                self.period_ns, m_vel.b, m_vel.gain)
             js.vel_t_ns[i] = t
             js.vel_last_q_rad[i], js.vel_last_m_rad[i] = xq, xm
 
@@ -289,13 +285,9 @@ class Measurement:
         if self.fresh_home[i]:
             self.fresh_home[i] = False
         elif self.feedback_seen[i] and tracker.homed:
-            # the bound scales with the time since the last accepted sample (lost frames, skips),
-            # counted in periods and in arrival times: after a host stall the first answer read is
-            # old and the next one new, a period apart here but the stall apart on the arm
-            elapsed_s = (self.s.k - int(self.last_ok_k[i])) * self.dt_s
-            sample_t = int(js.sample_t_ns[i])
-            if sample_t != NO_INT:
-                elapsed_s = max(elapsed_s, (arrival_ns - sample_t) * 1e-9)
+            # the bound scales with the time since the last accepted sample (lost frames, skips)
+            elapsed_s = sample_rules.sample_elapsed_s(self.s.k, int(self.last_ok_k[i]), self.dt_s,
+                                                      int(js.sample_t_ns[i]), arrival_ns)
             step = self.supervisor.encoder_step(i, q - q_last, (theta_m - theta_m_last) / self.gammas[i], elapsed_s)
             if step.verdict is not Verdict.ok:
                 return worse(decision, step)  # implausible: keep the last value

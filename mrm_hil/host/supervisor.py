@@ -14,6 +14,7 @@ from enum import Enum
 
 from mrm_hil.config import ForceReaction, Profile
 from mrm_hil.model import compliance
+from mrm_hil.host import sample_rules
 from mrm_hil.host.joint_state import JointState
 from mrm_hil.protocol.types import DriveFlag
 
@@ -38,7 +39,6 @@ OK = Decision(Verdict.ok)
 # the drive flags a running session requires or forbids, by name (the reasons name them)
 _FLAG_NAMES = tuple((int(f), f.name.lower()) for f in (DriveFlag.ENABLED, DriveFlag.BRAKE_ENGAGED, DriveFlag.FAULT,
                                                        DriveFlag.HOMED, DriveFlag.COMMAND_TIMEOUT))
-MISMATCH_FILTER_GAIN = 0.05  # first-order low-pass per back-to-back sample: ~20 ms at 1 kHz
 
 
 class JointCounters:
@@ -148,26 +148,24 @@ class Supervisor:
                 )
         return OK
 
-    def encoder_step(self, i: int, dq_rad: float, dtheta_link_rad: float, period_s: float) -> Decision:
-        """Plausibility of one step of the link angle and the link-referred motor angle.
+    def encoder_step(self, i: int, dq_rad: float, dtheta_link_rad: float, elapsed_s: float) -> Decision:
+        """Plausibility of one step of the link angle and the link-referred motor angle over
+        elapsed_s (host/sample_rules.py sample_elapsed_s).
 
         Returns ok (and the runtime uses the sample) or a Decision; while implausible but under
         the limit the verdict is `hold`, meaning: reject the sample, keep the last value.
         """
-        # A step larger than 4x the speed limit allows over one period (plus two counts of
-        # quantization) cannot be motion.
         rate, quantization = self.step_bounds[i]
-        allowed = rate * period_s + quantization
+        which = sample_rules.implausible_step(dq_rad, dtheta_link_rad, rate, quantization, elapsed_s)
         c = self.counters.joints[i]
-        if abs(dq_rad) > allowed or abs(dtheta_link_rad) > allowed:
+        if which != sample_rules.STEP_PLAUSIBLE:
             c.consecutive_implausible += 1
             c.implausible_total += 1
             if c.consecutive_implausible > self.s.encoder_jump_limit:
-                which = "link" if abs(dq_rad) > allowed else "motor"
-                step = dq_rad if which == "link" else dtheta_link_rad
+                encoder, step = ("link", dq_rad) if which == sample_rules.LINK_STEP else ("motor", dtheta_link_rad)
                 return Decision(
                     Verdict.stop,
-                    f"{self.names[i]}: {which} encoder jumped {step:+.4f} rad in one cycle "
+                    f"{self.names[i]}: {encoder} encoder jumped {step:+.4f} rad in one cycle "
                     f"({c.consecutive_implausible} implausible samples, limit {self.s.encoder_jump_limit})",
                     ("encoder", i),
                 )
@@ -189,11 +187,11 @@ class Supervisor:
         """The drive's torsion must carry roughly the torque the motor applies (gamma * u, within
         friction and the rotor's inertial torque). An encoder that freezes or slips while the arm
         moves breaks this at once; a gravity hold (torsion matching the holding torque) does not."""
-        tau_drive = self.low_stiffness[i] * torsion_rad
         # low-passed (20 ms): the command also accelerates the rotor (I_m gamma^2 q_dd, tens of N*m
         # in a fast reversal), which never shows as torsion; a frozen encoder's mismatch grows and stays
         c = self.counters.joints[i]
-        c.filtered_mismatch += MISMATCH_FILTER_GAIN * ((tau_drive - self._gear[i] * motor_torque_nm) - c.filtered_mismatch)
+        c.filtered_mismatch = sample_rules.filtered_mismatch(c.filtered_mismatch, self.low_stiffness[i], torsion_rad,
+                                                             self._gear[i], motor_torque_nm)
         mismatch = abs(c.filtered_mismatch)
         if mismatch > self.s.torque_mismatch_limit_nm:
             c.consecutive_mismatch += 1
@@ -255,13 +253,14 @@ class Supervisor:
         a stop which makes anything worse is caught."""
         for i, j in enumerate(self.profile.joints):
             low, high = (j.position_min_rad, j.position_max_rad) if position_bounds_rad is None else position_bounds_rad[i]
-            if not low <= q_rad[i] <= high:
+            speed_limit = j.speed_limit_rad_s if speed_limits_rad_s is None else speed_limits_rad_s[i]
+            beyond = sample_rules.limit_violation(q_rad[i], qd_rad_s[i], low, high, speed_limit)
+            if beyond == sample_rules.POSITION_OUTSIDE:
                 return Decision(
                     Verdict.stop,
                     f"{self.names[i]}: position {q_rad[i]:+.4f} rad outside [{low:g}, {high:g}]", ("position", i),
                 )
-            speed_limit = j.speed_limit_rad_s if speed_limits_rad_s is None else speed_limits_rad_s[i]
-            if not abs(qd_rad_s[i]) <= speed_limit:  # NaN too
+            if beyond == sample_rules.SPEED_ABOVE:
                 return Decision(
                     Verdict.stop, f"{self.names[i]}: speed {qd_rad_s[i]:+.3f} rad/s above the limit {speed_limit:g}",
                     ("speed", i),
