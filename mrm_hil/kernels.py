@@ -1,7 +1,7 @@
 """The compiled (numba) kernels: where their cache lives, and compiling them before a loop starts.
 
-The emulator's plant and modules, the host's measurement step, the CRC and the intention's RBF
-step are numba functions with ``cache=True``. The first process that runs them compiles them
+The emulator's plant and modules, the host's measurement step and its per-sample rules, the CRC,
+the torque table's lookup and the intention's RBF step are numba functions with ``cache=True``. The first process that runs them compiles them
 (about 15-20 s on a 2-core machine) and writes machine code to a cache; every later process loads
 it in milliseconds. Without a say of ours numba keeps that cache in ``__pycache__`` next to the
 sources, which fails for a read-only site-packages (it then falls back to a folder of its own).
@@ -34,6 +34,8 @@ NUMBA_CACHE_ENV = "NUMBA_CACHE_DIR"
 #: protocol names: ProtocolDriver.kernel_modules).
 KERNEL_MODULES = (
     "mrm_hil.host.feedback_cycle",
+    "mrm_hil.host.sample_rules",
+    "mrm_hil.control.torque_table",
     "mrm_hil.control.intention",
     "mrm_hil.emulator.cycle",
     "mrm_hil.emulator.human",

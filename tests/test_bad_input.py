@@ -36,6 +36,7 @@ from hypothesis import strategies as st
 
 from mrm_hil.cli import main
 from mrm_hil.config import Profile, load_profile
+from _session_logs import make_lockstep_log
 
 FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 MRM2_TOML = (resources.files("mrm_hil.profiles") / "mrm2.toml").read_text()
@@ -126,13 +127,7 @@ def free_port():
 
 @pytest.fixture(scope="module")
 def session_log(tmp_path_factory):
-    from mrm_hil.host.session import Session, SessionOptions
-
-    profile = load_profile("mrm2").with_overrides(bus={"channel": "test-bad-input-log"})
-    path = tmp_path_factory.mktemp("bad-input-log") / "s.mcap"
-    result = Session(profile, SessionOptions(controller="pd", duration_s=0.2, lockstep=True, log_path=path)).run()
-    assert result.exit_code == 0, result.reason
-    return path
+    return make_lockstep_log(tmp_path_factory, "test-bad-input-log", 0.2)
 
 
 def _profile_file(folder: Path, name: str, change) -> Path:

@@ -15,19 +15,14 @@ import pytest
 from _waits import EVENT_TIMEOUT_S, LineReader, process_is_idle_in_a_wait, wait_until
 
 from mrm_hil.log.canlog import McapReader, McapWriter, ns_to_seconds, seconds_to_ns
-from mrm_hil.config import load_profile
 from mrm_hil.errors import LogError
 from mrm_hil.log import open_log
-from mrm_hil.host.session import Session, SessionOptions
+from _session_logs import make_lockstep_log
 
 
 @pytest.fixture(scope="module")
 def session_log(tmp_path_factory):
-    profile = load_profile("mrm2").with_overrides(bus={"channel": "test-canlog-1"})
-    path = tmp_path_factory.mktemp("canlog") / "s.mcap"
-    result = Session(profile, SessionOptions(controller="pd", duration_s=0.2, lockstep=True, log_path=path)).run()
-    assert result.exit_code == 0, result.reason
-    return path
+    return make_lockstep_log(tmp_path_factory, "test-canlog-1", 0.2)
 
 
 def test_entry_points_are_registered_in_python_cans_groups():

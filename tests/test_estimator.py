@@ -435,14 +435,29 @@ def test_dls_transpose_3x3_closed_form_matches_the_general_solver():
             assert dls_transpose(j, t, damping, w0) == pytest.approx(a, rel=1e-9, abs=1e-9)
 
 
-def test_database_three_joint_path_is_the_general_path_bit_for_bit():
-    lo, hi, pts = (-1.0, 0.0, -0.5), (1.0, 2.0, 0.5), (5, 6, 4)
+@pytest.mark.parametrize("lo,hi,pts", [((-1.0,), (1.0,), (7,)), ((-1.0, 0.0), (1.0, 2.0), (5, 9)),
+                                        ((-1.0, 0.0, -0.5), (1.0, 2.0, 0.5), (5, 6, 4))])
+def test_database_lookup_is_scipys_multilinear_interpolation_blended(lo, hi, pts):
+    # an independent interpolator (scipy's regular-grid, linear) on the same tables, q clamped to
+    # the grid as the lookup does, the two directions blended by (1 + sat(q_d / blend)) / 2
+    from scipy.interpolate import RegularGridInterpolator
+
     rng = np.random.default_rng(2)
-    db = TorqueDatabase(lo, hi, pts, rng.normal(size=(3, *pts)), rng.normal(size=(3, *pts)))
+    n = len(lo)
+    db = TorqueDatabase(lo, hi, pts, rng.normal(size=(n, *pts)), rng.normal(size=(n, *pts)))
+    axes = db.grid_axes()
+    pos = [RegularGridInterpolator(axes, db.table_pos_array[j]) for j in range(n)]
+    neg = [RegularGridInterpolator(axes, db.table_neg_array[j]) for j in range(n)]
     for _ in range(300):
         q = [float(rng.uniform(a - 0.3, b + 0.3)) for a, b in zip(lo, hi)]  # edges and beyond too
-        qd = [float(v) for v in rng.normal(scale=0.05, size=3)]
-        assert db.lookup(q, qd) == db._lookup_general(q, qd)
+        qd = [float(v) for v in rng.normal(scale=0.05, size=n)]
+        clamped = np.clip(q, lo, hi)
+        want = []
+        for j in range(n):
+            w = 0.5 + 0.5 * float(np.clip(qd[j] / db.blend_velocity_rad_s, -1.0, 1.0))
+            vp, vn = float(pos[j](clamped)[0]), float(neg[j](clamped)[0])
+            want.append(vn + w * (vp - vn))
+        assert db.lookup(q, qd) == pytest.approx(want, rel=1e-12, abs=1e-12)
 
 
 def test_pose_jacobian_velocity_of_three_joints_is_the_three_calls():

@@ -14,23 +14,16 @@ import pytest
 from typer.testing import CliRunner
 
 from mrm_hil.cli import app
-from mrm_hil.config import load_profile
 from mrm_hil.tools.export import export_log
 from mrm_hil.log import open_log
-from mrm_hil.host.session import Session, SessionOptions
+from _session_logs import make_lockstep_log
 
 runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
 def session_log(tmp_path_factory):
-    profile = load_profile("mrm2").with_overrides(bus={"channel": "test-export-1"})
-    path = tmp_path_factory.mktemp("export") / "s.mcap"
-    result = Session(
-        profile, SessionOptions(controller="pd", duration_s=0.5, lockstep=True, log_path=path, seed=3)
-    ).run()
-    assert result.exit_code == 0, result.reason
-    return path
+    return make_lockstep_log(tmp_path_factory, "test-export-1", 0.5, seed=3)
 
 
 def _expected_columns(log, topic):

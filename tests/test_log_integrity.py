@@ -25,6 +25,7 @@ from mcap.reader import make_reader
 from mrm_hil.errors import ConfigError, LogError
 from mrm_hil.log import InlineLogWriter, LogWriter, open_log, session_record_types
 from mrm_hil.host.session import Session, SessionOptions
+from _session_logs import make_lockstep_log
 
 CLI = [sys.executable, "-m", "mrm_hil.cli"]
 
@@ -60,13 +61,7 @@ def _mcap_count_or_none(path: Path) -> int | None:
 @pytest.fixture(scope="module")
 def session_log(tmp_path_factory):
     """A short lock-step session's log (a few chunks of /cycle, /can, /truth)."""
-    from mrm_hil.config import load_profile
-
-    profile = load_profile("mrm2").with_overrides(bus={"channel": "test-log-integrity"})
-    path = tmp_path_factory.mktemp("integrity") / "s.mcap"
-    result = Session(profile, SessionOptions(controller="pd", duration_s=0.5, lockstep=True, log_path=path, seed=3)).run()
-    assert result.exit_code == 0, result.reason
-    return path
+    return make_lockstep_log(tmp_path_factory, "test-log-integrity", 0.5, seed=3)
 
 
 # ------------------------------------------------------------- 1. a log is created exclusively

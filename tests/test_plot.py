@@ -17,17 +17,14 @@ from mrm_hil.cli import app
 from mrm_hil.config import load_profile
 from mrm_hil.tools.plot import FIGURES, plot_fields, plot_session
 from mrm_hil.host.session import Session, SessionOptions
+from _session_logs import make_lockstep_log
 
 runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
 def session_log(tmp_path_factory):
-    profile = load_profile("mrm2").with_overrides(bus={"channel": "test-plot-1"}, human={"ramp_in_s": 0.1})
-    path = tmp_path_factory.mktemp("plot") / "s.mcap"
-    result = Session(profile, SessionOptions(controller="pd", duration_s=0.5, lockstep=True, log_path=path, seed=2)).run()
-    assert result.exit_code == 0, result.reason
-    return path
+    return make_lockstep_log(tmp_path_factory, "test-plot-1", 0.5, seed=2, human={"ramp_in_s": 0.1})
 
 
 def _png_size(path):

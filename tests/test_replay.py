@@ -13,6 +13,7 @@ from mrm_hil.config import load_profile
 from mrm_hil.log import InlineLogWriter, open_log
 from mrm_hil.tools.replay import EXCLUDED_FIELDS, parse_overrides, replay_log
 from mrm_hil.host.session import Session, SessionOptions
+from _session_logs import make_lockstep_log
 
 runner = CliRunner()
 GAIN = "controllers.pd.stiffness_nm_per_rad"
@@ -21,13 +22,7 @@ GAIN = "controllers.pd.stiffness_nm_per_rad"
 @pytest.fixture(scope="module")
 def lockstep_log(tmp_path_factory):
     # the human pushes from 0.1 s on, so that the arm (and a changed gain's command) moves early
-    profile = load_profile("mrm2").with_overrides(bus={"channel": "test-replay-1"}, human={"ramp_in_s": 0.1})
-    path = tmp_path_factory.mktemp("replay") / "s.mcap"
-    result = Session(
-        profile, SessionOptions(controller="pd", duration_s=0.5, lockstep=True, log_path=path, seed=5)
-    ).run()
-    assert result.exit_code == 0, result.reason
-    return path
+    return make_lockstep_log(tmp_path_factory, "test-replay-1", 0.5, seed=5, human={"ramp_in_s": 0.1})
 
 
 def test_lockstep_log_replays_bit_for_bit(lockstep_log):

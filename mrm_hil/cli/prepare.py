@@ -53,14 +53,19 @@ def prepare_kernels() -> None:
 def _compile_all() -> None:
     # Running the code is the one way to compile every kernel with the argument types the
     # session uses: a 50 ms lock-step PD session of the shipped mrm2 (emulator, host measurement,
-    # CRC, human) without a log, and one RBF axis (its constructor takes a step).
+    # CRC, human) without a log, one RBF axis (its constructor takes a step) and a torque-table
+    # lookup of 2 and of 3 joints (the shipped arms).
     from mrm_hil.config import load_profile
     from mrm_hil.control.intention import RBFAxis
+    from mrm_hil.control.torque_table import TorqueDatabase
     from mrm_hil.host.session import Session, SessionOptions
 
     profile = load_profile("mrm2").with_overrides(bus={"channel": f"mrm-hil-kernels-{os.getpid()}"})
     Session(profile, SessionOptions(controller="pd", lockstep=True, duration_s=0.05, live_status=False)).run()
     RBFAxis((0.0, 1.0), 0.5, (1.0, 1.0, 1.0), 1.0)
+    for n in (2, 3):
+        table = [[0.0] * 2**n] * n
+        TorqueDatabase((0.0,) * n, (1.0,) * n, (2,) * n, table, table).lookup((0.5,) * n, (0.0,) * n)
 
 
 def prepare_session(prof, controller: str, emulated: bool) -> Path | None:

@@ -39,7 +39,72 @@ class DRCGains:
             raise ValueError("DRCGains: kp_per_s and eps_v_rad_per_s must be positive")
 
 
-class DRC(_InteractionBase):
+class _SensorBaseline(_InteractionBase):
+    """What DRC and DISMC share: their construction (gains of their own kind, the sensor's f_ext
+    and the intention estimator; logged terms: the common ones and extra_terms)."""
+
+    extra_terms: tuple[str, ...] = ()
+
+    def __init__(
+        self,
+        geometry: ArmGeometry,
+        drives: Sequence[DriveParams],
+        motors: Sequence[MotorParams],
+        gains: DRCGains | DISMCGains | None = None,  # None: the class's gains_type() defaults
+        intention: IntentionParams = IntentionParams(),
+        database: TorqueDatabase | None = None,
+        dt_s: float = 1e-3,
+    ):
+        super().__init__(geometry, drives, motors, intention, database, dt_s, ESTIMATOR_ITERATIONS)
+        self.gains = gains if gains is not None else self.gains_type()
+        m = self.task_dim
+        self.term_names = _common_terms() + self.extra_terms
+        self.scalar_names = _axis_names("f_ext", m) + _axis_names("z", m) + _axis_names("z_hd_hat", m) + ("f_norm",)
+        self._resync_integrals()
+
+    def _sliding_terms(self, i, inp: ControlInput, qh, qhd, tdb, kp, inv_ev, motor_vel):
+        """Joint i's velocity v (theta_m_d / gamma), tracking errors e and e_d, sliding variable
+        s = e_d + kp e (without an integral term), friction direction, Stribeck factor and the
+        feed-forward u1 (friction compensation and the static torque): what both laws begin with."""
+        mo = self.motors[i]
+        g = self.gammas[i]
+        v = inp.theta_m_d_rad_s[i] / g
+        vs = v if motor_vel else inp.qd_rad_s[i]
+        e = inp.q_rad[i] - qh[i]
+        ed = vs - qhd[i]
+        s = ed + kp * e
+        sv = _friction_direction(v, qhd[i], inv_ev, self.gains.friction_reference_weight)
+        ex = math.exp(-mo.stribeck_s2_per_rad2 * v * v)
+        u1 = mo.viscous_nm_s_per_rad * v + (mo.coulomb_nm + mo.stribeck_nm * ex) * sv + tdb[i] / g
+        return v, e, ed, s, sv, ex, u1
+
+    def _sliding_linear_law(self, joint: int, gravity_stiffness_nm_per_rad: float, ki_per_s2: float,
+                            excluded: str) -> LinearJointLaw:
+        """The linear part of both laws for joint i (stability analysis): -K s with
+        s = e_d + kp e + ki int(e) (ki 0: DRC), u3's inertial terms and the friction
+        compensation's viscous term; what is not linear (named by excluded) is left out."""
+        gn = self.gains
+        mo = self.motors[joint]
+        g = self.gammas[joint]
+        img = mo.motor_inertia_kg_m2 * g
+        k = gn.k_lin_nm_s_per_rad
+        kp, ki = gn.kp_per_s, ki_per_s2
+        motor = gn.velocity_source is VelocitySource.MOTOR
+        vel_fb = -k - img * kp
+        return LinearJointLaw(
+            torsion_gain=0.0,
+            position_gain=(gravity_stiffness_nm_per_rad / g if gn.static_feedforward else 0.0) - k * kp - img * ki,
+            motor_velocity_gain=mo.viscous_nm_s_per_rad + (vel_fb if motor else 0.0),
+            link_velocity_gain=0.0 if motor else vel_fb,
+            integral_gain=-k * ki if ki else 0.0,
+            ref_position_gain=k * kp + img * ki,
+            ref_velocity_gain=k + img * kp,
+            ref_accel_gain=img,
+            label=f"{self.name} joint {joint} ({excluded})",
+        )
+
+
+class DRC(_SensorBaseline):
     """Decentralized robust control (the paper's ref. [43], form reconstructed in METHOD.md 6).
 
     f_ext from the six-axis sensor (``f_sensor_n``) feeds the same intention estimator; the arm
@@ -54,22 +119,7 @@ class DRC(_InteractionBase):
     """
 
     name = "drc"
-
-    def __init__(
-        self,
-        geometry: ArmGeometry,
-        drives: Sequence[DriveParams],
-        motors: Sequence[MotorParams],
-        gains: DRCGains = DRCGains(),
-        intention: IntentionParams = IntentionParams(),
-        database: TorqueDatabase | None = None,
-        dt_s: float = 1e-3,
-    ):
-        super().__init__(geometry, drives, motors, intention, database, dt_s, ESTIMATOR_ITERATIONS)
-        self.gains = gains
-        m = self.task_dim
-        self.term_names = _common_terms()
-        self.scalar_names = _axis_names("f_ext", m) + _axis_names("z", m) + _axis_names("z_hd_hat", m) + ("f_norm",)
+    gains_type = DRCGains
 
     def reset(self, inp: ControlInput) -> None:
         self._reset_common(inp)
@@ -77,38 +127,23 @@ class DRC(_InteractionBase):
     def update(self, inp: ControlInput) -> ControlOutput:
         gn = self.gains
         n = self.n
-        q = inp.q_rad
-        qd = inp.qd_rad_s
         tau, fs, jac, z, ref, tdb = self._sensor_front_end(inp, gn.static_feedforward)
         qh, qhd, qhdd = ref.q_hat, ref.q_hat_d, ref.q_hat_dd
         kp = gn.kp_per_s
         inv_ev = 1.0 / gn.eps_v_rad_per_s
         motor_vel = gn.velocity_source is VelocitySource.MOTOR
         u_raw = []
-        t_eq, t_eqd, t_s, t_u1, t_u2, t_u3 = [], [], [], [], [], []
+        rows = []  # per joint: (e_q, e_q_d, s, u1, u2, u3)
         for i in range(n):
-            mo = self.motors[i]
-            g = self.gammas[i]
-            v = inp.theta_m_d_rad_s[i] / g
-            vs = v if motor_vel else qd[i]
-            e = q[i] - qh[i]
-            ed = vs - qhd[i]
-            s = ed + kp * e
-            sv = _friction_direction(v, qhd[i], inv_ev, gn.friction_reference_weight)
-            ex = math.exp(-mo.stribeck_s2_per_rad2 * v * v)
-            u1 = mo.viscous_nm_s_per_rad * v + (mo.coulomb_nm + mo.stribeck_nm * ex) * sv + tdb[i] / g
+            v, e, ed, s, sv, ex, u1 = self._sliding_terms(i, inp, qh, qhd, tdb, kp, inv_ev, motor_vel)
             rho = gn.rho_viscous_nm_s_per_rad * abs(v) + gn.rho_coulomb_nm + gn.rho_stribeck_nm * ex + gn.rho_coupling_nm
             u2 = -gn.k_lin_nm_s_per_rad * s - rho * _sgn(s)
             u3 = self._img[i] * (qhdd[i] - kp * ed)
             u_raw.append(u1 + u2 + u3)
-            t_eq.append(e)
-            t_eqd.append(ed)
-            t_s.append(s)
-            t_u1.append(u1)
-            t_u2.append(u2)
-            t_u3.append(u3)
+            rows.append((e, ed, s, u1, u2, u3))
         u, sat = self._clamp(u_raw)
         self._sat_prev = sat
+        t_eq, t_eqd, t_s, t_u1, t_u2, t_u3 = zip(*rows)
         fn = math.sqrt(fs[0] * fs[0] + fs[1] * fs[1])
         terms = (tau, qh, qhd, qhdd, tuple(t_eq), tuple(t_eqd), tuple(t_s), tuple(t_u1), tuple(t_u2), tuple(t_u3))
         scalars = tuple(fs) + tuple(z) + ref.z_hd_hat + (fn,)
@@ -116,24 +151,7 @@ class DRC(_InteractionBase):
 
     def linear_law(self, joint, stiffness_estimate_nm_per_rad, gravity_stiffness_nm_per_rad=0.0,
                    link_inertia_kgm2=0.0, adaptive_at_bound=True) -> LinearJointLaw:
-        gn = self.gains
-        mo = self.motors[joint]
-        g = self.gammas[joint]
-        img = mo.motor_inertia_kg_m2 * g
-        k = gn.k_lin_nm_s_per_rad
-        kp = gn.kp_per_s
-        motor = gn.velocity_source is VelocitySource.MOTOR
-        vel_fb = -k - img * kp
-        return LinearJointLaw(
-            torsion_gain=0.0,
-            position_gain=(gravity_stiffness_nm_per_rad / g if gn.static_feedforward else 0.0) - k * kp,
-            motor_velocity_gain=mo.viscous_nm_s_per_rad + (vel_fb if motor else 0.0),
-            link_velocity_gain=0.0 if motor else vel_fb,
-            ref_position_gain=k * kp,
-            ref_velocity_gain=k + img * kp,
-            ref_accel_gain=img,
-            label=f"drc joint {joint} (raw-sign terms excluded)",
-        )
+        return self._sliding_linear_law(joint, gravity_stiffness_nm_per_rad, 0.0, "raw-sign terms excluded")
 
 
 @dataclass(frozen=True)
@@ -157,7 +175,7 @@ class DISMCGains:
             raise ValueError("DISMCGains: kp_per_s and eps_v_rad_per_s must be positive")
 
 
-class DISMC(_InteractionBase):
+class DISMC(_SensorBaseline):
     """Decentralized integral sliding mode control (the paper's ref. [44], reconstructed)::
 
         s   = e_q_d + kp e_q + ki int(e_q)
@@ -170,25 +188,8 @@ class DISMC(_InteractionBase):
     """
 
     name = "dismc"
-
-    def __init__(
-        self,
-        geometry: ArmGeometry,
-        drives: Sequence[DriveParams],
-        motors: Sequence[MotorParams],
-        gains: DISMCGains = DISMCGains(),
-        intention: IntentionParams = IntentionParams(),
-        database: TorqueDatabase | None = None,
-        dt_s: float = 1e-3,
-    ):
-        super().__init__(geometry, drives, motors, intention, database, dt_s, ESTIMATOR_ITERATIONS)
-        self.gains = gains
-        m = self.task_dim
-        self.term_names = _common_terms() + ("int_e_q", "w_st")
-        self.scalar_names = _axis_names("f_ext", m) + _axis_names("z", m) + _axis_names("z_hd_hat", m) + ("f_norm",)
-        self._int_e = [0.0] * self.n
-        self._w = [0.0] * self.n
-        self._held = None
+    gains_type = DISMCGains
+    extra_terms = ("int_e_q", "w_st")
 
     def reset(self, inp: ControlInput) -> None:
         self._reset_common(inp)
@@ -216,8 +217,6 @@ class DISMC(_InteractionBase):
         gn = self.gains
         n = self.n
         dt = inp.dt_s
-        q = inp.q_rad
-        qd = inp.qd_rad_s
         tau, fs, jac, z, ref, tdb = self._sensor_front_end(inp, gn.static_feedforward)
         if dt > self.dt_s:
             # a longer step: the gap with the last integrands, then this cycle's over one period
@@ -229,18 +228,11 @@ class DISMC(_InteractionBase):
         inv_ev = 1.0 / gn.eps_v_rad_per_s
         motor_vel = gn.velocity_source is VelocitySource.MOTOR
         u_out, sat, held = [], [], []
-        t_eq, t_eqd, t_s, t_u1, t_u2, t_u3 = [], [], [], [], [], []
+        rows = []  # per joint: (e_q, e_q_d, s, u1, u2, u3)
         for i in range(n):
             mo = self.motors[i]
-            g = self.gammas[i]
-            v = inp.theta_m_d_rad_s[i] / g
-            vs = v if motor_vel else qd[i]
-            e = q[i] - qh[i]
-            ed = vs - qhd[i]
-            s = ed + kp * e + ki * self._int_e[i]
-            sv = _friction_direction(v, qhd[i], inv_ev, gn.friction_reference_weight)
-            ex = math.exp(-mo.stribeck_s2_per_rad2 * v * v)
-            u1 = mo.viscous_nm_s_per_rad * v + (mo.coulomb_nm + mo.stribeck_nm * ex) * sv + tdb[i] / g
+            v, e, ed, s, sv, ex, u1 = self._sliding_terms(i, inp, qh, qhd, tdb, kp, inv_ev, motor_vel)
+            s += ki * self._int_e[i]
             sg = _sgn(s)
             u2 = -gn.k_lin_nm_s_per_rad * s - gn.k1_nm_per_sqrt_rad_per_s * math.sqrt(abs(s)) * sg + self._w[i]
             u3 = self._img[i] * (qhdd[i] - kp * ed - ki * e)
@@ -263,14 +255,10 @@ class DISMC(_InteractionBase):
             u_out.append(u)
             sat.append(st)
             held.append((st, e, sg))
-            t_eq.append(e)
-            t_eqd.append(ed)
-            t_s.append(s)
-            t_u1.append(u1)
-            t_u2.append(u2)
-            t_u3.append(u3)
+            rows.append((e, ed, s, u1, u2, u3))
         self._sat_prev = tuple(sat)
         self._held = held
+        t_eq, t_eqd, t_s, t_u1, t_u2, t_u3 = zip(*rows)
         fn = math.sqrt(fs[0] * fs[0] + fs[1] * fs[1])
         terms = (tau, qh, qhd, qhdd, tuple(t_eq), tuple(t_eqd), tuple(t_s), tuple(t_u1), tuple(t_u2), tuple(t_u3),
                  tuple(self._int_e), tuple(self._w))
@@ -279,22 +267,5 @@ class DISMC(_InteractionBase):
 
     def linear_law(self, joint, stiffness_estimate_nm_per_rad, gravity_stiffness_nm_per_rad=0.0,
                    link_inertia_kgm2=0.0, adaptive_at_bound=True) -> LinearJointLaw:
-        gn = self.gains
-        mo = self.motors[joint]
-        g = self.gammas[joint]
-        img = mo.motor_inertia_kg_m2 * g
-        k = gn.k_lin_nm_s_per_rad
-        kp, ki = gn.kp_per_s, gn.ki_per_s2
-        motor = gn.velocity_source is VelocitySource.MOTOR
-        vel_fb = -k - img * kp
-        return LinearJointLaw(
-            torsion_gain=0.0,
-            position_gain=(gravity_stiffness_nm_per_rad / g if gn.static_feedforward else 0.0) - k * kp - img * ki,
-            motor_velocity_gain=mo.viscous_nm_s_per_rad + (vel_fb if motor else 0.0),
-            link_velocity_gain=0.0 if motor else vel_fb,
-            integral_gain=-k * ki,
-            ref_position_gain=k * kp + img * ki,
-            ref_velocity_gain=k + img * kp,
-            ref_accel_gain=img,
-            label=f"dismc joint {joint} (super-twisting excluded)",
-        )
+        return self._sliding_linear_law(joint, gravity_stiffness_nm_per_rad, self.gains.ki_per_s2,
+                                        "super-twisting excluded")

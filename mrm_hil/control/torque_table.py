@@ -12,6 +12,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from numba import njit
 
 from mrm_hil.model import kinematics
 from mrm_hil.model.compliance import DriveParams
@@ -22,8 +23,47 @@ DB_FORMAT = "mrm-hil/torque-db"
 DB_VERSION = 1
 
 
-def _sat(x: float) -> float:
-    return 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+@njit(cache=True)
+def multilinear_lookup(q, qd, q_min, inv_step, tops, strides, table_pos, table_neg, inv_blend):
+    """TorqueDatabase.lookup: every joint's torque at q, multilinear in q over the grid cell (q
+    outside the grid: the edge cell, clamped), the two direction tables blended by
+    w = (1 + sat(q_d / blend))/2. Corners in mask order, weights multiplied joint 0 first."""
+    n = q_min.shape[0]
+    base = 0
+    fraction = np.empty(n)
+    for d in range(n):
+        u = (q[d] - q_min[d]) * inv_step[d]
+        top = tops[d]
+        if u <= 0.0:
+            i, w = 0, 0.0
+        elif u >= top:
+            i, w = top - 1, 1.0
+        else:
+            i = int(u)
+            if i >= top:
+                i = top - 1
+            w = u - i
+        base += i * strides[d]
+        fraction[d] = w
+    out = np.empty(n)
+    for j in range(n):
+        vp = 0.0
+        vn = 0.0
+        for mask in range(1 << n):
+            off = base
+            wt = 1.0
+            for d in range(n):
+                if mask >> (n - 1 - d) & 1:
+                    off += strides[d]
+                    wt *= fraction[d]
+                else:
+                    wt *= 1.0 - fraction[d]
+            vp += wt * table_pos[j, off]
+            vn += wt * table_neg[j, off]
+        x = qd[j] * inv_blend
+        x = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+        out[j] = vn + (0.5 + 0.5 * x) * (vp - vn)
+    return out
 
 
 class TorqueDatabase:
@@ -85,19 +125,18 @@ class TorqueDatabase:
         ):
             raise ValueError("torsion_offset_rad needs one finite value per joint")
         self.info_json = str(info_json)
-        # hot-path copies as plain lists
-        self._pos = [tp[i].ravel().tolist() for i in range(self.n)]
-        self._neg = [tn[i].ravel().tolist() for i in range(self.n)]
-        self._step = tuple((hi - lo) / (m - 1) for lo, hi, m in zip(self.q_min, self.q_max, self.n_points))
-        self._inv_step = tuple(1.0 / s for s in self._step)
+        # what the compiled lookup reads: the tables flat per joint, the grid as arrays
+        step = [(hi - lo) / (m - 1) for lo, hi, m in zip(self.q_min, self.q_max, self.n_points)]
         strides = []
         acc = 1
         for m in reversed(self.n_points):
             strides.append(acc)
             acc *= m
-        self._strides = tuple(reversed(strides))
-        self._inv_blend = 1.0 / self.blend_velocity_rad_s
-        self._tops = tuple(m - 1 for m in self.n_points)
+        self._kernel_args = (
+            np.array(self.q_min), np.array([1.0 / s for s in step]), np.array([m - 1 for m in self.n_points], np.int64),
+            np.array(strides[::-1], np.int64), np.ascontiguousarray(tp.reshape(self.n, -1)),
+            np.ascontiguousarray(tn.reshape(self.n, -1)), 1.0 / self.blend_velocity_rad_s,
+        )
 
     # ------------------------------------------------------------------ lookup
     def grid_axes(self) -> list[np.ndarray]:
@@ -105,143 +144,11 @@ class TorqueDatabase:
 
     def lookup(self, q: Sequence[float], qd: Sequence[float]) -> tuple[float, ...]:
         """tau_db(q, q_d), N*m link side, one per joint."""
-        n = self.n
-        if n == 2:
-            # the per-cycle case written out (no per-joint loop or corner list): the same
-            # arithmetic as the general path below
-            lo0, lo1 = self.q_min
-            inv0, inv1 = self._inv_step
-            top0, top1 = self._tops
-            u = (q[0] - lo0) * inv0
-            if u <= 0.0:
-                i0, w0 = 0, 0.0
-            elif u >= top0:
-                i0, w0 = top0 - 1, 1.0
-            else:
-                i0 = int(u)
-                if i0 >= top0:
-                    i0 = top0 - 1
-                w0 = u - i0
-            u = (q[1] - lo1) * inv1
-            if u <= 0.0:
-                i1, w1 = 0, 0.0
-            elif u >= top1:
-                i1, w1 = top1 - 1, 1.0
-            else:
-                i1 = int(u)
-                if i1 >= top1:
-                    i1 = top1 - 1
-                w1 = u - i1
-            s1 = self._strides[0]
-            b0 = i0 * s1 + i1
-            b1 = b0 + s1
-            c00 = (1.0 - w0) * (1.0 - w1)
-            c01 = (1.0 - w0) * w1
-            c10 = w0 * (1.0 - w1)
-            c11 = w0 * w1
-            inv_blend = self._inv_blend
-            tp, tn = self._pos[0], self._neg[0]
-            vp = c00 * tp[b0] + c01 * tp[b0 + 1] + c10 * tp[b1] + c11 * tp[b1 + 1]
-            vn = c00 * tn[b0] + c01 * tn[b0 + 1] + c10 * tn[b1] + c11 * tn[b1 + 1]
-            x = qd[0] * inv_blend
-            x = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
-            t0 = vn + (0.5 + 0.5 * x) * (vp - vn)
-            tp, tn = self._pos[1], self._neg[1]
-            vp = c00 * tp[b0] + c01 * tp[b0 + 1] + c10 * tp[b1] + c11 * tp[b1 + 1]
-            vn = c00 * tn[b0] + c01 * tn[b0 + 1] + c10 * tn[b1] + c11 * tn[b1 + 1]
-            x = qd[1] * inv_blend
-            x = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
-            return (t0, vn + (0.5 + 0.5 * x) * (vp - vn))
-        if n == 3:
-            return self._lookup_3(q, qd)
-        return self._lookup_general(q, qd)
-
-    def _grid_cell(self, q: Sequence[float]) -> tuple[int, list[float]]:
-        """The flat index of q's cell's lower corner and q's fraction across it, per joint (q
-        outside the grid: clamped to the edge cell)."""
-        base = 0
-        fr = []
-        for d in range(self.n):
-            u = (q[d] - self.q_min[d]) * self._inv_step[d]
-            top = self._tops[d]
-            if u <= 0.0:
-                i, w = 0, 0.0
-            elif u >= top:
-                i, w = top - 1, 1.0
-            else:
-                i = int(u)
-                if i >= top:
-                    i = top - 1
-                w = u - i
-            base += i * self._strides[d]
-            fr.append(w)
-        return base, fr
-
-    def _lookup_general(self, q: Sequence[float], qd: Sequence[float]) -> tuple[float, ...]:
-        n = self.n
-        strides = self._strides
-        base, fr = self._grid_cell(q)
-        # generic 1..3 joints: 2^n corners
-        corners = []
-        for mask in range(1 << n):
-            off = base
-            wt = 1.0
-            for d in range(n):
-                if mask >> (n - 1 - d) & 1:
-                    off += strides[d]
-                    wt *= fr[d]
-                else:
-                    wt *= 1.0 - fr[d]
-            corners.append((off, wt))
-        out = []
-        for j in range(n):
-            tp = self._pos[j]
-            tn = self._neg[j]
-            vp = 0.0
-            vn = 0.0
-            for off, wt in corners:
-                vp += wt * tp[off]
-                vn += wt * tn[off]
-            a = 0.5 + 0.5 * _sat(qd[j] * self._inv_blend)
-            out.append(vn + a * (vp - vn))
-        return tuple(out)
-
-    def _lookup_3(self, q: Sequence[float], qd: Sequence[float]) -> tuple[float, ...]:
-        # the general path's arithmetic for 3 joints, written out in its order (corners by mask
-        # 0..7, weights multiplied joint 0 first): the same bits, ~3x faster
-        base, fr = self._grid_cell(q)
-        s0, s1, s2 = self._strides
-        f0, f1, f2 = fr
-        g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
-        o0 = base
-        o1 = o0 + s2
-        o2 = o0 + s1
-        o3 = o2 + s2
-        o4 = o0 + s0
-        o5 = o4 + s2
-        o6 = o4 + s1
-        o7 = o6 + s2
-        w0 = g0 * g1 * g2
-        w1 = g0 * g1 * f2
-        w2 = g0 * f1 * g2
-        w3 = g0 * f1 * f2
-        w4 = f0 * g1 * g2
-        w5 = f0 * g1 * f2
-        w6 = f0 * f1 * g2
-        w7 = f0 * f1 * f2
-        inv_blend = self._inv_blend
-        out = []
-        for j in range(3):
-            tp = self._pos[j]
-            tn = self._neg[j]
-            vp = (0.0 + w0 * tp[o0] + w1 * tp[o1] + w2 * tp[o2] + w3 * tp[o3]
-                  + w4 * tp[o4] + w5 * tp[o5] + w6 * tp[o6] + w7 * tp[o7])
-            vn = (0.0 + w0 * tn[o0] + w1 * tn[o1] + w2 * tn[o2] + w3 * tn[o3]
-                  + w4 * tn[o4] + w5 * tn[o5] + w6 * tn[o6] + w7 * tn[o7])
-            x = qd[j] * inv_blend
-            x = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
-            out.append(vn + (0.5 + 0.5 * x) * (vp - vn))
-        return tuple(out)
+        if type(q) is not tuple:
+            q = tuple([float(v) for v in q])
+        if type(qd) is not tuple:
+            qd = tuple([float(v) for v in qd])
+        return tuple(multilinear_lookup(q, qd, *self._kernel_args).tolist())
 
     # --------------------------------------------------------------- building
     @classmethod

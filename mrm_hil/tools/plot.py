@@ -264,14 +264,22 @@ def _fig_tracking(s: _Session, out: Path, r: PlotResult) -> None:
     _save(fig, s, "Joint tracking error e_q = q - q_hat", out, r)
 
 
-def _fig_torque(s: _Session, out: Path, r: PlotResult) -> None:
-    est, tru = s.cycle("tau_f_hat_nm"), s.truth_field("tau_f_nm")
+def _estimate_and_truth(s: _Session, r: PlotResult, png: str, estimate: str, truth: str, what: str):
+    """A figure's estimate (a /cycle field) and its truth (a /truth field), whether each has data,
+    and the notes when one is missing: (estimate, truth, has_estimate, has_truth)."""
+    est, tru = s.cycle(estimate), s.truth_field(truth)
     has_est, has_tru = not _all_nan(est), not _all_nan(tru)
     if not has_est and not has_tru:
-        r.notes.append("torque.png skipped: tau_f_hat_nm is all NaN (or absent) and there is no /truth tau_f_nm")
+        r.notes.append(f"{png} skipped: {estimate} is all NaN (or absent) and there is no /truth {truth}")
+    elif not has_est:
+        r.notes.append(f"{png}: {estimate} is all NaN (controller {s.meta.get('controller', '?')} has no {what} estimate); truth only")
+    return est, tru, has_est, has_tru
+
+
+def _fig_torque(s: _Session, out: Path, r: PlotResult) -> None:
+    est, tru, has_est, has_tru = _estimate_and_truth(s, r, "torque.png", "tau_f_hat_nm", "tau_f_nm", "torque")
+    if not has_est and not has_tru:
         return
-    if not has_est:
-        r.notes.append(f"torque.png: tau_f_hat_nm is all NaN (controller {s.meta.get('controller', '?')} has no torque estimate); truth only")
     if not has_tru:
         r.notes.append("torque.png: no /truth tau_f_nm (not an emulated session); estimate only")
     fig, axes = _figure(s.n)
@@ -296,13 +304,9 @@ def _fig_torque(s: _Session, out: Path, r: PlotResult) -> None:
 
 
 def _fig_force(s: _Session, out: Path, r: PlotResult) -> None:
-    est, tru = s.cycle("f_ext_hat_n"), s.truth_field("f_h_n")
-    has_est, has_tru = not _all_nan(est), not _all_nan(tru)
+    est, tru, has_est, has_tru = _estimate_and_truth(s, r, "force.png", "f_ext_hat_n", "f_h_n", "force")
     if not has_est and not has_tru:
-        r.notes.append("force.png skipped: f_ext_hat_n is all NaN (or absent) and there is no /truth f_h_n")
         return
-    if not has_est:
-        r.notes.append(f"force.png: f_ext_hat_n is all NaN (controller {s.meta.get('controller', '?')} has no force estimate); truth only")
     f_safe = float(s.profile.get("safety", {}).get("force_safe_n", 7.5))
     names = ("x", "y")
     fig, axes = _figure(3)
@@ -724,12 +728,7 @@ def _draw_fields(session, columns, panels, out: Path, result: PlotResult) -> Non
         _decorate(session, ax, f"{label}{unit}", note, shade=False)
         ax.yaxis.label.set_size(9)
     axes[-1].set_xlabel("session time (s)")
-    fig.suptitle(f"Fields over time\n{session.title}", fontsize=10)
-    try:
-        fig.savefig(out)
-    except OSError as e:
-        raise LogError(f"cannot write {out}: {e.strerror or e}") from e
-    result.files.append(out)
+    _save(fig, session, "Fields over time", out, result)
 
 
 class _FieldsSession:
