@@ -529,15 +529,21 @@ def test_round_trip_feedback(args):
 
 
 @given(ft_args(), st.floats(-400, 400), st.sampled_from([0.005, -0.005, 0.015, 327.675, 1e9, -1e9]))
-def test_unchecked_ft_feedback_bytes_are_those_of_encode_ft_feedback(args, fx, edge):
-    # the emulated sensor's per-cycle encoder: the same rounding (halves to even), saturation, bytes
-    assert codec.ft_feedback_data(**args) == codec.encode_ft_feedback(**args).data
-    for force in (fx, edge):
+def test_the_emulated_sensors_compiled_frames_are_those_of_encode_ft_feedback(args, fx, edge):
+    # the emulated sensor's per-cycle encoder (module_compiled.ft_payload: no moment, status 0):
+    # the same rounding (halves to even), saturation and bytes as the codec's
+    from mrm_hil.config import load_profile
+    from mrm_hil.drivers.mrmcan.module import MrmcanModuleLink
+
+    profile = load_profile("mrm2")
+    link = MrmcanModuleLink(profile)
+    args.update(node=profile.emulator.force_sensor.node_id, mz_nm=0.0, status=0)
+    for force in (args["fx_n"], fx, edge):
         args["fx_n"] = force
-        assert codec.ft_feedback_data(**args) == codec.encode_ft_feedback(**args).data
-    args["fy_n"] = float("nan")
-    with pytest.raises(ProtocolError, match="force_y"):
-        codec.ft_feedback_data(**args)
+        frame = codec.encode_ft_feedback(**args)
+        assert link.force(args["fx_n"], args["fy_n"], args["counter"]) == (frame.arbitration_id, frame.data)
+    with pytest.raises(ProtocolError, match="not finite"):
+        link.force(args["fx_n"], float("nan"), args["counter"])
 
 
 @given(ft_args())

@@ -54,7 +54,7 @@ class MrmcanProtocol(ProtocolDriver):
 
     name = "mrmcan"
     version = PROTOCOL_VERSION
-    kernel_modules = tuple(f"{__name__}.{m}" for m in ("compiled_crc", "host_compiled", "module_compiled"))
+    kernel_modules = tuple(f"{__name__}.{m}" for m in ("layout", "host_compiled", "module_compiled"))
     dbc_filename = "mrmcan.dbc"
 
     @property

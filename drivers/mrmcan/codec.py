@@ -3,8 +3,8 @@
 The wire format is fixed by docs/ARCHITECTURE.md, section "Reference protocol mrmcan", and
 defined for tools by mrmcan.dbc next to this file. This module is built on integer bit
 operations (not cantools) because it runs on the control path: a frame's 56 payload bits are
-handled as one Python int, little-endian (Intel) as the DBC says, and the CRC-8 uses a table
-computed once at import.
+handled as one Python int, little-endian (Intel) as the DBC says; the cyclic frames' fields are
+packed and unpacked, and the CRC-8 computed, by layout.py, which the compiled steady steps use too.
 
 Host side:   encode_torque_command, encode_control, encode_host_heartbeat, decode.
 Module side: encode_feedback, encode_ft_feedback, encode_control_ack, encode_status, decode.
@@ -17,11 +17,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import IntEnum, IntFlag
+from enum import IntEnum
 from typing import Callable, Sequence
 
 from mrm_hil.errors import ProtocolError
 from mrm_hil.protocol.types import DriveFault, DriveFlag, DriveState
+
+from . import layout
+from .layout import (  # noqa: F401 - the codec's names for the wire's widths and scales (layout.py's)
+    CRC_TABLE, FORCE_STEP_N, FT_RAW_MAX, FT_RAW_MIN, FT_TORQUE_STEP_NM, LINK_COUNT_BITS, MOTOR_COUNT_BITS,
+    STATUS_RESERVED_MASK, TORQUE_BITS, TORQUE_RAW_LIMIT, TORQUE_STEP_NM, UPTIME_BITS,
+)
 
 PROTOCOL_VERSION = 1  # what a module answers to PING (CONTROL_ACK.value)
 
@@ -43,20 +49,10 @@ FT_SENSOR_NODE = 0x20  # the force-sensor node of the reference setup: FT_FEEDBA
 JOINTS_PER_GROUP = 4  # one TORQUE_CMD carries the torques of 4 consecutive nodes
 MAX_GROUP = (MAX_NODE - MIN_NODE) // JOINTS_PER_GROUP  # 31 -> TORQUE_CMD ids 0x080..0x09F
 
-# Signal widths and scales (ARCHITECTURE.md table).
-TORQUE_BITS = 12
-TORQUE_STEP_NM = 0.0005  # motor side; 0.05 N·m link side at gamma 100
-TORQUE_RAW_LIMIT = 2047  # symmetric clamp: +-1.0235 N·m, the range ARCHITECTURE.md states
+# Signal widths and scales (ARCHITECTURE.md table): layout.py's, where the fields are packed.
 TORQUE_LIMIT_NM = TORQUE_RAW_LIMIT * TORQUE_STEP_NM
 TORQUE_CMD_COUNTER_MODULUS = 16
 COUNTER8_MODULUS = 256  # CONTROL, CONTROL_ACK, STATUS, HOST_HEARTBEAT
-MOTOR_COUNT_BITS = 24  # low 24 bits of the module's 32-bit motor counter; the host unwraps
-LINK_COUNT_BITS = 20
-UPTIME_BITS = 24
-FORCE_STEP_N = 0.01
-FT_TORQUE_STEP_NM = 0.001
-FT_RAW_MIN = -(1 << 15)
-FT_RAW_MAX = (1 << 15) - 1
 INT32_MIN = -(1 << 31)
 UINT32_MAX = (1 << 32) - 1
 
@@ -93,7 +89,6 @@ ModuleState = DriveState
 StatusFlag = DriveFlag
 FaultCode = DriveFault
 
-STATUS_RESERVED_MASK = 0xC0
 
 
 # Enum lookups by raw value, built once: calling an enum class costs about a microsecond,
@@ -108,48 +103,24 @@ _FAULT_CODES = {member.value: member for member in FaultCode}
 # ---------------------------------------------------------------------------------------------
 # CRC-8/SAE-J1850: poly 0x1D, init 0xFF, xorout 0xFF, not reflected (check "123456789" -> 0x4B)
 
-_CRC_POLY = 0x1D
-_CRC_INIT = 0xFF
-_CRC_XOROUT = 0xFF
-
-
-def _make_crc_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ _CRC_POLY) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-        table.append(crc)
-    return tuple(table)
-
-
-_CRC_TABLE = _make_crc_table()
+_CRC_TABLE = layout.CRC_TABLE_BYTES
 
 
 def crc8_sae_j1850(data: bytes | bytearray | memoryview) -> int:
     """CRC-8/SAE-J1850 of `data` (init and final xor included)."""
-    crc = _CRC_INIT
+    crc = layout.CRC_INIT
     table = _CRC_TABLE
     for byte in data:
         crc = table[crc ^ byte]
-    return crc ^ _CRC_XOROUT
+    return crc ^ layout.CRC_XOROUT
 
 
-def _crc_register_after_id(arbitration_id: int) -> int:
-    """CRC register after the two id bytes (id & 0xFF, id >> 8); the same for every frame of
-    an id, so it is computed once per id instead of per frame."""
-    crc = _CRC_INIT
-    for byte in (arbitration_id & 0xFF, arbitration_id >> 8):
-        crc = _CRC_TABLE[crc ^ byte]
-    return crc
+_crc_register_after_id = layout.crc_register_after_id
 
 
 def _crc_from_register(register: int, payload: bytes | bytearray | memoryview) -> int:
-    table = _CRC_TABLE
-    crc = register
-    for byte in payload:
-        crc = table[crc ^ byte]
-    return crc ^ _CRC_XOROUT
+    """The CRC byte of a frame's 7 payload bytes from the register after its id (layout.crc)."""
+    return layout.crc(register, int.from_bytes(payload[:PAYLOAD_LENGTH], "little"), CRC_TABLE)
 
 
 def frame_crc(arbitration_id: int, payload: bytes | bytearray | memoryview) -> int:
@@ -340,18 +311,15 @@ def _not_a_finite_number(value: object, what: str) -> ProtocolError:
     return ProtocolError(f"{what} = {number} is not finite")
 
 
-def _scaled(value: object, step: float, low: int, high: int, what: str) -> tuple[int, bool]:
-    """Round a physical value to the nearest step and clamp it to low..high.
-    Returns (raw, clamped). Non-finite values are refused: NaN has no safe torque."""
+def _finite(value: object, what: str) -> float:
+    """A physical value as a finite float; anything else is refused: NaN has no safe torque."""
     try:
-        raw = round(float(value / step))  # type: ignore[operator]
+        number = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError, OverflowError):
         raise _not_a_finite_number(value, what) from None
-    if raw > high:
-        return high, True
-    if raw < low:
-        return low, True
-    return raw, False
+    if isinstance(value, (str, bytes)) or not math.isfinite(number):
+        raise _not_a_finite_number(value, what)
+    return number
 
 
 def _frame(arbitration_id: int, payload_bits: int) -> Frame:
@@ -386,20 +354,10 @@ def encode_torque_command(
     bits = 0
     any_clamped = False
     for slot in range(count):
-        # Inlined _scaled: this runs for every joint every cycle.
-        torque = torques_nm[slot]
-        try:
-            raw = round(float(torque / TORQUE_STEP_NM))  # a str fails here, as it should
-        except (TypeError, ValueError, OverflowError):  # not a number, NaN, inf
-            raise _not_a_finite_number(torque, f"TORQUE_CMD torque_{slot}") from None
-        if raw > TORQUE_RAW_LIMIT:
-            raw, any_clamped = TORQUE_RAW_LIMIT, True
-        elif raw < -TORQUE_RAW_LIMIT:
-            raw, any_clamped = -TORQUE_RAW_LIMIT, True
-        bits |= (raw & 0xFFF) << (TORQUE_BITS * slot)
-        if enables[slot]:
-            bits |= 1 << (48 + slot)
-    bits |= _modular(counter, TORQUE_CMD_COUNTER_MODULUS, "TORQUE_CMD") << 52
+        raw, clamped = layout.torque_raw(_finite(torques_nm[slot], f"TORQUE_CMD torque_{slot}"))
+        any_clamped = any_clamped or clamped
+        bits |= layout.torque_slot_bits(raw, bool(enables[slot]), slot)
+    bits |= layout.torque_counter_bits(_modular(counter, TORQUE_CMD_COUNTER_MODULUS, "TORQUE_CMD"))
     arbitration_id = TORQUE_CMD_BASE_ID + group
     return _frame(arbitration_id, bits), any_clamped
 
@@ -439,12 +397,8 @@ def encode_feedback(
     motor_count = _as_int(motor_count, "FEEDBACK motor_count")
     link_count = _check_int(link_count, 0, _MASK20, "FEEDBACK link_count")
     status_flags = _check_int(status_flags, 0, 0x3F, "FEEDBACK status (bits 6-7 reserved)")
-    bits = (
-        (motor_count & _MASK24)
-        | link_count << 24
-        | _modular(counter, TORQUE_CMD_COUNTER_MODULUS, "FEEDBACK") << 44
-        | status_flags << 48
-    )
+    bits = layout.feedback_bits(motor_count & _MASK24, link_count,
+                                _modular(counter, TORQUE_CMD_COUNTER_MODULUS, "FEEDBACK"), status_flags)
     arbitration_id = FEEDBACK_BASE_ID + node
     return _frame(arbitration_id, bits)
 
@@ -456,37 +410,13 @@ def encode_ft_feedback(
     rounded to 0.01 N, the torque to 0.001 N·m, each clamped to its int16 range as a saturating
     sensor would. `counter` is the echoed TORQUE_CMD counter (mod 16); `status` 0..15."""
     node = _check_node(node, "FT_FEEDBACK")
-    fx, _ = _scaled(fx_n, FORCE_STEP_N, FT_RAW_MIN, FT_RAW_MAX, "FT_FEEDBACK force_x")
-    fy, _ = _scaled(fy_n, FORCE_STEP_N, FT_RAW_MIN, FT_RAW_MAX, "FT_FEEDBACK force_y")
-    mz, _ = _scaled(mz_nm, FT_TORQUE_STEP_NM, FT_RAW_MIN, FT_RAW_MAX, "FT_FEEDBACK torque_z")
+    fx = layout.ft_raw(_finite(fx_n, "FT_FEEDBACK force_x"), FORCE_STEP_N)
+    fy = layout.ft_raw(_finite(fy_n, "FT_FEEDBACK force_y"), FORCE_STEP_N)
+    mz = layout.ft_raw(_finite(mz_nm, "FT_FEEDBACK torque_z"), FT_TORQUE_STEP_NM)
     status = _check_int(status, 0, 15, "FT_FEEDBACK status")
-    bits = (
-        (fx & 0xFFFF)
-        | (fy & 0xFFFF) << 16
-        | (mz & 0xFFFF) << 32
-        | _modular(counter, TORQUE_CMD_COUNTER_MODULUS, "FT_FEEDBACK") << 48
-        | status << 52
-    )
+    bits = layout.ft_bits(fx, fy, mz, _modular(counter, TORQUE_CMD_COUNTER_MODULUS, "FT_FEEDBACK"), status)
     arbitration_id = FT_FEEDBACK_BASE_ID + node
     return _frame(arbitration_id, bits)
-
-
-def ft_feedback_data(node: int, fx_n: float, fy_n: float, mz_nm: float, counter: int, status: int) -> bytes:
-    """The 8 data bytes of encode_ft_feedback(...) (the same rounding, saturation and refusal of
-    non-finite values) without its checks of node (1..127) and status (0..15): the emulated
-    force sensor's per-cycle encoder."""
-    try:
-        fx = round(float(fx_n / FORCE_STEP_N))
-        fy = round(float(fy_n / FORCE_STEP_N))
-        mz = round(float(mz_nm / FT_TORQUE_STEP_NM))
-    except (TypeError, ValueError, OverflowError):
-        return encode_ft_feedback(node, fx_n, fy_n, mz_nm, counter, status).data  # raises, naming the value
-    fx = FT_RAW_MAX if fx > FT_RAW_MAX else (FT_RAW_MIN if fx < FT_RAW_MIN else fx)
-    fy = FT_RAW_MAX if fy > FT_RAW_MAX else (FT_RAW_MIN if fy < FT_RAW_MIN else fy)
-    mz = FT_RAW_MAX if mz > FT_RAW_MAX else (FT_RAW_MIN if mz < FT_RAW_MIN else mz)
-    bits = (fx & 0xFFFF) | (fy & 0xFFFF) << 16 | (mz & 0xFFFF) << 32 | (counter & 0xF) << 48 | status << 52
-    payload = bits.to_bytes(PAYLOAD_LENGTH, "little")
-    return payload + bytes((_crc_from_register(_DISPATCH[FT_FEEDBACK_BASE_ID + node][3], payload),))
 
 
 def encode_control_ack(node: int, command: int, result: int, value: int, counter: int) -> Frame:
@@ -517,13 +447,7 @@ def encode_status(
     fault_code = _check_enum(fault_code, _FAULT_CODES, "STATUS fault_code")
     flags = _check_int(flags, 0, 0x3F, "STATUS flags (bits 6-7 reserved)")
     uptime_ms = _as_int(uptime_ms, "STATUS uptime_ms")
-    bits = (
-        state
-        | fault_code << 8
-        | flags << 16
-        | (uptime_ms & _MASK24) << 24
-        | _modular(counter, COUNTER8_MODULUS, "STATUS") << 48
-    )
+    bits = layout.status_bits(state, fault_code, flags, uptime_ms & _MASK24, _modular(counter, COUNTER8_MODULUS, "STATUS"))
     arbitration_id = STATUS_BASE_ID + node
     return _frame(arbitration_id, bits)
 
@@ -543,39 +467,17 @@ def _status_flags(raw: int, label: str) -> StatusFlag:
 
 
 def _decode_torque_command(label: str, group: int, bits: int) -> TorqueCommand:
-    step = TORQUE_STEP_NM
-    return TorqueCommand(
-        group,
-        (
-            _signed(bits & 0xFFF, 12) * step,
-            _signed(bits >> 12 & 0xFFF, 12) * step,
-            _signed(bits >> 24 & 0xFFF, 12) * step,
-            _signed(bits >> 36 & 0xFFF, 12) * step,
-        ),
-        (bool(bits >> 48 & 1), bool(bits >> 49 & 1), bool(bits >> 50 & 1), bool(bits >> 51 & 1)),
-        bits >> 52 & 0xF,
-    )
+    torques, enables = zip(*[layout.torque_slot(bits, slot) for slot in range(JOINTS_PER_GROUP)])
+    return TorqueCommand(group, torques, enables, layout.torque_counter(bits))
 
 
 def _decode_feedback(label: str, node: int, bits: int) -> Feedback:
-    return Feedback(
-        node,
-        bits & _MASK24,
-        bits >> 24 & _MASK20,
-        bits >> 44 & 0xF,
-        _status_flags(bits >> 48 & 0xFF, label),
-    )
+    motor, link, counter, flags = layout.feedback_fields(bits)
+    return Feedback(node, motor, link, counter, _status_flags(flags, label))
 
 
 def _decode_ft_feedback(label: str, node: int, bits: int) -> FtFeedback:
-    return FtFeedback(
-        node,
-        _signed(bits & 0xFFFF, 16) * FORCE_STEP_N,
-        _signed(bits >> 16 & 0xFFFF, 16) * FORCE_STEP_N,
-        _signed(bits >> 32 & 0xFFFF, 16) * FT_TORQUE_STEP_NM,
-        bits >> 48 & 0xF,
-        bits >> 52 & 0xF,
-    )
+    return FtFeedback(node, *layout.ft_fields(bits))
 
 
 def _decode_control(label: str, node: int, bits: int) -> Control:
@@ -605,20 +507,14 @@ def _decode_control_ack(label: str, node: int, bits: int) -> ControlAck:
 
 
 def _decode_status(label: str, node: int, bits: int) -> Status:
-    state = _STATES.get(bits & 0xFF)
+    raw_state, raw_fault, flags, uptime_ms, counter = layout.status_fields(bits)
+    state = _STATES.get(raw_state)
     if state is None:
-        raise ProtocolError(f"{label}: unknown state {bits & 0xFF}")
-    fault_code = _FAULT_CODES.get(bits >> 8 & 0xFF)
+        raise ProtocolError(f"{label}: unknown state {raw_state}")
+    fault_code = _FAULT_CODES.get(raw_fault)
     if fault_code is None:
-        raise ProtocolError(f"{label}: unknown fault code {bits >> 8 & 0xFF}")
-    return Status(
-        node,
-        state,
-        fault_code,
-        _status_flags(bits >> 16 & 0xFF, label),
-        bits >> 24 & _MASK24,
-        bits >> 48 & 0xFF,
-    )
+        raise ProtocolError(f"{label}: unknown fault code {raw_fault}")
+    return Status(node, state, fault_code, _status_flags(flags, label), uptime_ms, counter)
 
 
 def _decode_host_heartbeat(label: str, node: int, bits: int) -> HostHeartbeat:

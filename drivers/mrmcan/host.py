@@ -18,7 +18,7 @@ from mrm_hil.protocol.host import (Answered, BusErrorFrame, Corrupt, Event, Forc
 from mrm_hil.protocol.types import DriveState, Request, RequestResult
 
 from . import codec, host_compiled
-from .compiled_crc import CRC_TABLE, crc_registers
+from .layout import CRC_TABLE, crc_registers
 
 HOST_HEARTBEAT_PERIOD_NS = 100_000_000  # PROTOCOL.md: HOST_HEARTBEAT every 100 ms
 _ANSWER_BASES = (codec.FEEDBACK_BASE_ID, codec.CONTROL_ACK_BASE_ID, codec.STATUS_BASE_ID)

@@ -16,14 +16,11 @@ import numpy as np
 from numba import njit
 
 from . import codec
-from .compiled_crc import crc
+from .layout import crc, feedback_fields, ft_fields, torque_counter_bits, torque_raw, torque_slot_bits
 
 DONE, FALL_BACK = 0, -1
 FRAME_ROWS = 64  # more frames than this in one cycle: absorb
 _RESERVED = codec.STATUS_RESERVED_MASK
-_FORCE_STEP = codec.FORCE_STEP_N
-_MASK24 = (1 << 24) - 1
-_MASK20 = (1 << 20) - 1
 
 
 @njit(cache=True)
@@ -45,19 +42,19 @@ def steady_decode(frames, count, cmd_counter, t_cmd_ns, joint_of_id, registers, 
         if i >= 0:
             if crc(registers[i], payload, table) != frames[r, 2]:
                 return FALL_BACK
-            if (payload >> 48) & _RESERVED:
+            _, _, counter, flags = feedback_fields(payload)
+            if flags & _RESERVED:
                 return FALL_BACK
-            if ((payload >> 44) & 0xF) != cmd_counter or row_of[i] >= 0 or frames[r, 3] < t_cmd_ns:
+            if counter != cmd_counter or row_of[i] >= 0 or frames[r, 3] < t_cmd_ns:
                 return FALL_BACK  # stale, reordered or duplicated: absorb counts it
             row_of[i] = r
         elif aid == sensor[0]:
             if crc(sensor[1], payload, table) != frames[r, 2]:
                 return FALL_BACK
-            if ((payload >> 48) & 0xF) == cmd_counter and frames[r, 3] >= t_cmd_ns:
-                raw_x = payload & 0xFFFF
-                raw_y = (payload >> 16) & 0xFFFF
-                fx = (raw_x - 0x10000 if raw_x >> 15 else raw_x) * _FORCE_STEP
-                fy = (raw_y - 0x10000 if raw_y >> 15 else raw_y) * _FORCE_STEP
+            sensor_fx, sensor_fy, _, counter, _ = ft_fields(payload)
+            if counter == cmd_counter and frames[r, 3] >= t_cmd_ns:
+                fx = sensor_fx
+                fy = sensor_fy
                 sensor_fresh = 1
         else:
             return FALL_BACK  # STATUS, CONTROL_ACK, other nodes, unknown ids
@@ -66,10 +63,10 @@ def steady_decode(frames, count, cmd_counter, t_cmd_ns, joint_of_id, registers, 
             return FALL_BACK
     for i in range(n):
         r = row_of[i]
-        payload = frames[r, 1]
-        samples[i, 0] = payload & _MASK24
-        samples[i, 1] = (payload >> 24) & _MASK20
-        samples[i, 2] = (payload >> 48) & 0xFF
+        motor, link, _, flags = feedback_fields(frames[r, 1])
+        samples[i, 0] = motor
+        samples[i, 1] = link
+        samples[i, 2] = flags
         samples[i, 3] = frames[r, 3]
     if sensor_fresh:
         force[0] = fx
@@ -77,8 +74,6 @@ def steady_decode(frames, count, cmd_counter, t_cmd_ns, joint_of_id, registers, 
     return sensor_fresh
 
 
-_TORQUE_STEP = codec.TORQUE_STEP_NM
-_TORQUE_LIMIT = codec.TORQUE_RAW_LIMIT
 
 
 @njit(cache=True)
@@ -93,16 +88,9 @@ def command_payloads(torque, enable, group_index, slot, counter, registers, tabl
         t = torque[i]
         if not math.isfinite(t):
             return -1
-        raw = round(t / _TORQUE_STEP)
-        if raw > _TORQUE_LIMIT:
-            raw = _TORQUE_LIMIT
-        elif raw < -_TORQUE_LIMIT:
-            raw = -_TORQUE_LIMIT
-        g = group_index[i]
-        out[g, 0] |= (raw & 0xFFF) << (12 * slot[i])
-        if enable[i]:
-            out[g, 0] |= 1 << (48 + slot[i])
+        raw, _ = torque_raw(t)
+        out[group_index[i], 0] |= torque_slot_bits(raw, enable[i], slot[i])
     for g in range(out.shape[0]):
-        out[g, 0] |= (counter & 0xF) << 52
+        out[g, 0] |= torque_counter_bits(counter)
         out[g, 1] = crc(registers[g], out[g, 0], table)
     return 0

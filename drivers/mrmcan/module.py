@@ -13,7 +13,7 @@ from mrm_hil.protocol.host import OutFrame
 from mrm_hil.protocol.module import DriveRequest, HostAlive, ModuleInput, ModuleLink, Setpoints
 
 from . import codec, module_compiled
-from .compiled_crc import CRC_TABLE, crc_registers
+from .layout import CRC_TABLE, crc_registers
 from .host import module_receive_ids
 
 
