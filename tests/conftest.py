@@ -1,5 +1,5 @@
 """Shared fixtures: shipped profiles, a virtual-bus channel and a udp_multicast port of the test's
-own, and a virtual-bus leak check."""
+own, a virtual-bus leak check, and hypothesis without deadlines."""
 
 from __future__ import annotations
 
@@ -7,10 +7,16 @@ import itertools
 import os
 
 import pytest
+from hypothesis import settings
 
 from mrm_hil.config import load_profile
 
 _channels = itertools.count()
+
+# No example may fail for taking long: this VM stalls for 10-300 ms at random, and an example's
+# first call of a compiled function loads it from numba's cache. Tests assert outcomes, not time.
+settings.register_profile("mrm-hil", deadline=None)
+settings.load_profile("mrm-hil")
 
 
 def pytest_collection_modifyitems(config, items):
