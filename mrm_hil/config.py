@@ -265,8 +265,9 @@ class JointConfig(_Model):
         19, description="absolute link encoder resolution: 2**bits counts per link revolution")
     link_encoder_zero_count: Annotated[int, Field(ge=0)] = Field(
         0, description="link encoder count at link angle 0 (its mounting offset), below 2**link_encoder_bits")
-    torque_limit_nm: Annotated[float, Field(gt=0, le=1.0)] = Field(
-        0.4, description="motor-side torque limit the module clamps to (link side: times gear_ratio)")
+    torque_limit_nm: PositiveFloat = Field(
+        0.4, description="motor-side torque limit the module clamps to (link side: times gear_ratio); at most what "
+        "the protocol's command carries (mrmcan: 1.0235 N·m)")
     position_min_rad: float = Field(-math.pi, description="lowest link angle the host's supervision allows")
     position_max_rad: float = Field(math.pi, description="highest link angle the host's supervision allows "
                                     "(above position_min_rad)")
@@ -511,14 +512,20 @@ class Profile(_Model):
         return self
 
     @model_validator(mode="after")
-    def _protocol_takes_the_nodes(self) -> "Profile":
+    def _protocol_takes_the_joints(self) -> "Profile":
         # what the protocol's bus schedule refuses (run's bus-load check) is the profile's error
-        # too; a plugin that fails to import stays a ProtocolError (exit 3), as in run
-        ids = [j.node_id for j in self.joints]
+        # too, and so is a torque limit its command cannot carry; a plugin that fails to import
+        # stays a ProtocolError (exit 3), as in run
+        protocol, ids = _protocol(self.bus.protocol), [j.node_id for j in self.joints]
         try:
-            _protocol(self.bus.protocol).cycle_frames(self.n_joints, self.emulator.force_sensor.present, ids)
+            protocol.cycle_frames(self.n_joints, self.emulator.force_sensor.present, ids)
         except ProtocolError as e:
             raise ValueError(f"joints: protocol {self.bus.protocol} refuses node ids {ids}: {e}") from None
+        most = protocol.max_motor_torque_nm()
+        for i, j in enumerate(self.joints):
+            if most is not None and j.torque_limit_nm > most:
+                raise ValueError(f"joints[{i}].torque_limit_nm = {j.torque_limit_nm:g} N·m ({j.name}): protocol "
+                                 f"{self.bus.protocol} carries motor torques up to {most:g} N·m")
         return self
 
     @model_validator(mode="after")

@@ -103,3 +103,17 @@ def test_a_protocol_path_that_does_not_load_is_the_profiles_error(tmp_path):
 
     with pytest.raises(ConfigError, match=r"bus.protocol.*_toy_protocol:NOSUCH.*failed to load"):
         load_profile("mrm2").with_overrides(bus={"protocol": "_toy_protocol:NOSUCH"})
+
+
+def test_a_joints_limits_are_its_protocols_a_40_nm_drive_at_node_100_is_a_valid_profile():
+    from mrm_hil.errors import ConfigError
+
+    base = load_profile("mrm2")
+    strong = [dict(j.model_dump(mode="json"), torque_limit_nm=40.0) for j in base.joints]
+    far = [dict(joint, node_id=100 + i) for i, joint in enumerate(strong)]
+    profile = base.with_overrides(bus={"protocol": TOY}, joints=far)  # float32 torques, 8-bit node ids
+    assert [(j.node_id, j.torque_limit_nm) for j in profile.joints] == [(100, 40.0), (101, 40.0)]
+    # mrmcan's command carries 12 bits of 0.0005 N·m: the same drives are refused, naming the field
+    with pytest.raises(ConfigError, match=r"joints\[0\]\.torque_limit_nm = 40 N·m \(shoulder\): protocol mrmcan "
+                                          r"carries motor torques up to 1\.0235 N·m"):
+        base.with_overrides(joints=strong)

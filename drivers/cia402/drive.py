@@ -68,12 +68,9 @@ class EmulatedDrive:
         self.node.add_write_callback(self._written)
         self.nmt_state = NMT_INITIALISING
         self.state = sm.S.NOT_READY_TO_SWITCH_ON
-        self.controlword = 0
-        self.error_code = 0
-        self.position_inc = 0
-        self.load_position_inc = 0
-        self.velocity_inc_s = 0
-        self.torque_actual_permille = 0
+        self.controlword = self.error_code = 0
+        # what the drive measures (set_measurements): increments, increments/s, per mille
+        self.position_inc = self.load_position_inc = self.velocity_inc_s = self.torque_actual_permille = 0
         self._sync_count = 0
         self._pending_rpdo: dict[int, bytes] = {}
         self._next_heartbeat_ns: int | None = None

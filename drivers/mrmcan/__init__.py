@@ -83,6 +83,9 @@ class MrmcanProtocol(ProtocolDriver):
     def cycle_frames(self, n_joints: int, force_sensor: bool, node_ids=None) -> list[FrameSpec]:
         return schedule.cycle_frames(n_joints, force_sensor, node_ids)
 
+    def max_motor_torque_nm(self) -> float:
+        return codec.TORQUE_LIMIT_NM  # 12 bits of 0.0005 N·m
+
     def busload(self, n_joints: int, force_sensor: bool, rate_hz: float, bitrate: float, node_ids=None) -> BusLoad:
         return schedule.busload(n_joints, force_sensor, rate_hz, bitrate, node_ids)
 

@@ -31,6 +31,12 @@ class ProtocolDriver(ABC):
         """The bus schedule: every frame of a control cycle and of the protocol's own clocks.
         ProtocolError for node ids the protocol cannot carry."""
 
+    def max_motor_torque_nm(self) -> float | None:
+        """The largest motor-side torque a command of the protocol carries, N·m (a profile's
+        torque_limit_nm above it is refused); None: none of the protocol's own (the drive's
+        description, its rated torque, bounds it)."""
+        return None
+
     def description_file(self) -> Path | None:
         """The protocol's description for third-party tools (a DBC, an EDS), if it has one."""
         return None
