@@ -6,15 +6,13 @@ was given to measure."""
 
 from __future__ import annotations
 
-import threading
-import time
 
-import can
 import canopen
 import pytest
 from canopen.profiles.p402 import BaseNode402
 from canopen.profiles.p402 import State402 as CanopenState402
 
+from _canopen_devices import served
 from _waits import EVENT_TIMEOUT_S, wait_until
 from mrm_hil.drivers.cia402 import DEFAULT_EDS, EmulatedDrive
 from mrm_hil.drivers.cia402 import statemachine as sm
@@ -66,90 +64,54 @@ def test_the_eds_is_a_cia402_servo_with_a_load_side_encoder_as_canopen_reads_it(
     assert od[0x1800][1].default == 0x180 + NODE and od[0x1400][1].default == 0x200 + NODE
 
 
-@pytest.fixture
-def drive_on_a_bus(channel):
-    """The emulated drive on a virtual bus, served by a thread (as the emulator will), and a
-    canopen Network on the same bus."""
+def test_canopens_master_brings_the_drive_up_and_reads_what_it_measures(channel):
     drive = EmulatedDrive(NODE)
-    bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    stop = threading.Event()
-    lock = threading.Lock()  # the test sets the drive's measurements while the thread serves it
+    with served(drive, channel) as (network, lock):
+        node = BaseNode402(NODE, str(DEFAULT_EDS))
+        # canopen's timeouts are its guesses of a drive's answer time; the VM stalls for up to 300 ms
+        node.sdo.RESPONSE_TIMEOUT = EVENT_TIMEOUT_S
+        for name in ("TIMEOUT_SWITCH_STATE_FINAL", "TIMEOUT_SWITCH_STATE_SINGLE", "TIMEOUT_CHECK_TPDO"):
+            setattr(node, name, EVENT_TIMEOUT_S)
+        network.add_node(node)
 
-    def send(frames):
-        for can_id, data in frames:
-            bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        node.nmt.state = "PRE-OPERATIONAL"
+        assert node.sdo[0x1000].raw == 0x00020192
+        node.setup_402_state_machine(read_pdos=True)  # the drive's PDO configuration, by SDO
+        node.sdo[0x6060].raw = 10  # cyclic synchronous torque
+        node.sdo[0x1017].raw = 100  # heartbeat producer, ms
+        node.nmt.wait_for_heartbeat(EVENT_TIMEOUT_S)
+        node.nmt.state = "OPERATIONAL"
+        network.sync.start(0.005)  # the master's SYNC: the drive sends its TPDOs on each
+        node.state = "OPERATION ENABLED"  # shutdown, switch on, enable operation through RPDO1
+        assert drive.state is sm.S.OPERATION_ENABLED and node.state == "OPERATION ENABLED"
 
-    def serve():
-        while not stop.is_set():
-            msg = bus.recv(timeout=0.005)
-            now = time.monotonic_ns()
-            with lock:
-                out = drive.handle(msg.arbitration_id, bytes(msg.data), now) if msg is not None else []
-                out += drive.periodic(now)
-            send(out)
+        with lock:
+            drive.set_measurements(position_inc=-123456, load_position_inc=7890123, velocity_inc_s=-4321,
+                                   torque_actual_permille=-250)
+        assert node.sdo[0x6041].raw == drive.statusword
+        assert node.sdo[0x6061].raw == 10
+        assert node.sdo[0x6064].raw == -123456
+        assert node.sdo[0x60E4][1].raw == 7890123
+        assert node.sdo[0x6077].raw == -250
 
-    network = canopen.Network()
-    network.connect(interface="virtual", channel=channel, receive_own_messages=False)
-    thread = threading.Thread(target=serve, daemon=True)
-    thread.start()
-    send(drive.power_on(time.monotonic_ns()))
-    try:
-        yield drive, network, lock
-    finally:
-        network.sync.stop()
-        network.disconnect()
-        stop.set()
-        thread.join(EVENT_TIMEOUT_S)
-        bus.shutdown()
+        def fresh_tpdos():
+            node.tpdo[1].wait_for_reception(EVENT_TIMEOUT_S)
+            node.tpdo[2].wait_for_reception(EVENT_TIMEOUT_S)
+            return node.tpdo_values
+        wait_until(lambda: fresh_tpdos().get(0x6064) == -123456 and node.tpdo_values.get(0x6077) == -250,
+                   "TPDOs carrying the new measurements")
+        assert node.tpdo_values[0x60E4] == 7890123 and node.tpdo_values[0x606C] == -4321
 
+        # a torque command: per mille of the rated torque (0x6076, mN·m), through RPDO1
+        rated_mnm = node.sdo[0x6076].raw
+        node.rpdo[1][0x6071].raw = 250
+        node.rpdo[1].transmit()
+        wait_until(lambda: drive.applied_torque_nm == pytest.approx(0.25 * rated_mnm / 1000), "the drive applying 250 per mille")
 
-def test_canopens_master_brings_the_drive_up_and_reads_what_it_measures(drive_on_a_bus):
-    drive, network, lock = drive_on_a_bus
-    node = BaseNode402(NODE, str(DEFAULT_EDS))
-    # canopen's timeouts are its guesses of a drive's answer time; the VM stalls for up to 300 ms
-    node.sdo.RESPONSE_TIMEOUT = EVENT_TIMEOUT_S
-    for name in ("TIMEOUT_SWITCH_STATE_FINAL", "TIMEOUT_SWITCH_STATE_SINGLE", "TIMEOUT_CHECK_TPDO"):
-        setattr(node, name, EVENT_TIMEOUT_S)
-    network.add_node(node)
-
-    node.nmt.state = "PRE-OPERATIONAL"
-    assert node.sdo[0x1000].raw == 0x00020192
-    node.setup_402_state_machine(read_pdos=True)  # the drive's PDO configuration, by SDO
-    node.sdo[0x6060].raw = 10  # cyclic synchronous torque
-    node.sdo[0x1017].raw = 100  # heartbeat producer, ms
-    node.nmt.wait_for_heartbeat(EVENT_TIMEOUT_S)
-    node.nmt.state = "OPERATIONAL"
-    network.sync.start(0.005)  # the master's SYNC: the drive sends its TPDOs on each
-    node.state = "OPERATION ENABLED"  # shutdown, switch on, enable operation through RPDO1
-    assert drive.state is sm.S.OPERATION_ENABLED and node.state == "OPERATION ENABLED"
-
-    with lock:
-        drive.set_measurements(position_inc=-123456, load_position_inc=7890123, velocity_inc_s=-4321,
-                               torque_actual_permille=-250)
-    assert node.sdo[0x6041].raw == drive.statusword
-    assert node.sdo[0x6061].raw == 10
-    assert node.sdo[0x6064].raw == -123456
-    assert node.sdo[0x60E4][1].raw == 7890123
-    assert node.sdo[0x6077].raw == -250
-
-    def fresh_tpdos():
-        node.tpdo[1].wait_for_reception(EVENT_TIMEOUT_S)
-        node.tpdo[2].wait_for_reception(EVENT_TIMEOUT_S)
-        return node.tpdo_values
-    wait_until(lambda: fresh_tpdos().get(0x6064) == -123456 and node.tpdo_values.get(0x6077) == -250,
-               "TPDOs carrying the new measurements")
-    assert node.tpdo_values[0x60E4] == 7890123 and node.tpdo_values[0x606C] == -4321
-
-    # a torque command: per mille of the rated torque (0x6076, mN·m), through RPDO1
-    rated_mnm = node.sdo[0x6076].raw
-    node.rpdo[1][0x6071].raw = 250
-    node.rpdo[1].transmit()
-    wait_until(lambda: drive.applied_torque_nm == pytest.approx(0.25 * rated_mnm / 1000), "the drive applying 250 per mille")
-
-    node.state = "QUICK STOP ACTIVE"
-    assert drive.state is sm.S.QUICK_STOP_ACTIVE and drive.applied_torque_nm == 0.0
-    node.state = "SWITCH ON DISABLED"
-    assert drive.state is sm.S.SWITCH_ON_DISABLED
+        node.state = "QUICK STOP ACTIVE"
+        assert drive.state is sm.S.QUICK_STOP_ACTIVE and drive.applied_torque_nm == 0.0
+        node.state = "SWITCH ON DISABLED"
+        assert drive.state is sm.S.SWITCH_ON_DISABLED
 
 
 def test_tpdos_come_only_on_sync_and_only_while_operational():
