@@ -1,6 +1,7 @@
 """The MIT actuator protocol's codec (drivers/mit/): byte transcripts of the layout, the fixed-point
 ends, and cantools reading the DBC (the shipped one and one made for other ranges) against the
-codec in both directions over random values including the range ends."""
+codec in both directions over random values including the range ends; and the emulated actuator's
+firmware behaviour (motor mode, replies, set zero, its impedance law)."""
 
 from __future__ import annotations
 
@@ -146,3 +147,58 @@ def test_replies_agree_with_cantools_both_ways(ranges, data, motor_id):
 def test_ranges_that_cannot_be_are_refused():
     with pytest.raises(ValueError, match="torque_min_nm must be below torque_max_nm"):
         codec.MitRanges(torque_min_nm=5.0, torque_max_nm=5.0)
+
+
+# ------------------------------------------------------------------------- the emulated actuator
+def _actuator(**state):
+    from mrm_hil.drivers.mit.actuator import EmulatedActuator
+
+    actuator = EmulatedActuator(4, reply_id=0x7F0)
+    if state:
+        actuator.set_state(**state)
+    return actuator
+
+
+def test_the_actuator_applies_nothing_until_motor_mode_and_answers_every_frame():
+    actuator = _actuator(angle_rad=0.5, velocity_rad_s=-1.0)
+    _, command, _ = codec.encode_command(4, REFERENCE, 2.0)
+    [(reply_id, reply)] = actuator.handle(4, command, 0)
+    assert reply_id == 0x7F0 and actuator.applied_torque_nm() == 0.0
+    assert codec.decode_reply(REFERENCE, reply).torque_nm == pytest.approx(0.0, abs=REFERENCE.step("torque"))
+    assert len(actuator.handle(4, mit.ENTER_MOTOR_MODE, 0)) == 1
+    actuator.handle(4, command, 0)
+    assert actuator.applied_torque_nm() == pytest.approx(2.0, abs=REFERENCE.step("torque") / 2)
+    actuator.handle(4, mit.EXIT_MOTOR_MODE, 0)
+    assert actuator.applied_torque_nm() == 0.0
+    assert actuator.handle(3, mit.ENTER_MOTOR_MODE, 0) == [] and not actuator.motor_mode  # another actuator's
+
+
+def test_the_actuator_reports_its_state_truncated_and_set_zero_rebases_it():
+    actuator = _actuator(angle_rad=1.2345, velocity_rad_s=3.21)
+    reply = codec.decode_reply(REFERENCE, actuator.handle(4, mit.ENTER_MOTOR_MODE, 0)[0][1])
+    assert reply.motor_id == 4
+    assert -REFERENCE.step("position") < reply.position_rad - 1.2345 <= 0.0
+    assert -REFERENCE.step("velocity") < reply.velocity_rad_s - 3.21 <= 0.0
+    reply = codec.decode_reply(REFERENCE, actuator.handle(4, mit.SET_ZERO, 0)[0][1])
+    assert abs(reply.position_rad) <= REFERENCE.step("position")  # the present angle is the zero now
+    actuator.set_state(angle_rad=1.2345 + 0.1, velocity_rad_s=0.0)
+    assert actuator.position_rad == pytest.approx(0.1)
+
+
+def test_the_actuator_follows_its_impedance_law_clamped_to_its_torque_range():
+    actuator = _actuator(angle_rad=0.0, velocity_rad_s=0.0)
+    actuator.handle(4, mit.ENTER_MOTOR_MODE, 0)
+    _, command, _ = codec.encode_command(4, REFERENCE, 0.5, position_rad=0.2, velocity_rad_s=0.0, kp_nm_per_rad=10.0,
+                                         kd_nm_s_per_rad=1.0)
+    actuator.handle(4, command, 0)
+    c = actuator.command
+    actuator.set_state(angle_rad=0.05, velocity_rad_s=0.3)
+    want = c.kp_nm_per_rad * (c.position_rad - 0.05) + c.kd_nm_s_per_rad * (c.velocity_rad_s - 0.3) + c.torque_nm
+    assert actuator.applied_torque_nm() == pytest.approx(want) and abs(want - (10 * 0.15 - 0.3 + 0.5)) < 0.05
+    actuator.set_state(angle_rad=-12.0, velocity_rad_s=0.0)
+    assert actuator.applied_torque_nm() == REFERENCE.torque_max_nm  # 10 N·m/rad over 12.2 rad: clamped
+
+
+def test_a_frame_the_actuator_cannot_read_gets_no_reply_and_is_counted():
+    actuator = _actuator()
+    assert actuator.handle(4, bytes(5), 0) == [] and actuator.rejected_frames == 1
