@@ -116,3 +116,21 @@ def busload_of_frames(frames: Sequence[FrameSpec], rate_hz: float, bitrate: floa
         load_fraction=worst_total * rate_hz / bitrate,
         nominal_load_fraction=nominal_total * rate_hz / bitrate,
     )
+
+
+def highest_rate_hz(busload_at, limit_fraction: float, low_hz: float = 1.0, high_hz: float = 100_000.0) -> float:
+    """The highest control rate whose worst-case load stays at or below limit_fraction, to 0.1 Hz:
+    busload_at(rate_hz) -> BusLoad (a protocol's schedule at that rate). 0.0 if even low_hz is
+    over the limit. The load grows with the rate (every cycle's frames; a protocol's own clocks
+    stay), so the boundary is found by bisection."""
+    if busload_at(low_hz).load_fraction > limit_fraction:
+        return 0.0
+    if busload_at(high_hz).load_fraction <= limit_fraction:
+        return high_hz
+    while high_hz - low_hz > 0.1:
+        mid = 0.5 * (low_hz + high_hz)
+        if busload_at(mid).load_fraction <= limit_fraction:
+            low_hz = mid
+        else:
+            high_hz = mid
+    return low_hz
