@@ -20,7 +20,7 @@ NMT_INITIALISING, NMT_STOPPED, NMT_OPERATIONAL, NMT_PRE_OPERATIONAL = 0x00, 0x04
 OutFrame = tuple[int, bytes]
 
 
-class _Outbox:
+class Outbox:
     """The network a LocalNode sends through: it keeps the frames for the caller to send."""
 
     def __init__(self):
@@ -55,7 +55,7 @@ class CanopenDevice:
     def __init__(self, node_id: int, eds: str | Path):
         self.node_id = node_id
         self.node = canopen.LocalNode(node_id, str(eds))
-        self._outbox = _Outbox()
+        self._outbox = Outbox()
         self.node.associate_network(self._outbox)
         self.node.add_read_callback(self._read)
         self.node.add_write_callback(self._written)
