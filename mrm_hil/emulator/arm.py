@@ -180,7 +180,7 @@ class EmulatedArm:
         addresses (emulator/cycle.py, compiled: the counter rules, the torques, the samples),
         answered by each, then by the force sensor; with faults, through the fault layer."""
         ma = self._ma
-        faults = self._faults if self.faults else None
+        faults = self._faults if self._faults.faults else None
         babbling = False
         if faults is not None:
             t_s = now_ns * 1e-9
@@ -266,13 +266,13 @@ class EmulatedArm:
         """The state reports due at now_ns (compiled, emulator/cycle.py), and a babbling node's flood."""
         t_s = now_ns * 1e-9
         silent = self._silent_mask
-        if self.faults:
+        if self._faults.faults:
             for i in range(self.n):
                 silent[i] = self._faults.silent(i, t_s)
         count = cycle.status_due(now_ns, STATUS_PERIOD_NS, self.link.status_counter_modulus, self._ma.ints, self._aux,
                                  silent, self._rows)
         out = self.link.status_rows(self._rows, count) if count else []
-        if self.faults:
+        if self._faults.faults:
             out.extend(self._faults.babble(self.period_ns, t_s))
             silent[:] = 0
         self.frames_out += len(out)
@@ -308,7 +308,7 @@ class EmulatedArm:
         return cycle.applied_torque(self._ma.ints, self._ma.floats, i, t_ns, theta_m_d_rad_s)
 
     def _advance_once(self, t_ns: int) -> None:
-        if self.faults:  # an injected module fault: the module fails before its own supervision
+        if self._faults.faults:  # an injected module fault: the module fails before its own supervision
             t_s = self.t_ns * 1e-9
             for i, m in enumerate(self.modules):
                 code = self._faults.module_fault(i, t_s)

@@ -128,19 +128,6 @@ class EmulatedArmRunner:
                                         daemon=True)
         self._thread.start()
 
-    @property
-    def lockstep_alive(self) -> bool:
-        """Stepped by the session (lock-step) and not failed."""
-        return not self.clock.is_realtime and self.failure is None
-
-    def service(self, t_ns: int) -> None:
-        """Lock-step: answer every frame waiting at t_ns."""
-        self.node.service(t_ns)
-
-    def advance_to(self, t_ns: int) -> None:
-        """Lock-step: integrate the plant up to t_ns."""
-        self.node.advance_to(t_ns)
-
     def fail(self, error: BaseException) -> str:
         self.failure = f"emulator: {type(error).__name__}: {error}"
         return self.failure

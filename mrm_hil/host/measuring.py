@@ -147,8 +147,8 @@ class Measurement:
         js = self.joint_state
         self.q = q = js.q_rad.tolist()
         self.theta_m = theta_m = js.theta_m_rad.tolist()
-        self.qd = self.q_vel.value
-        self.md = self.m_vel.value
+        self.qd = tuple(js.q_vel_v.tolist())  # the filters' velocity rows (DifferentiatorVector.value)
+        self.md = tuple(js.m_vel_v.tolist())
         self.torsion_rad = tuple([t / g - qi for t, g, qi in zip(theta_m, self.gammas, q)])
 
     @property

@@ -103,6 +103,8 @@ class Session:
         self.log_path: Path | None = None
         self.log_failure: str | None = None  # the log cannot be written any more (the loop goes on)
         self.emulator: EmulatedArmRunner | None = None
+        # lock-step: the emulated arm's steps the cycle calls (None: no in-process arm to step)
+        self._emu_service = self._emu_advance = None
         # the parts: the protocol's host side on the bus, the measurements, the commands, the phases
         self.supervisor = Supervisor(profile, JointState(self.n))
         link = load_protocol(profile.bus.protocol).host_link(profile)
@@ -187,6 +189,8 @@ class Session:
             hw = self.hardware
             self.emulator = EmulatedArmRunner(self.profile, self.options, self.faults, self.clock, hw.interface,
                                               hw.channel, self._write_truth if self.log else None)
+            if not self.clock.is_realtime:
+                self._emu_service, self._emu_advance = self.emulator.node.service, self.emulator.node.advance_to
         self.measurement.warm_up()
         if busload_warning:
             self.log_event("warning", "bus", f"{busload_warning} (keep the worst-case load at or below 70 %)")
@@ -289,7 +293,7 @@ class Session:
             # the plant until the host really wakes, and the answers carry the state at their
             # stamps (the state at the deadline, stamped at the wake-up, read as no motion over
             # the stall and all of it in the next period: 1.1 rad/s as 0.16, then 5.1)
-            self._emulator_step("advance_to", wake)
+            self._emulator_step(self._emu_advance, wake)
         # 1. Read: the answers to the last command (real time waits for late ones up to the window).
         self.sample_t_ns = hardware.command_ns  # the modules sampled when that command arrived
         try:
@@ -323,7 +327,7 @@ class Session:
                 phases.abandon(3, f"{e}")
                 sent = False
         if sent:
-            self._emulator_step("service", max(deadline, wake))  # lock-step: the modules answer now
+            self._emulator_step(self._emu_service, max(deadline, wake))  # lock-step: the modules answer now
         # 4. Log this cycle.
         self.cycles += 1
         compute_ns = perf_ns() - t_start
@@ -344,7 +348,7 @@ class Session:
             now = self.clock.now_ns()
             if now > next_k * self.period_ns:
                 next_k = now // self.period_ns + 1
-        self._emulator_step("advance_to", next_k * self.period_ns)
+        self._emulator_step(self._emu_advance, next_k * self.period_ns)
         skipped = next_k - (k + 1)
         self.skipped += skipped
         timing = self.supervisor.cycle_timing(skipped)
@@ -357,16 +361,15 @@ class Session:
             self.status_sink(live_status(self, lateness, compute_ns))
             self.lateness_max_ns = self.compute_max_ns = 0
 
-    def _emulator_step(self, what: str, t_ns: int) -> None:
-        """Lock-step: service or advance the in-process emulated arm; its failure is the
-        hardware's (brakes and torque off at once), and it is not stepped again."""
-        emulator = self.emulator
-        if emulator is None or not emulator.lockstep_alive:
+    def _emulator_step(self, step, t_ns: int) -> None:
+        """Lock-step: service or advance the in-process emulated arm (step: its node's method);
+        its failure is the hardware's (brakes and torque off at once), and it is not stepped again."""
+        if step is None or self.emulator.failure is not None:
             return
         try:
-            getattr(emulator, what)(t_ns)
+            step(t_ns)
         except Exception as e:  # noqa: BLE001 - the emulated hardware failed: stop what can be stopped
-            self.phases.emulator_failed(emulator.fail(e))
+            self.phases.emulator_failed(self.emulator.fail(e))
 
     # ===================================================================== log
     def log_event(self, kind: str, source: str, message: str, state: SessionState | None = None) -> None:
