@@ -9,6 +9,7 @@ only a broken program reaches: a machine under load is slow, but what is awaited
 - LineReader(pipe): a thread that reads a child's text pipe; wait_for(text) blocks until a line
   holding it was read; text() is all that was read (the pipe is read to its end in the thread,
   so a chatty child never blocks on a full pipe).
+- kill_if_running(proc): a child the test is done with, killed and reaped if it still runs.
 - free_udp_port(): a UDP port no socket on this machine is bound to (the kernel's choice), so two
   tests (two xdist workers, or two pytest runs side by side) never share a udp_multicast bus.
 - observed_cli(progress, *args) / read_progress(progress): `mrm-hil ARGS` in a child process
@@ -95,6 +96,14 @@ class LineReader:
     def text(self) -> str:
         with self._cond:
             return "".join(self._lines)
+
+
+def kill_if_running(proc) -> None:
+    """A child process the test is done with: killed and reaped if it still runs (a failed test's
+    finally must not leave it behind)."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
 
 
 def free_udp_port() -> int:

@@ -12,7 +12,7 @@ from importlib.metadata import entry_points
 
 import can
 import pytest
-from _waits import EVENT_TIMEOUT_S, LineReader, process_is_idle_in_a_wait, wait_until
+from _waits import EVENT_TIMEOUT_S, LineReader, process_is_idle_in_a_wait, wait_until, kill_if_running
 
 from mrm_hil.log.canlog import McapReader, McapWriter, ns_to_seconds, seconds_to_ns
 from mrm_hil.errors import LogError
@@ -119,9 +119,7 @@ def test_python_m_can_logger_writes_a_finished_mcap_file(tmp_path):
         proc.send_signal(signal.SIGINT)  # can.logger stops on KeyboardInterrupt and calls stop()
         output, _ = proc.communicate(timeout=EVENT_TIMEOUT_S)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        kill_if_running(proc)
     assert proc.returncode == 0, output
     log = open_log(path)
     assert log.finished and log.topic_counts.get("/can") == 0
@@ -193,9 +191,7 @@ def test_python_m_can_logger_leaves_a_readable_mcap_file_after_sigkill(tmp_path)
         proc.kill()
         proc.wait(timeout=EVENT_TIMEOUT_S)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        kill_if_running(proc)
     assert proc.returncode == -signal.SIGKILL, out.text()
     # the mcap library reads the file (no summary: its reader falls back to the data section)
     with open(path, "rb") as f:

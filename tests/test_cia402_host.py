@@ -15,7 +15,7 @@ from mrm_hil.drivers.cia406 import EmulatedEncoder
 from mrm_hil.errors import ProtocolError
 from mrm_hil.io.transport import RawFrame
 from mrm_hil.protocol.host import Answered, Foreign, ModuleStatus, Rejected, Sample
-from mrm_hil.protocol.types import DriveFlag, DriveState, Request, RequestResult
+from mrm_hil.protocol.types import DriveFault, DriveFlag, DriveState, Request, RequestResult
 
 MS = 1_000_000
 
@@ -101,7 +101,8 @@ def test_a_drive_is_brought_up_homed_enabled_commanded_faulted_reset_and_disable
     emcy = c.devices[1].fault(0x2310)  # over-current
     events = c.step(extra=emcy) + c.step()
     faults = [e for e in events if isinstance(e, ModuleStatus) and e.state is DriveState.FAULT]
-    assert faults and faults[0].joint == 1 and faults[0].fault_code == 0x2310
+    assert faults and faults[0].joint == 1 and faults[0].fault_code == DriveFault.OVER_CURRENT  # EMCY 0x2310
+    assert c.link.fault_name(0x2310 + 1) == "EMCY 0x2311"  # a code with no project name keeps its own
     assert _samples(events, 1)[-1].flags & DriveFlag.FAULT and c.devices[1].applied_torque_nm == 0.0
     answers, _ = c.answered(Request.FAULT_RESET, joints=(1,))
     assert answers[0].result is RequestResult.OK and c.devices[1].state is not sm.S.FAULT

@@ -53,10 +53,13 @@ def test_busload_on_shipped_profiles(name, joints, sensor_load_max):
     result = runner.invoke(app, ["busload", name])
     assert result.exit_code == 0, result.output
     assert f"{joints} joints" in result.stdout
-    last = result.stdout.strip().splitlines()[-1]
-    load = float(last.split("worst-case load ")[1].split("%")[0]) / 100
+    total, rates = result.stdout.strip().splitlines()[-2:]
+    load = float(total.split("worst-case load ")[1].split("%")[0]) / 100
     assert 0.3 < load <= sensor_load_max
     assert "FEEDBACK_1" in result.stdout and "FT_FEEDBACK" in result.stdout
+    # the highest rate under 70 %: the load grows with the rate, and at 1 kHz it is under 70 %
+    warn_hz = float(rates.split("70 %: ")[1].split(" Hz")[0])
+    assert 1000 <= warn_hz and abs(load * warn_hz / 1000 - 0.70) < 0.01
 
 
 def test_profile_check_prints_the_resolved_profile():

@@ -19,7 +19,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from _waits import EVENT_TIMEOUT_S, wait_until
+from _waits import EVENT_TIMEOUT_S, wait_until, kill_if_running
 from mcap.reader import make_reader
 
 from mrm_hil.errors import ConfigError, LogError
@@ -392,9 +392,7 @@ def test_python_can_logger_finishes_its_mcap_file_on_sigterm(tmp_path):
         proc.send_signal(signal.SIGTERM)
         output, _ = proc.communicate(timeout=EVENT_TIMEOUT_S)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        kill_if_running(proc)
     assert proc.returncode == -signal.SIGTERM, output  # it still ends as SIGTERM ends it
     with open(path, "rb") as f:
         reader = make_reader(f)

@@ -213,7 +213,7 @@ def test_a_child_must_name_itself(tmp_path):
 def test_an_unknown_protocol_is_a_profile_error(tmp_path):
     path = _bad_profile(tmp_path, lambda s: s.replace('protocol = "mrmcan"', 'protocol = "canopen"'))
     message = _message(path)
-    assert "bus.protocol: unknown protocol 'canopen'; installed protocols: mrmcan" in message
+    assert "bus.protocol: unknown protocol 'canopen'; installed protocols: cia402, mrmcan" in message
 
 
 def test_node_ids_span_the_protocol_range():

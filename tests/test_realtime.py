@@ -13,7 +13,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections import deque
 
 import numpy as np
@@ -21,7 +20,7 @@ import pytest
 
 from typer.testing import CliRunner
 
-from _waits import EVENT_TIMEOUT_S, observed_cli, wait_running
+from _waits import EVENT_TIMEOUT_S, observed_cli, wait_running, kill_if_running
 
 from mrm_hil.cli import app
 from mrm_hil.io.clock import RealTimeClock, SteppedClock
@@ -339,9 +338,7 @@ def test_a_signal_ramps_to_rest_brakes_disables_and_finishes_the_log(tmp_path, s
         proc.send_signal(sig)
         out, err = proc.communicate(timeout=EVENT_TIMEOUT_S)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        kill_if_running(proc)
     assert proc.returncode == 0, err
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["exit_code"] == 0 and summary["state"] == "stopped", err

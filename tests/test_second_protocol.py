@@ -6,7 +6,6 @@ interface (mrm_hil/protocol/) is the whole seam."""
 from __future__ import annotations
 
 import json
-import math
 import os
 import subprocess
 import sys
@@ -15,9 +14,9 @@ from pathlib import Path
 import pytest
 
 import _toy_protocol as toy
+from _session_logs import assert_measured_as_the_truth, run_logged
 from mrm_hil.config import load_profile
 from mrm_hil.fault_specs import parse_fault
-from mrm_hil.host.session import Session, SessionOptions
 from mrm_hil.log import open_log
 
 TESTS = Path(__file__).resolve().parent
@@ -30,10 +29,7 @@ def _toy_profile(channel: str):
 
 
 def _toy_session(channel: str, tmp_path: Path, faults=(), duration_s: float = 1.5):
-    log = tmp_path / "toy.mcap"
-    session = Session(_toy_profile(channel), SessionOptions(duration_s=duration_s, lockstep=True, seed=3,
-                                                           log_path=log, faults=tuple(faults)))
-    return session, session.run(), open_log(log)
+    return run_logged(_toy_profile(channel), tmp_path / "toy.mcap", duration_s=duration_s, seed=3, faults=tuple(faults))
 
 
 def test_a_lockstep_session_of_mrm2_runs_through_the_toy_protocol(channel, tmp_path):
@@ -45,24 +41,9 @@ def test_a_lockstep_session_of_mrm2_runs_through_the_toy_protocol(channel, tmp_p
     ids = {m["arbitration_id"] for m in log.messages("/can")}
     assert ids and {i & 0x700 for i in ids} <= TOY_BASES, sorted(hex(i) for i in ids)
     assert {toy.COMMAND + 1, toy.SAMPLE + 2, toy.FORCE} <= ids
-    # the host measures the emulated arm through the toy frames: link angles within two counts
-    # of the truth at their sample times, the torsion (homed through the toy's request and answer)
-    # within a few motor counts, the force sensor's reading within its quantization and noise
-    truth = {t["t_ns"]: t for t in log.messages("/truth")}
-    joint = session.profile.joints[0]
-    link_count_rad = 2 * math.pi / (1 << joint.link_encoder_bits)
-    motor_count_rad = 2 * math.pi / joint.motor_encoder_counts_per_rev / joint.gear_ratio
-    running = [c for c in log.messages("/cycle") if c["state"] == "running"]
-    assert len(running) >= 1400
-    worst_q = worst_torsion = 0.0
-    for c in running:
-        t = truth[c["sample_t_ns"]]
-        for i in range(2):
-            worst_q = max(worst_q, abs(c["q_rad"][i] - t["q_rad"][i]))
-            true_torsion = t["theta_m_rad"][i] / joint.gear_ratio - t["q_rad"][i]
-            worst_torsion = max(worst_torsion, abs(c["torsion_rad"][i] - true_torsion))
-    assert worst_q <= 2 * link_count_rad, worst_q
-    assert worst_torsion <= 2 * link_count_rad + 4 * motor_count_rad, worst_torsion
+    # the host measures the emulated arm through the toy frames (the torsion homed through the
+    # toy's request and answer)
+    assert_measured_as_the_truth(session, log)
     assert result.stats["max_estimated_force_n"] > 1.0  # the human shook the hand: the estimate saw it
     assert all(lost == 0 for lost in result.stats["feedback_lost"])
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from mrm_hil.errors import ProtocolError
-from mrm_hil.protocol.host import (Answered, BusErrorFrame, Event, Foreign, HostLink, ModuleStatus, OutFrame,
+from mrm_hil.protocol.host import (Answered, BusErrorFrame, Event, Force, Foreign, HostLink, ModuleStatus, OutFrame,
                                    Rejected, Sample)
 from mrm_hil.protocol.types import DriveFlag, DriveState, Request, RequestResult
 
@@ -32,6 +32,7 @@ from . import sdo
 from . import statemachine as sm
 from .bringup import Bringup, BringupConfig, cst_steps
 from .drive import EMCY_BASE, SET_BRAKE, SW_BRAKE_SET
+from .emcy import fault_name, fault_of
 
 PROTOCOL_VERSION = 1  # what a PING's answer carries
 HEARTBEAT_PERIOD_NS = 100_000_000
@@ -55,6 +56,8 @@ class Cia402HostLink(HostLink):
         self._joint_of_node = {node: i for i, node in enumerate(self._nodes)}
         self._names = [f"joint {i + 1} ({j.name}, node {j.node_id})" for i, j in enumerate(joints)]
         self._link_modulus = [1 << j.link_encoder_bits for j in joints]
+        fs = profile.emulator.force_sensor
+        self._sensor_id = 0x180 + fs.node_id if fs.present else None  # its TPDO: fx, fy (0.01 N)
         self._statusword: list[int | None] = [None] * n
         self._position: list[int | None] = [None] * n  # the drive's last position, increments (32 bits)
         self._error_code = [0] * n
@@ -75,17 +78,20 @@ class Cia402HostLink(HostLink):
     @property
     def receive_ids(self) -> list[int]:
         answers = [base + node for node in self._nodes for base in (0x180, 0x280, EMCY_BASE, sdo.RESPONSE_BASE, 0x700)]
+        answers += [self._sensor_id] if self._sensor_id is not None else []
         host_only = [0x000, SYNC_ID, 0x700 + self.config.host_node]
         host_only += [base + node for node in self._nodes for base in (0x200, sdo.REQUEST_BASE)]
         return answers + host_only
 
     @property
     def answers_per_cycle(self) -> int:
-        return self.n * (2 if self.config.status_every_syncs == 1 else 1)
+        return self.n * (2 if self.config.status_every_syncs == 1 else 1) + (self._sensor_id is not None)
 
     # ------------------------------------------------------------------ sending
     def command_frames(self, torque_nm: Sequence[float], enable: Sequence[bool]) -> list[OutFrame]:
-        frames = [(SYNC_ID, b"")]
+        # the RPDOs before the SYNC: a drive applies a synchronous RPDO at the next SYNC, which is
+        # then this cycle's (a command acts one period after the samples it was computed from)
+        frames = []
         for i, node in enumerate(self._nodes):
             self._controlword[i] = controlword = self._next_controlword(i)
             per_mille = 0
@@ -95,7 +101,7 @@ class Cia402HostLink(HostLink):
                     raise ProtocolError(f"{self._names[i]}: torque command {torque_nm[i]} is not a number")
                 per_mille = max(-32768, min(32767, round(value)))
             frames.append((0x200 + node, controlword.to_bytes(2, "little") + per_mille.to_bytes(2, "little", signed=True)))
-        return frames
+        return frames + [(SYNC_ID, b"")]
 
     def _next_controlword(self, i: int) -> int:
         state = sm.state_of(self._statusword[i]) if self._statusword[i] is not None else None
@@ -153,7 +159,11 @@ class Cia402HostLink(HostLink):
 
     def is_current_answer(self, arbitration_id: int, data: bytes, arrival_ns: int, command_ns: int) -> bool:
         node, base = arbitration_id & 0x7F, arbitration_id & 0x780
-        return arrival_ns >= command_ns and node in self._joint_of_node and base in (0x180, 0x280) and len(data) == 8
+        answer = arbitration_id == self._sensor_id or (node in self._joint_of_node and base in (0x180, 0x280))
+        return arrival_ns >= command_ns and answer and len(data) == 8
+
+    def fault_name(self, code: int) -> str:
+        return fault_name(code)
 
     def flags(self, joint: int) -> int:
         word = self._statusword[joint]
@@ -187,6 +197,11 @@ class Cia402HostLink(HostLink):
             can_id, data = raw.arbitration_id, bytes(raw.data)
             node, base = can_id & 0x7F, can_id & 0x780
             i = self._joint_of_node.get(node)
+            if can_id == self._sensor_id:
+                if raw.timestamp_ns >= command_ns and len(data) == 8:
+                    fx, fy = (int.from_bytes(data[k:k + 2], "little", signed=True) * 0.01 for k in (0, 2))
+                    events.append(Force(fx, fy))
+                continue
             if can_id in (0x000, SYNC_ID, 0x700 + self.config.host_node) or (i is not None and base in (0x200, 0x600)):
                 events.append(Foreign(f"a host's frame (id 0x{can_id:03X}) that this host did not send"))
             elif i is None:
@@ -211,7 +226,7 @@ class Cia402HostLink(HostLink):
                 if changed:
                     events.append(ModuleStatus(i, self.drive_state(i), self.flags(i), self._error_code[i]))
             elif base == EMCY_BASE and len(data) == 8:
-                self._error_code[i] = code = int.from_bytes(data[:2], "little")
+                self._error_code[i] = code = fault_of(int.from_bytes(data[:2], "little"))
                 if code:
                     events.append(ModuleStatus(i, DriveState.FAULT, self.flags(i) | DriveFlag.FAULT, code))
         return events

@@ -33,7 +33,7 @@ from mrm_hil.emulator.faults import FaultLayer
 from mrm_hil.fault_specs import FaultSpec
 from mrm_hil.emulator.modules import Module, ModuleArrays
 from mrm_hil.errors import ProtocolError
-from mrm_hil.protocol.module import DriveRequest, HostAlive, Setpoints
+from mrm_hil.protocol.module import DriveRequest, HostAlive, Reply, Setpoints
 from mrm_hil.protocol.registry import load_protocol
 from mrm_hil.protocol.types import DriveState as ModuleState
 from mrm_hil.protocol.types import Request, RequestResult
@@ -150,7 +150,7 @@ class EmulatedArm:
             return out
         t_s = now_ns * 1e-9
         try:
-            frame = self.link.decode(arbitration_id, data)
+            decoded = self.link.decode(arbitration_id, data)
         except ProtocolError:
             # Modules count bad frames; a module does not answer what it cannot read.
             for m in self.modules:
@@ -158,20 +158,24 @@ class EmulatedArm:
             return []
         out: list[tuple[int, bytes]] = []
         faults = self._faults
-        if isinstance(frame, Setpoints):  # a protocol whose setpoints_into left it to decode
-            self._setpoint_addressed[:] = 0
-            for i, (tau, on) in frame.torque_nm.items():
-                self._setpoint_nm[i], self._setpoint_enable[i], self._setpoint_addressed[i] = tau, on, 1
-            out.extend(self._answer_setpoints(frame.counter, frame.key, now_ns))
-        elif isinstance(frame, DriveRequest):
-            if not (self.faults and faults.silent(frame.joint, t_s)):
-                out.extend(self._on_control(frame.joint, frame, now_ns))
-        elif isinstance(frame, HostAlive):
-            # Its counter is not checked: a restarted host counts from 0 again, and the heartbeat
-            # only says "alive".
-            for i, m in enumerate(self.modules):
-                if not (self.faults and faults.silent(i, t_s)):
-                    m.last_heartbeat_ns = now_ns
+        for frame in decoded if isinstance(decoded, list) else (decoded,):
+            if isinstance(frame, Setpoints):  # a protocol whose setpoints_into left it to decode
+                self._setpoint_addressed[:] = 0
+                for i, (tau, on) in frame.torque_nm.items():
+                    self._setpoint_nm[i], self._setpoint_enable[i], self._setpoint_addressed[i] = tau, on, 1
+                out.extend(self._answer_setpoints(frame.counter, frame.key, now_ns))
+            elif isinstance(frame, DriveRequest):
+                if not (self.faults and faults.silent(frame.joint, t_s)):
+                    out.extend(self._on_control(frame.joint, frame, now_ns))
+            elif isinstance(frame, HostAlive):
+                # Its counter is not checked: a restarted host counts from 0 again, and the heartbeat
+                # only says "alive".
+                for i, m in enumerate(self.modules):
+                    if not (self.faults and faults.silent(i, t_s)):
+                        m.last_heartbeat_ns = now_ns
+            elif isinstance(frame, Reply):
+                if frame.joint is None or not (self.faults and faults.silent(frame.joint, t_s)):
+                    out.extend(frame.frames)
         self.frames_out += len(out)
         return out
 
@@ -257,7 +261,8 @@ class EmulatedArm:
                 result = RequestResult.REJECTED_STATE
         else:
             result = RequestResult.UNKNOWN_REQUEST
-        return [self.link.answer(i, cmd, result, value, ctl.ticket)]
+        answer = self.link.answer(i, cmd, result, value, ctl.ticket)
+        return [] if answer is None else [answer]
 
     def _fault_persists(self, m: Module) -> bool:
         return self._faults.module_fault(self._by_node[m.node_id], self.t_ns * 1e-9) is not None

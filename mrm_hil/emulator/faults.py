@@ -84,25 +84,30 @@ class FaultLayer:
                 self._capturing[i] = stuck[0]
 
     def answers(self, arrays, joints: list[int], frames: list, t_s: float, babbling: bool) -> list:
-        """The modules' answers (frames[k] of joints[k]) as they leave: held ones of earlier
-        cycles first, then each dropped, corrupted, held back or duplicated as the faults say."""
+        """The modules' answers (the frames of joints[k], in order: one each, or as many each as a
+        protocol answers with, e.g. a CANopen drive's two TPDOs) as they leave: held ones of
+        earlier cycles first, then each joint's dropped, corrupted (its first frame: the
+        measurement), held back or duplicated as the faults say."""
         for i, idx in self._capturing.items():  # the stuck counts this answer captured
             self._stuck_counts[idx] = int(arrays.link_stuck_count[i])
+        per_joint = len(frames) // len(joints) if joints else 1
         out = []
-        for i, frame in zip(joints, frames):
+        for k, i in enumerate(joints):
+            group = frames[k * per_joint:(k + 1) * per_joint]
             held = self.held.pop(i, None)
-            if held:  # a delayed or reordered frame from an earlier cycle goes out now
+            if held:  # a delayed or reordered answer from an earlier cycle goes out now
                 out.extend(held)
             if babbling or self.take(FaultKind.drop_feedback, i, t_s):
                 continue
             if self.take(FaultKind.corrupt, i, t_s):
-                frame = (frame[0], bytes([frame[1][0] ^ 0x01]) + frame[1][1:])
+                first = group[0]
+                group = [(first[0], bytes([first[1][0] ^ 0x01]) + first[1][1:])] + group[1:]
             if self.take(FaultKind.delay, i, t_s) or self.take(FaultKind.reorder, i, t_s):
-                self.held.setdefault(i, []).append(frame)
+                self.held.setdefault(i, []).extend(group)
                 continue
-            out.append(frame)
+            out.extend(group)
             if self.take(FaultKind.duplicate, i, t_s):
-                out.append(frame)
+                out.extend(group)
         return out
 
     def babble(self, period_ns: int, t_s: float) -> list:

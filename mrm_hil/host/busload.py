@@ -4,18 +4,24 @@ from __future__ import annotations
 
 from mrm_hil.config import Profile, load_profile
 from mrm_hil.protocol.registry import load_protocol
-from mrm_hil.protocol.schedule import busload_of_frames
+from mrm_hil.protocol.schedule import busload_of_frames, highest_rate_hz
 from mrm_hil.errors import ConfigError
 
 WARN_FRACTION = 0.70
 REFUSE_FRACTION = 1.00
 
 
-def busload_of(profile: Profile):
+def busload_of(profile: Profile, rate_hz: float | None = None):
+    """The worst-case load of the profile's cycle at its control rate (or at rate_hz)."""
     protocol = load_protocol(profile.bus.protocol)
     frames = protocol.cycle_frames(profile.n_joints, profile.emulator.force_sensor.present,
                                    [j.node_id for j in profile.joints])
-    return busload_of_frames(frames, profile.control.rate_hz, profile.bus.bitrate_bps)
+    return busload_of_frames(frames, profile.control.rate_hz if rate_hz is None else rate_hz, profile.bus.bitrate_bps)
+
+
+def highest_rates_hz(profile: Profile) -> tuple[float, float]:
+    """The highest control rates whose worst-case load stays at or below 70 % and 100 %."""
+    return tuple(highest_rate_hz(lambda hz: busload_of(profile, hz), limit) for limit in (WARN_FRACTION, REFUSE_FRACTION))
 
 
 def profile_busload(name_or_path: str):
@@ -55,4 +61,6 @@ def render_busload(result) -> str:
         f"= {load.worst_case_busy_s * 1e6:.0f} us per {1e6 / load.rate_hz:.0f} us period: "
         f"worst-case load {load.load_fraction:.1%} (no stuffing {load.nominal_load_fraction:.1%}) {verdict}"
     )
+    warn_hz, refuse_hz = highest_rates_hz(profile)
+    lines.append(f"highest control rate at or below 70 %: {warn_hz:.0f} Hz (at or below 100 %: {refuse_hz:.0f} Hz)")
     return "\n".join(lines)

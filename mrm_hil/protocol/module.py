@@ -44,7 +44,17 @@ class HostAlive:
     counter: int
 
 
-ModuleInput = Setpoints | DriveRequest | HostAlive
+@dataclass(frozen=True, slots=True)
+class Reply:
+    """Frames the protocol answers with by itself, with no rule of the emulated drive involved (a
+    CANopen drive's SDO and NMT answers); joint: whose they are (None: the bus's), for the fault
+    layer's silent drives."""
+
+    joint: int | None
+    frames: tuple[OutFrame, ...]
+
+
+ModuleInput = Setpoints | DriveRequest | HostAlive | Reply
 
 
 class ModuleLink(ABC):
@@ -73,8 +83,9 @@ class ModuleLink(ABC):
         """The ids of the host's torque commands."""
 
     @abstractmethod
-    def decode(self, arbitration_id: int, data: bytes) -> ModuleInput | None:
-        """What a frame asks of the drives; None for a frame not meant for them (another drive's
+    def decode(self, arbitration_id: int, data: bytes) -> ModuleInput | list[ModuleInput] | None:
+        """What a frame asks of the drives (one input, or several in their order: a CANopen RPDO
+        is a state change and a torque); None for a frame not meant for them (another drive's
         answer). ProtocolError for a frame of the protocol that cannot be read (a drive counts it)."""
 
     @abstractmethod
@@ -83,8 +94,9 @@ class ModuleLink(ABC):
         motor counter; link_count: the absolute link encoder; flags: DriveFlag bits)."""
 
     @abstractmethod
-    def answer(self, joint: int, request: int, result: int, value: int, ticket: int) -> OutFrame:
-        """A drive's answer to a DriveRequest (result: a RequestResult)."""
+    def answer(self, joint: int, request: int, result: int, value: int, ticket: int) -> OutFrame | None:
+        """A drive's answer to a DriveRequest (result: a RequestResult); None: the protocol has no
+        answer frame for it (a CiA 402 state change, which the statusword reports)."""
 
     @abstractmethod
     def status(self, joint: int, state: int, fault_code: int, flags: int, uptime_ms: int, counter: int) -> OutFrame:

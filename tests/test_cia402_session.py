@@ -1,0 +1,65 @@
+"""mrm2 behind emulated CiA 402 drives (profiles/mrm2-cia402.toml, drivers/cia402): a lock-step session
+through every phase with nothing but CANopen on the bus, the host measuring the arm through the
+TPDOs, the handshake as mrmcan's for the same seed, and faults ending as the fault table says."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+from _session_logs import assert_measured_as_the_truth, run_logged
+
+from mrm_hil.config import load_profile
+from mrm_hil.fault_specs import parse_fault
+from mrm_hil.tools.metrics import inspect_log
+
+
+def _session(channel, tmp_path, name="mrm2-cia402", controller="pd", duration_s=1.5, faults=(), seed=3):
+    profile = load_profile(name).with_overrides(bus={"channel": channel})
+    return run_logged(profile, tmp_path / f"{name}-{controller}.mcap", controller=controller, duration_s=duration_s,
+                      seed=seed, faults=tuple(parse_fault(f) for f in faults))
+
+
+def test_a_lockstep_session_of_mrm2_runs_through_cia402_drives(channel, tmp_path):
+    session, result, log = _session(channel, tmp_path)
+    assert (result.exit_code, result.state.value) == (0, "stopped"), result.reason
+    states = [e["state"] for e in log.messages("/events") if e["kind"] == "state"]
+    assert states == ["discovering", "homing", "enabling", "running", "stopping", "stopped"]
+    nodes = [j.node_id for j in session.profile.joints]
+    canopen_ids = ({0x000, 0x080, 0x700 + 0x7F, 0x180 + 0x20}
+                   | {base + n for n in nodes for base in (0x180, 0x280, 0x200, 0x580, 0x600, 0x700, 0x080)})
+    frames = list(log.messages("/can"))
+    assert {m["arbitration_id"] for m in frames} <= canopen_ids
+    assert all(m["dlc"] == 0 for m in frames if m["arbitration_id"] == 0x080)  # SYNC, not mrmcan's TORQUE_CMD
+    assert {0x600 + nodes[0], 0x580 + nodes[0], 0x180 + nodes[1], 0x280 + nodes[1], 0x200 + nodes[0]} <= {
+        m["arbitration_id"] for m in frames}
+    # the host measures the emulated arm through the TPDOs
+    assert_measured_as_the_truth(session, log)
+
+
+@pytest.mark.slow
+def test_the_handshake_through_cia402_is_mrmcans_for_the_same_seed(tmp_path):
+    figures = {}
+    for name in ("mrm2", "mrm2-cia402"):
+        _, result, _ = _session(f"test-cia402-handshake-{name}", tmp_path, name, "proposed", 10.0, seed=1)
+        assert result.exit_code == 0, result.reason
+        figures[name] = inspect_log(tmp_path / f"{name}-proposed.mcap")["metrics"]
+    for key in ("force_rms_n", "force_peak_n"):
+        assert figures["mrm2-cia402"][key] == pytest.approx(figures["mrm2"][key], rel=0.10), key
+
+
+@pytest.mark.parametrize("fault,reason", [
+    ("module-fault:at=0.8,joint=1,code=4", r"joint 1 \(shoulder, node 1\): module reports fault 4 \(OVER_CURRENT\)"),
+    ("drop-feedback:at=0.8,joint=2,count=50", r"joint 2 \(elbow, node 2\): no feedback for 4 cycles"),
+    ("stuck-encoder:at=1.0,joint=1", r"joint 1 \(shoulder, node 1\): encoders disagree with the motor torque"),
+])
+def test_faults_through_cia402_end_as_they_do_through_mrmcan(tmp_path, fault, reason):
+    # the fault table's rows that apply to a CANopen drive: the same stop, exit code and reason
+    ends = {}
+    for name in ("mrm2", "mrm2-cia402"):
+        _, result, log = _session(f"test-cia402-fault-{name}-{fault[:12]}", tmp_path, name, duration_s=2.0,
+                                  faults=(fault,), seed=0)
+        assert any(e["kind"] == "fault" for e in log.messages("/events"))
+        ends[name] = (result.exit_code, result.state.value, re.sub(r"[-+]?\d+\.\d+", "#", result.reason))
+    assert ends["mrm2-cia402"][:2] == (4, "faulted") and re.search(reason, ends["mrm2-cia402"][2])
+    assert ends["mrm2-cia402"] == ends["mrm2"]
