@@ -29,7 +29,8 @@ class BusError(MrmHilError):
 
 
 class ModuleMissingError(BusError):
-    """A joint module the profile names never answered on the bus."""
+    """A joint module the profile names never answered on the bus, or what answers at its node
+    is not it (a wrong device type, a bring-up step it refuses)."""
 
 
 class SafetyStop(MrmHilError):

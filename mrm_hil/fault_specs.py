@@ -28,6 +28,7 @@ class FaultKind(str, Enum):
     never_appear = "never-appear"
     module_fault = "module-fault"
     babble = "babble"
+    drop_status = "drop-status"
 
 
 _KEYS = {"at": float, "joint": int, "count": int, "duration": float, "rate": float, "code": int, "size": float}

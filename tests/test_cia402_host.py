@@ -5,6 +5,8 @@ EMCY and its reset, disabling; a bring-up that fails, and another host's frames.
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from mrm_hil.config import load_profile
@@ -12,9 +14,9 @@ from mrm_hil.drivers.cia402 import EmulatedDrive
 from mrm_hil.drivers.cia402 import statemachine as sm
 from mrm_hil.drivers.cia402.host import Cia402HostLink
 from mrm_hil.drivers.cia406 import EmulatedEncoder
-from mrm_hil.errors import ProtocolError
+from mrm_hil.errors import ModuleMissingError
 from mrm_hil.io.transport import RawFrame
-from mrm_hil.protocol.host import Answered, Foreign, ModuleStatus, Rejected, Sample
+from mrm_hil.protocol.host import Answered, DriveLost, Foreign, ModuleStatus, Rejected, Sample
 from mrm_hil.protocol.types import DriveFault, DriveFlag, DriveState, Request, RequestResult
 
 MS = 1_000_000
@@ -116,7 +118,7 @@ def test_a_node_that_is_no_cia402_drive_ends_the_bringup_with_a_protocol_error()
     profile = load_profile("mrm2")
     c = Cycle(devices=[EmulatedDrive(profile.joints[0].node_id), EmulatedEncoder(profile.joints[1].node_id)])
     c.link.request(0, Request.PING), c.link.request(1, Request.PING)
-    with pytest.raises(ProtocolError, match=r"cia402 bring-up of joint 2 \(.*\): node \d+: device type \(0x1000:00\): "
+    with pytest.raises(ModuleMissingError, match=r"cia402 bring-up of joint 2 \(.*\): node \d+: device type \(0x1000:00\): "
                                             r"device type 0x00010196 is not a CiA 402 drive"):
         for _ in range(50):
             c.step()
@@ -128,11 +130,45 @@ def test_another_hosts_frames_are_foreign():
     assert len([e for e in events if isinstance(e, Foreign)]) == 2  # a second SYNC producer, another host's RPDO
 
 
-def test_a_sample_that_came_before_the_command_or_twice_is_rejected():
+def test_a_sample_from_before_the_command_is_rejected_and_of_two_the_later_is_taken():
+    # a TPDO has no counter: of two of one drive after the command, the earlier came late
     c = Cycle()
     c.answered(Request.PING)
     node = c.profile.joints[0].node_id
     tpdo = (0x180 + node, bytes(8))
-    events = c.link.absorb([RawFrame(c.command_ns - 1, *tpdo, True), RawFrame(c.command_ns, *tpdo, True),
-                            RawFrame(c.command_ns, *tpdo, True)], c.command_ns)
-    assert [type(e) for e in events if getattr(e, "joint", None) == 0] == [Rejected, Sample, Rejected]
+    late, fresh = (0x180 + node, bytes(8)), (0x180 + node, (5).to_bytes(4, "little") + bytes(4))
+    events = c.link.absorb([RawFrame(c.command_ns - 1, *tpdo, True), RawFrame(c.command_ns, *late, True),
+                            RawFrame(c.command_ns, *fresh, True)], c.command_ns)
+    ours = [e for e in events if getattr(e, "joint", None) == 0]
+    assert [type(e) for e in ours] == [Rejected, Rejected, Sample] and ours[-1].motor_count == 5
+
+
+def test_a_drive_whose_heartbeat_stops_is_lost_after_the_profiles_timeout():
+    c = Cycle()
+    c.answered(Request.PING)
+    silent = 0x700 + c.profile.joints[1].node_id
+    timeout_ms = c.profile.joints[1].heartbeat_timeout_s * 1000
+    for _ in range(150):  # its heartbeats (every 100 ms) confirm it operational
+        assert not [e for e in c.step() if isinstance(e, DriveLost)]
+    lost, t0 = [], c.t
+    for _ in range(int(timeout_ms) + 150):
+        c.inbox = [f for f in c.inbox if f[0] != silent]
+        lost += [(c.t, e) for e in c.step() if isinstance(e, DriveLost)]
+    assert [e.joint for _, e in lost] == [1], lost  # the one whose heartbeat stopped, once; never the other
+    t_lost, event = lost[0]
+    # its last heartbeat came at most a period (100 ms) before t0, and is more than the limit old
+    assert (timeout_ms - 100) * MS < t_lost - t0 <= (timeout_ms + 2) * MS
+    assert re.fullmatch(r"no heartbeat for \d+ ms \(limit 300 ms\)", event.text), event.text
+
+
+def test_a_drive_that_leaves_nmt_operational_is_lost_at_its_next_heartbeat():
+    c = Cycle()
+    c.answered(Request.PING)
+    for _ in range(150):
+        assert not [e for e in c.step() if isinstance(e, DriveLost)]
+    node = c.profile.joints[0].node_id
+    c.devices[0].handle(0x000, bytes((0x02, node)), c.t)  # NMT stop (its own error behaviour, 0x1029)
+    events = c.until(lambda ev: any(isinstance(e, DriveLost) for e in ev), "lost", cycles=120)
+    lost = [e for e in events if isinstance(e, DriveLost)]
+    assert [(e.joint, e.text) for e in lost] == [(0, "NMT state stopped (heartbeat), not operational")]
+    assert not _samples(c.step() + c.step(), 0)  # a stopped drive sends no PDO

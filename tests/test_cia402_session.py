@@ -6,11 +6,16 @@ from __future__ import annotations
 
 import re
 
+import numpy as np
 import pytest
+from canopen.sdo import SdoAbortedError
 from _session_logs import assert_measured_as_the_truth, run_logged
 
 from mrm_hil.config import load_profile
 from mrm_hil.fault_specs import parse_fault
+from mrm_hil.host.session import Session, SessionOptions
+from mrm_hil.log import topics
+from mrm_hil.log.reader import open_log
 from mrm_hil.tools.metrics import inspect_log
 
 
@@ -63,3 +68,74 @@ def test_faults_through_cia402_end_as_they_do_through_mrmcan(tmp_path, fault, re
         ends[name] = (result.exit_code, result.state.value, re.sub(r"[-+]?\d+\.\d+", "#", result.reason))
     assert ends["mrm2-cia402"][:2] == (4, "faulted") and re.search(reason, ends["mrm2-cia402"][2])
     assert ends["mrm2-cia402"] == ends["mrm2"]
+
+
+def test_a_drive_that_leaves_nmt_operational_mid_run_stops_the_session_braked(channel, tmp_path):
+    # its own error behaviour (0x1029) takes the elbow's drive to NMT stopped: no PDO any more, so
+    # the host loses its feedback (the loss limit, 3, as any silent module) and its heartbeat then
+    # says stopped; the module, without commands, brakes itself after its command timeout
+    profile = load_profile("mrm2-cia402").with_overrides(bus={"channel": channel})
+    k_fault = 800
+    session = None
+
+    def hook(k, out):
+        if k == k_fault:
+            drive = session.emulator.node.arm.link.drives[1]
+            drive.handle(0x000, bytes((0x02, drive.node_id)), 0)
+        return out
+
+    session = Session(profile, SessionOptions(controller="pd", duration_s=1.5, lockstep=True, seed=3,
+                                              log_path=tmp_path / "nmt.mcap"), core_hook=hook)
+    result = session.run()
+    assert (result.exit_code, result.state.value) == (4, "faulted"), result.reason
+    assert result.reason.startswith("joint 2 (elbow, node 2): no feedback for 4 cycles"), result.reason
+    log = open_log(tmp_path / "nmt.mcap")
+    cyc = log.columns(topics.TOPIC_CYCLE)
+    k, states = np.asarray(cyc["period_index"]), np.asarray(cyc["state"])
+    assert 0 <= k[np.nonzero(states == "stopping")[0][0]] - k_fault <= 4
+    truth = log.columns(topics.TOPIC_TRUTH)
+    assert np.all(np.asarray(truth["brake_engaged"])[-1]) and np.all(np.asarray(truth["tau_m_nm"])[-1] == 0.0)
+
+
+class _WrongDeviceType:
+    """The elbow's node answers as a CiA 406 encoder would (device type 0x00010196)."""
+
+    def adapt(self, drive):
+        drive.node.set_data(0x1000, 0, (0x00010196).to_bytes(4, "little"))
+
+    reason = r"device type \(0x1000:00\): device type 0x00010196 is not a CiA 402 drive"
+
+
+class _NoTorqueMode:
+    """The elbow's drive refuses cyclic synchronous torque (an SDO abort: value range exceeded)."""
+
+    def adapt(self, drive):
+        written = drive._on_write
+
+        def on_write(index, subindex, value):
+            if index == 0x6060:
+                raise SdoAbortedError(0x06090030)
+            written(index, subindex, value)
+
+        drive._on_write = on_write
+
+    reason = r"mode of operation: cyclic synchronous torque \(0x6060:00\).*0x06090030"
+
+
+@pytest.mark.parametrize("node", [_WrongDeviceType(), _NoTorqueMode()], ids=["wrong-device-type", "sdo-abort"])
+def test_a_drive_that_fails_its_bringup_refuses_the_session_before_it_enables(channel, tmp_path, monkeypatch, node):
+    # the bring-up stops at the step, the session never enables, exit 3 (as a module missing)
+    from mrm_hil.drivers.cia402 import module
+
+    class Adapted(module.EmulatedDrive):
+        def __init__(self, node_id, *args, **kwargs):
+            super().__init__(node_id, *args, **kwargs)
+            if node_id == 2:
+                node.adapt(self)
+
+    monkeypatch.setattr(module, "EmulatedDrive", Adapted)
+    _, result, log = _session(channel, tmp_path)
+    assert result.exit_code == 3, result.reason
+    assert re.search(r"cia402 bring-up of joint 2 \(elbow, node 2\): node 2: " + node.reason, result.reason), result.reason
+    assert "running" not in {c["state"] for c in log.messages("/cycle")}
+    assert [e["state"] for e in log.messages("/events") if e["kind"] == "state"][-1] == "faulted"

@@ -4,13 +4,13 @@ code, the reason text, and that the log holds every cycle up to the end."""
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pytest
 from _bus_doubles import FailingTransport
 
+from mrm_hil.config import load_profile
 from mrm_hil.io.clock import SteppedClock
 from mrm_hil.control.factory import JointPdController
 from mrm_hil.fault_specs import parse_fault
@@ -22,16 +22,17 @@ AT_S = 0.4  # faults start here (session time), inside the running phase
 AT_K = int(AT_S * 1000)
 
 
-def moving_pd(profile, joint=0):
-    """A PD that swings one joint (0.1 rad at 1 Hz, ~0.6 rad/s): its encoder, frozen, shows at once."""
+def moving_pd(profile, joint=0, speed_rad_s=0.4):
+    """A PD that turns one joint at a constant speed from the running phase on: its encoder,
+    frozen, shows at once, and as fast whatever time the bring-up took (a swing's speed at the
+    fault would depend on when running began: a CANopen bring-up takes ~35 cycles longer)."""
     q0 = tuple(profile.arm.start_pose_rad)
+    direction = [0.0] * len(q0)
+    direction[joint] = 1.0
 
     def trajectory(t):
-        w = 2 * math.pi
-        swing = [0.0] * len(q0)
-        swing[joint] = 1.0
-        return (tuple(q + a * 0.1 * math.sin(w * t) for q, a in zip(q0, swing)),
-                tuple(a * 0.1 * w * math.cos(w * t) for a in swing))
+        return (tuple(q + a * speed_rad_s * t for q, a in zip(q0, direction)),
+                tuple(a * speed_rad_s for a in direction))
 
     return JointPdController(profile, 400.0, 10.0, trajectory=trajectory)
 
@@ -51,6 +52,7 @@ class Case:
     moving: bool = False
     clock: object = None
     check: object = None
+    by_protocol: dict = field(default_factory=dict)  # protocol -> the fields of its outcome that differ
 
 
 def _replaced(out, **fields):
@@ -118,18 +120,29 @@ CASES = [
     Case("torque-command-lost", (parse_fault(f"drop-command:at={AT_S},joint=2,count=40"),), 4,
          "joint 2 (elbow, node 2): module reports fault 1 (COMMAND_TIMEOUT)", 20 + 3,
          profile={"safety": {"feedback_loss_limit": 100}}),
+    # a CiA 402 TPDO carries no counter: a late one is taken as the next cycle's (a sample one
+    # period old), the first cycle without one is a lost feedback, and of two in one cycle the
+    # later is taken, the earlier rejected
     Case("delayed-frames", (parse_fault(f"delay:at={AT_S},joint=1,count=3"),),
-         check=lambda r, log: r.stats["frames_rejected"][0] == 3),
+         check=lambda r, log: r.stats["frames_rejected"][0] == 3,
+         by_protocol={"cia402": dict(check=lambda r, log: (r.stats["feedback_lost"][0], r.stats["frames_rejected"][0]) == (1, 1))}),
     Case("duplicated-frames", (parse_fault(f"duplicate:at={AT_S},joint=2,count=5"),),
          check=lambda r, log: r.stats["frames_rejected"][1] == 5),
     Case("reordered-frames", (parse_fault(f"reorder:at={AT_S},joint=1,count=2"),),
-         check=lambda r, log: r.stats["frames_rejected"][0] == 2),
+         check=lambda r, log: r.stats["frames_rejected"][0] == 2,
+         by_protocol={"cia402": dict(check=lambda r, log: (r.stats["feedback_lost"][0], r.stats["frames_rejected"][0]) == (1, 1))}),
     Case("corrupted-once", (parse_fault(f"corrupt:at={AT_S},joint=1,count=1"),),
          check=lambda r, log: r.stats["crc_errors"][0] == 1),
     Case("corrupted-beyond-limit", (parse_fault(f"corrupt:at={AT_S},joint=1,count=20"),), 4,
          "joint 1 (shoulder, node 1): 6 corrupted frames (limit 5)", 6),
     Case("module-never-appears", (parse_fault("never-appear:joint=2"),), 3, "joint 2 (elbow, node 2): no answer"),
     Case("module-silent", (parse_fault(f"silence:at={AT_S},joint=2"),), 4, "joint 2 (elbow, node 2): no feedback", LIMIT + 1),
+    # mrmcan's state reports repeat what every feedback's flags say; a CANopen host consumes each
+    # drive's heartbeat and loses the drive when none is younger than its heartbeat timeout (0.3 s;
+    # the last came up to one period, 0.1 s, before the fault)
+    Case("status-lost", (parse_fault(f"drop-status:at={AT_S},joint=2"),),
+         by_protocol={"cia402": dict(exit_code=4, reason="joint 2 (elbow, node 2): no heartbeat for",
+                                     detect_max_cycles=300 + 2)}),
     Case("module-fault", (parse_fault(f"module-fault:at={AT_S},joint=2,code=4"),), 4,
          "joint 2 (elbow, node 2): module reports fault 4 (OVER_CURRENT)", 2),
     # the human of the paper's controllers swings mostly the elbow: the shoulder moves at a few
@@ -160,13 +173,36 @@ CASES = [
 CONTROLLERS = ("pd", "proposed", "drc", "dismc")
 
 
-# every row with the PD in the fast loop (-m "not slow"), with the paper's controllers in the full suite
-@pytest.mark.parametrize("controller", [c if c == "pd" else pytest.param(c, marks=pytest.mark.slow) for c in CONTROLLERS])
-@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
-def test_fault_matrix(mrm2, tmp_path, channel, case, controller):
-    """Every row for every controller: the reason names the root cause, whatever the law (an
-    encoder fault is reported as such, not as the phantom force a sensorless estimate makes of it)."""
-    profile = mrm2.with_overrides(bus={"channel": channel}, **{k: v for k, v in case.profile.items() if v is not None})
+#: the profile of each protocol's drives (the mrm2 arm behind them)
+PROFILE_OF_PROTOCOL = {"mrmcan": "mrm2", "cia402": "mrm2-cia402"}
+#: rows that cannot apply to a protocol, and why
+NOT_APPLICABLE = {
+    # a CANopen PDO carries no checksum of its own (the CAN frame's CRC is the controller's):
+    # a corrupted TPDO is a wrong value, which the encoder-jump and consistency rows catch
+    "cia402": {"corrupted-once", "corrupted-beyond-limit"},
+}
+
+
+def _matrix():
+    """Every row with the PD on every protocol in the fast loop (-m "not slow"), with the paper's
+    controllers on the reference protocol in the full suite."""
+    for case in CASES:
+        for protocol in PROFILE_OF_PROTOCOL:
+            if case.name in NOT_APPLICABLE.get(protocol, ()):
+                continue
+            row = replace(case, **case.by_protocol.get(protocol, {}))
+            for controller in CONTROLLERS if protocol == "mrmcan" else ("pd",):
+                marks = () if controller == "pd" else (pytest.mark.slow,)
+                yield pytest.param(row, controller, protocol, marks=marks, id=f"{case.name}-{controller}-{protocol}")
+
+
+@pytest.mark.parametrize("case,controller,protocol", list(_matrix()))
+def test_fault_matrix(tmp_path, channel, case, controller, protocol):
+    """Every row for every controller and protocol: the reason names the root cause, whatever the
+    law (an encoder fault is reported as such, not as the phantom force a sensorless estimate
+    makes of it) and whatever carries the frames."""
+    base = load_profile(PROFILE_OF_PROTOCOL[protocol])
+    profile = base.with_overrides(bus={"channel": channel}, **{k: v for k, v in case.profile.items() if v is not None})
     if "joints" in case.profile:  # speed-limit row: a low speed limit on every joint
         profile = profile.with_overrides(joints=[{**j.model_dump(mode="json"), "speed_limit_rad_s": 0.3} for j in profile.joints])
     log_path = tmp_path / "fault.mcap"

@@ -6,7 +6,8 @@ with TPDO1 (position, load-side position: a Sample) and TPDO2 (statusword, torqu
 host's heartbeat goes out every 100 ms. The session's requests become:
 
 - PING: the drive's bring-up (bringup.py, by NMT and SDO); answered when it is done (a failed one,
-  a wrong device type or an SDO abort, is a ProtocolError naming the node, the step and the object);
+  a wrong device type or an SDO abort, is a ModuleMissingError naming the node, the step and the
+  object: the session never enables, exit 3);
 - ENABLE / DISABLE: the controlword walks the drive's state machine to operation enabled / to
   switch on disabled; answered when the statusword reports it;
 - FAULT_RESET: a rising edge of controlword bit 7; answered when the drive leaves fault;
@@ -22,10 +23,11 @@ EMCY with an error code is a ModuleStatus in FAULT with that code.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 
-from mrm_hil.errors import ProtocolError
-from mrm_hil.protocol.host import (Answered, BusErrorFrame, Event, Force, Foreign, HostLink, ModuleStatus, OutFrame,
-                                   Rejected, Sample)
+from mrm_hil.errors import ModuleMissingError, ProtocolError
+from mrm_hil.protocol.host import (Answered, BusErrorFrame, DriveLost, Event, Force, Foreign, HostLink, ModuleStatus,
+                                   OutFrame, Rejected, Sample)
 from mrm_hil.protocol.types import DriveFlag, DriveState, Request, RequestResult
 
 from . import sdo
@@ -37,6 +39,8 @@ from .emcy import fault_name, fault_of
 PROTOCOL_VERSION = 1  # what a PING's answer carries
 HEARTBEAT_PERIOD_NS = 100_000_000
 SYNC_ID = 0x080
+NMT_OPERATIONAL = 0x05
+NMT_STATE_NAMES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational", 0x7F: "pre-operational"}
 _S = sm.State402
 
 
@@ -74,6 +78,14 @@ class Cia402HostLink(HostLink):
         self._pending: list[OutFrame] = []
         self._ready: list[Answered] = []  # answers with no frame to wait for (SET_HOME), given with the next absorb
         self._next_heartbeat_ns = 0
+        # the host consumes each drive's heartbeat once its bring-up is done: a drive must confirm
+        # operational, then report it at most heartbeat_timeout_s apart (the profile's figure, the
+        # one its drive applies to the host's heartbeat)
+        self._heartbeat_timeout_ns = [round(j.heartbeat_timeout_s * 1e9) for j in joints]
+        self._watching = [False] * n
+        self._operational = [False] * n  # a heartbeat since the bring-up said operational
+        self._last_heartbeat_ns: list[int | None] = [None] * n
+        self._lost = [False] * n
 
     @property
     def receive_ids(self) -> list[int]:
@@ -117,7 +129,10 @@ class Cia402HostLink(HostLink):
         self._ticket = ticket = (self._ticket + 1) % 256
         node = self._nodes[joint]
         if request == Request.PING:
-            self._bringups[joint] = (Bringup(node, cst_steps(node, self.config)), ticket)
+            # the drive consumes the host's heartbeat with the profile's timeout of the joint
+            timeout_ms = round(self.profile.joints[joint].heartbeat_timeout_s * 1000)
+            config = replace(self.config, host_heartbeat_timeout_ms=timeout_ms)
+            self._bringups[joint] = (Bringup(node, cst_steps(node, config)), ticket)
         elif request in (Request.ENABLE, Request.DISABLE):
             self._want_enabled[joint] = request == Request.ENABLE
             self._waiting[joint] = (int(request), ticket)
@@ -144,6 +159,7 @@ class Cia402HostLink(HostLink):
             if bringup.done:  # its last steps (NMT) are sent now: the drive is operational
                 del self._bringups[i]
                 self._rated_mnm[i] = bringup.values["rated_torque_mnm"]
+                self._watching[i], self._operational[i], self._last_heartbeat_ns[i] = True, False, None
                 self._ready.append(Answered(i, ticket, int(Request.PING), RequestResult.OK, PROTOCOL_VERSION))
         return pending
 
@@ -171,8 +187,8 @@ class Cia402HostLink(HostLink):
         flags = DriveFlag.HOMED if self._homed[joint] else DriveFlag(0)
         if state is _S.OPERATION_ENABLED:
             flags |= DriveFlag.ENABLED
-        if state in (_S.FAULT, _S.FAULT_REACTION_ACTIVE):
-            flags |= DriveFlag.FAULT
+        if state in (_S.FAULT, _S.FAULT_REACTION_ACTIVE) or self._error_code[joint]:
+            flags |= DriveFlag.FAULT  # (an EMCY with an error code: until its "error reset" EMCY)
         if word is None or word & SW_BRAKE_SET:
             flags |= DriveFlag.BRAKE_ENGAGED
         return int(flags)
@@ -190,7 +206,11 @@ class Cia402HostLink(HostLink):
         # a drive's statusword (TPDO2) and EMCY before its samples (TPDO1): a sample's flags are
         # the drive's state when it was taken, which comes on the same SYNC
         frames = sorted(frames, key=lambda raw: raw.arbitration_id & 0x780 not in (0x280, EMCY_BASE))
-        for raw in frames:
+        # a PDO carries no counter: of two TPDO1 of a drive after this command, the later is the
+        # fresh one (one sender's frames keep their order on CAN; the earlier came late)
+        fresh = {raw.arbitration_id & 0x7F: k for k, raw in enumerate(frames)
+                 if raw.arbitration_id & 0x780 == 0x180 and not raw.is_error_frame and raw.timestamp_ns >= command_ns}
+        for k, raw in enumerate(frames):
             if raw.is_error_frame:
                 events.append(BusErrorFrame(raw))
                 continue
@@ -209,7 +229,7 @@ class Cia402HostLink(HostLink):
             elif base == 0x580:
                 self._sdo_answer(i, can_id, data, events)
             elif base == 0x180 and len(data) == 8:
-                if raw.timestamp_ns < command_ns or got[i]:
+                if raw.timestamp_ns < command_ns or got[i] or fresh.get(node) != k:
                     events.append(Rejected(i))
                     continue
                 got[i] = True
@@ -225,11 +245,40 @@ class Cia402HostLink(HostLink):
                 self._answer_by_state(i, events)
                 if changed:
                     events.append(ModuleStatus(i, self.drive_state(i), self.flags(i), self._error_code[i]))
+            elif base == 0x700 and len(data) == 1:
+                self._heartbeat(i, data[0] & 0x7F, raw.timestamp_ns, events)
             elif base == EMCY_BASE and len(data) == 8:
                 self._error_code[i] = code = fault_of(int.from_bytes(data[:2], "little"))
                 if code:
                     events.append(ModuleStatus(i, DriveState.FAULT, self.flags(i) | DriveFlag.FAULT, code))
+        self._heartbeats_due(command_ns, events)
         return events
+
+    def _heartbeat(self, i: int, state: int, arrival_ns: int, events: list) -> None:
+        if not self._watching[i]:
+            return
+        if state == NMT_OPERATIONAL:
+            self._operational[i] = True
+        if not self._operational[i]:
+            return  # one sent before the drive heard NMT start can still come; it does not count
+        self._last_heartbeat_ns[i] = arrival_ns
+        if state != NMT_OPERATIONAL and not self._lost[i]:
+            self._lost[i] = True
+            name = NMT_STATE_NAMES.get(state, f"0x{state:02X}")
+            events.append(DriveLost(i, f"NMT state {name} (heartbeat), not operational"))
+
+    def _heartbeats_due(self, now_ns: int, events: list) -> None:
+        for i in range(self.n):
+            if not self._watching[i] or self._lost[i]:
+                continue
+            last = self._last_heartbeat_ns[i]
+            if last is None:
+                self._last_heartbeat_ns[i] = now_ns  # watched from the first cycle after its bring-up
+            elif now_ns - last > self._heartbeat_timeout_ns[i]:
+                self._lost[i] = True
+                what = "operational " if not self._operational[i] else ""
+                events.append(DriveLost(i, f"no {what}heartbeat for {(now_ns - last) * 1e-6:.0f} ms (limit "
+                                           f"{self._heartbeat_timeout_ns[i] * 1e-6:.0f} ms)"))
 
     def _sdo_answer(self, i: int, can_id: int, data: bytes, events: list) -> None:
         if i in self._bringups:
@@ -237,7 +286,9 @@ class Cia402HostLink(HostLink):
             bringup.absorb(can_id, data)
             if bringup.failure is not None:
                 del self._bringups[i]
-                raise ProtocolError(f"cia402 bring-up of {self._names[i]}: {bringup.failure}")
+                # the node is not the drive the profile names, or refuses to become it: the
+                # session never enables (exit 3, as a module that never answered)
+                raise ModuleMissingError(f"cia402 bring-up of {self._names[i]}: {bringup.failure}")
             return
         if i in self._sdo:
             response = sdo.parse_response(data)

@@ -32,6 +32,7 @@ from .drive import SET_BRAKE, SW_BRAKE_SET, EmulatedDrive
 from .schedule import HOST_NODE
 
 SYNC_ID = 0x080
+OPERATIONAL = 0x05  # NMT
 _S = sm.State402
 _SYNTHETIC = -1  # the ticket of a request the link makes (no frame answers it)
 
@@ -91,6 +92,10 @@ class Cia402ModuleLink(ModuleLink):
                 return DriveRequest(i, int(Request.BRAKE_ENGAGE if brake else Request.BRAKE_RELEASE), 0, _SYNTHETIC)
             return Reply(i, frames)
         if base == 0x200 and len(data) == 4:
+            if drive.nmt_state != OPERATIONAL:
+                # PDOs only in NMT operational: the drive neither takes the torque nor answers
+                # the SYNC (an enabled module then stops for want of commands)
+                return None
             drive.handle(arbitration_id, data, 0)  # pending: the drive applies it at the SYNC that follows
             controlword = int.from_bytes(data[:2], "little")
             per_mille = int.from_bytes(data[2:4], "little", signed=True)

@@ -273,7 +273,7 @@ class EmulatedArm:
         silent = self._silent_mask
         if self._faults.faults:
             for i in range(self.n):
-                silent[i] = self._faults.silent(i, t_s)
+                silent[i] = self._faults.reports_lost(i, t_s)
         count = cycle.status_due(now_ns, STATUS_PERIOD_NS, self.link.status_counter_modulus, self._ma.ints, self._aux,
                                  silent, self._rows)
         out = self.link.status_rows(self._rows, count) if count else []

@@ -4,7 +4,8 @@ The modules' rules run as always (emulator/cycle.py, compiled); the layer only s
 time, which modules hear nothing and answer nothing (silence, never-appear), which of them miss a
 command (drop-command), what their encoders read (encoder-jump adds to the link angle,
 stuck-encoder freezes the link count at its value when the fault began: rows of the modules'
-arrays the compiled cycle reads), which modules fail (module-fault), and what happens to their
+arrays the compiled cycle reads), which modules fail (module-fault), whose state reports are lost (drop-status: mrmcan's STATUS, a
+CANopen drive's heartbeat and EMCY), and what happens to their
 answers on the way out (drop, corrupt, delay, reorder, duplicate, a babbling node's flood that
 leaves no answer through). A counted fault takes that many frames, in the order the modules answer.
 The grammar of a fault: mrm_hil/fault_specs.py.
@@ -48,6 +49,10 @@ class FaultLayer:
     def silent(self, joint: int, t_s: float) -> bool:
         return any(True for _ in self.active(FaultKind.never_appear, joint, t_s)) or any(
             True for _ in self.active(FaultKind.silence, joint, t_s))
+
+    def reports_lost(self, joint: int, t_s: float) -> bool:
+        """The module's periodic state reports do not go out (silent, or drop-status)."""
+        return self.silent(joint, t_s) or any(True for _ in self.active(FaultKind.drop_status, joint, t_s))
 
     def babbling(self, t_s: float) -> bool:
         """A node floods the bus: no other frame gets through."""

@@ -228,6 +228,9 @@ class Measurement:
                 self.acks[(ev.joint, ev.ticket)] = ev
             elif kind is events.BusErrorFrame:
                 worst = worse(worst, self._error_frame(ev.frame))
+            elif kind is events.DriveLost:
+                if self.s.phases.module_must_be_healthy():  # in the stop, the drive's own consumer brakes it
+                    worst = worse(worst, supervisor.drive_lost(ev.joint, ev.text))
             elif kind is events.ModuleStatus:
                 i = ev.joint
                 self.fault_codes[i] = ev.fault_code

@@ -231,6 +231,10 @@ class Supervisor:
     def module_fault(self, i: int, fault_code: int, fault_name: str) -> Decision:
         return Decision(Verdict.stop, f"{self.names[i]}: module reports fault {fault_code} ({fault_name})", ("module", i))
 
+    def drive_lost(self, i: int, text: str) -> Decision:
+        """The protocol lost drive i (its heartbeat stopped, it left NMT operational)."""
+        return Decision(Verdict.stop, f"{self.names[i]}: {text}", ("module", i))
+
     def module_state(self, i: int, flags: int, required: int, mask: int, what: str) -> Decision:
         """The status flags of joint i must read `required` in the bits of `mask` (e.g. enabled,
         homed and not braked while running): anything else is a module that left its state

@@ -100,7 +100,17 @@ class BusErrorFrame:
     frame: object  # io.transport.RawFrame, its .error the decoded error
 
 
-Event = Sample | Rejected | Corrupt | Foreign | Force | Answered | ModuleStatus | BusErrorFrame
+@dataclass(frozen=True, slots=True)
+class DriveLost:
+    """A drive the protocol has lost after its bring-up: its own liveness signal stopped (a
+    CANopen heartbeat), or it left the communication state the cycle needs (NMT stopped). text
+    says which, for the stop's reason."""
+
+    joint: int
+    text: str
+
+
+Event = Sample | Rejected | Corrupt | Foreign | Force | Answered | ModuleStatus | BusErrorFrame | DriveLost
 
 
 class HostLink(ABC):
