@@ -72,6 +72,20 @@ def test_heartbeat_counter_wraps_and_a_restarted_host_is_a_new_session():
     assert [k for k, _ in ev] == ["end"] and tr.session is None
 
 
+def test_a_heartbeat_without_a_counter_aligns_to_the_first_frame_and_keeps_one_session():
+    # a CANopen host's heartbeat carries its NMT state (always 0x05), no counter: host time 0 is
+    # its session's first frame, and the constant "counter" is never read as a restarted host
+    tr = HostTracker(MS)
+    origin = 5_000 * MS
+    assert [k for k, _ in tr.frame(origin + 30_000)] == ["start"]
+    assert [k for k, _ in tr.heartbeat(None, origin + 90_000)] == ["aligned"] and tr.session.offset_ns == origin + 30_000
+    for c in range(1, 400):  # 40 s of heartbeats, some late
+        ev = tr.heartbeat(None, origin + c * 100 * MS + (c % 7) * MS)
+        assert not ev and tr.sessions == 1
+    assert tr.session.host_time(origin + 30_000 + 7 * MS) == 7 * MS
+    assert [k for k, _ in tr.poll(origin + 400 * 100 * MS + 2_000 * MS)] == ["end"]  # silence ends it
+
+
 def test_truth_file_names_and_fault_origin(tmp_path):
     p = tmp_path / "truth.mcap"
     assert truth_path_for(p, 1) == p and truth_path_for(p, 3).name == "truth.3.mcap"
@@ -189,24 +203,49 @@ def _status_uptime_ms(frame) -> int | None:
     return codec.decode(frame.arbitration_id, frame.data).uptime_ms
 
 
+class _Heartbeats:
+    """Counts a CANopen node's heartbeats (every 100 ms while the emulator runs)."""
+
+    def __init__(self, node: int):
+        self.node, self.seen = node, 0
+
+    def __call__(self, frame) -> int:
+        if frame is not None and not frame.is_error_frame and frame.arbitration_id == 0x700 + self.node:
+            self.seen += 1
+        return self.seen * 100
+
+
+def _vm_profile(protocol: str, tmp_path) -> str:
+    """mrm2-vm (limits sized to this VM's stalls) behind the protocol's drives."""
+    if protocol == "mrmcan":
+        return "mrm2-vm"
+    path = tmp_path / f"mrm2-{protocol}-vm.toml"
+    path.write_text(f'extends = "mrm2-vm"\nname = "mrm2-{protocol}-vm"\n\n[bus]\nprotocol = "{protocol}"\n')
+    return str(path)
+
+
 @pytest.mark.slow
-def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path, udp_port):
+@pytest.mark.parametrize("protocol", ["mrmcan", "cia402"])
+def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path, udp_port, protocol):
     bus = f"udp_multicast:{GROUP}:{udp_port}"
     truth, log = tmp_path / "truth.mcap", tmp_path / "session.mcap"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    emu = subprocess.Popen(_cli("emulate", "mrm2-vm", "--bus", bus, "--truth", str(truth), "--duration", "600", "--json"),
+    profile = _vm_profile(protocol, tmp_path)
+    emu = subprocess.Popen(_cli("emulate", profile, "--bus", bus, "--truth", str(truth), "--duration", "600", "--json"),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     said = LineReader(emu.stderr)
     run = None
     try:
         said.wait_for("ready:")
         # the emulator runs a while before a host comes, as a user's would (its human waits): until
-        # its modules' STATUS frames report 1.5 s of uptime
+        # its modules' state reports say 1.5 s of uptime (mrmcan's STATUS carries it; a CANopen
+        # drive's heartbeat comes every 100 ms: 15 of them)
+        uptime_ms = _status_uptime_ms if protocol == "mrmcan" else _Heartbeats(1)
         with Transport("udp_multicast", f"{GROUP}:{udp_port}", 1_000_000, time.monotonic_ns) as watcher:
-            wait_until(lambda: (_status_uptime_ms(watcher.receive(0.2)) or 0) >= 1500, "the emulator's STATUS at 1.5 s",
+            wait_until(lambda: (uptime_ms(watcher.receive(0.2)) or 0) >= 1500, "the emulator's modules at 1.5 s",
                        alive=lambda: emu.poll() is None)
         run = subprocess.run(
-            _cli("run", "mrm2-vm", "--bus", bus, "--controller", "pd", "--duration", "2", "--log", str(log), "--json",
+            _cli("run", profile, "--bus", bus, "--controller", "pd", "--duration", "2", "--log", str(log), "--json",
                  "--no-live"),
             capture_output=True, text=True, timeout=EVENT_TIMEOUT_S, env=env,
         )

@@ -63,6 +63,10 @@ class CanopenDevice:
         self._sync_count = 0
         self._pending_rpdo: dict[int, bytes] = {}
         self._next_heartbeat_ns: int | None = None
+        # the PDOs' communication and mapping parameters and the SYNC's COB-ID, read from the
+        # dictionary once and again after a write to them (0x1005, 0x1400-0x1BFF) or a reset: reading them from canopen's dictionary
+        # on every frame cost ~150 us a SYNC per drive, most of a 1 kHz cycle for two
+        self._pdo_cache: dict[int, list] | None = None
 
     # ------------------------------------------------------------------ the caller's side
     def power_on(self, now_ns: int) -> list[OutFrame]:
@@ -74,18 +78,23 @@ class CanopenDevice:
         """Everything one received frame makes the device send."""
         if can_id == 0x000:
             self._nmt(bytes(data))
-        elif can_id == self.value(0x1005) & 0x7FF:
+        elif can_id == self._sync_id():
             self._sync()
         elif can_id == 0x600 + self.node_id:
             self.node.sdo.on_request(can_id, data, now_ns * 1e-9)
         elif self.nmt_state == NMT_OPERATIONAL:
-            for k in self._pdo_numbers(0x1400):
-                if self._cob_id(0x1400 + k) == can_id:
-                    if self.value(0x1400 + k, 2) <= 240:
+            for k, cob_id, transmission, _ in self._pdos(0x1400):
+                if cob_id == can_id:
+                    if transmission <= 240:
                         self._pending_rpdo[k] = bytes(data)  # applied at the next SYNC
                     else:
                         self._apply_rpdo(k, bytes(data))
         return self._outbox.take()
+
+    def apply_sync(self) -> None:
+        """A SYNC for a caller that sends the TPDOs itself, from its own state (the emulator's
+        modules): the pending RPDOs act, the SYNC is counted, no TPDO is packed."""
+        self._sync(pack=False)
 
     def periodic(self, now_ns: int) -> list[OutFrame]:
         """The heartbeat when it is due (0x1017 ms; 0: none)."""
@@ -135,30 +144,42 @@ class CanopenDevice:
         elif command in (0x81, 0x82):
             if command == 0x81:  # reset node: the application's parameters and state too
                 self.node.data_store.clear()
+                self._pdo_cache = None
                 self._reset_application()
             self._outbox.frames.extend(self._boot())
 
-    def _sync(self) -> None:
+    def _sync(self, pack: bool = True) -> None:
         if self.nmt_state != NMT_OPERATIONAL:
             return
         for k, data in sorted(self._pending_rpdo.items()):
             self._apply_rpdo(k, data)
         self._pending_rpdo.clear()
         self._sync_count += 1
-        for k in self._pdo_numbers(0x1800):
-            kind = self.value(0x1800 + k, 2)
+        if not pack:
+            return
+        for _, cob_id, kind, mapping in self._pdos(0x1800):
             if 1 <= kind <= 240 and self._sync_count % kind == 0:
-                self._outbox.send_message(self._cob_id(0x1800 + k), self._pack(0x1A00 + k))
+                self._outbox.send_message(cob_id, b"".join(self.node.get_data(index, sub) for index, sub, _ in mapping))
 
     def _apply_rpdo(self, k: int, data: bytes) -> None:
         offset = 0
-        for index, sub, bits in self._mapping(0x1600 + k):
+        mapping = next(m for number, _, _, m in self._pdos(0x1400) if number == k)
+        for index, sub, bits in mapping:
             size = bits // 8
             self.node.set_data(index, sub, data[offset:offset + size])
             offset += size
 
-    def _pack(self, mapping_index: int) -> bytes:
-        return b"".join(self.node.get_data(index, sub) for index, sub, _ in self._mapping(mapping_index))
+    def _sync_id(self) -> int:
+        return self._pdos(0x1005)  # type: ignore[return-value]
+
+    def _pdos(self, base: int) -> list[tuple[int, int, int, list[tuple[int, int, int]]]]:
+        """(number, COB-ID, transmission type, mapping) of each valid PDO of a kind (0x1400:
+        RPDOs, 0x1800: TPDOs)."""
+        if self._pdo_cache is None:
+            self._pdo_cache = {kind: [(k, self._cob_id(kind + k), self.value(kind + k, 2), self._mapping(kind + 0x200 + k))
+                                      for k in self._pdo_numbers(kind)] for kind in (0x1400, 0x1800)}
+            self._pdo_cache[0x1005] = self.value(0x1005) & 0x7FF  # the SYNC's COB-ID
+        return self._pdo_cache[base]
 
     def _mapping(self, mapping_index: int) -> list[tuple[int, int, int]]:
         """(index, sub-index, bits) of each object a PDO maps."""
@@ -180,4 +201,6 @@ class CanopenDevice:
         return self._live(index, subindex)
 
     def _written(self, index: int, subindex: int, od, data: bytes) -> None:
+        if 0x1400 <= index < 0x1C00 or index == 0x1005:
+            self._pdo_cache = None  # (stored after this call: read again when next needed)
         self._on_write(index, subindex, od.decode_raw(data))

@@ -79,7 +79,7 @@ class Cia402ModuleLink(ModuleLink):
         if arbitration_id == SYNC_ID:
             return self._sync()
         if arbitration_id == 0x700 + HOST_NODE:
-            return HostAlive(data[0] if data else 0)
+            return HostAlive(None)  # a CANopen heartbeat carries the host's NMT state, no counter
         base, i = arbitration_id & 0x780, self._joint_of.get(arbitration_id & 0x7F)
         if i is None:
             return None
@@ -123,7 +123,7 @@ class Cia402ModuleLink(ModuleLink):
         inputs = []
         for i, drive in enumerate(self.drives):
             before = drive.state
-            drive.handle(SYNC_ID, b"", 0)  # the pending RPDO acts; its TPDOs are the module's (feedback)
+            drive.apply_sync()  # the pending RPDO acts; the TPDOs are the module's (feedback_rows)
             after = drive.state
             request = None
             if after is _S.OPERATION_ENABLED and before is not _S.OPERATION_ENABLED:

@@ -98,7 +98,7 @@ class HostSession:
 class HostTracker:
     """Host sessions and the host's time origin, from the frames the host sends (pure: no clock).
 
-    frame(emu_ns) for every host frame, heartbeat(counter, emu_ns) for HOST_HEARTBEAT, poll(emu_ns)
+    frame(emu_ns) for every host frame, heartbeat(counter, emu_ns) for the host's heartbeat, poll(emu_ns)
     now and then. Each returns the list of ("start"|"end"|"aligned", HostSession) transitions.
     """
 
@@ -118,9 +118,18 @@ class HostTracker:
         self.session.last_frame_emu_ns = emu_ns
         return events
 
-    def heartbeat(self, counter: int, emu_ns: int) -> list:
+    def heartbeat(self, counter: int | None, emu_ns: int) -> list:
         events = self.frame(emu_ns)
         s = self.session
+        if counter is None:
+            # a heartbeat with no counter (CANopen's) says only "alive": host time 0 is the
+            # session's first frame (a host sends from its time 0 on), and a restarted host is a
+            # new session only after its silence
+            s.heartbeats += 1
+            if s.offset_ns is None:
+                s.offset_ns = s.first_frame_emu_ns
+                events.append(("aligned", s))
+            return events
         wrap = HEARTBEAT_COUNTER_MODULUS * HEARTBEAT_EVERY_PERIODS  # periods per counter wrap
         if s.offset_ns is None:
             k = counter * HEARTBEAT_EVERY_PERIODS  # assumes the host has run < 25.6 s at 1 kHz

@@ -41,7 +41,7 @@ class DriveRequest:
 class HostAlive:
     """The host's heartbeat."""
 
-    counter: int
+    counter: int | None  # None: the protocol's heartbeat carries none (a CANopen one: the NMT state)
 
 
 @dataclass(frozen=True, slots=True)
