@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 
+from mrm_hil.config import load_profile
 from mrm_hil.host import feedback_cycle
 from mrm_hil.host.joint_state import FLOAT_ROW
 from mrm_hil.drivers.mrmcan import codec
@@ -72,12 +73,17 @@ def _records(log, topic):
     return [repr({k: v for k, v in m.items() if k not in WALL_CLOCK_FIELDS}) for m in log.messages(topic)]
 
 
-@pytest.mark.parametrize("faults,overrides", [
-    pytest.param(f, o, id="+".join(f) + ("-torsion-bound" if o else "") or "no-fault",
+# the same over each protocol's drives (the mrm2 arm behind them; CANopen has no corrupt frame of
+# its own: drivers/cia402/PROTOCOL.md)
+PROFILES = {"mrmcan": "mrm2", "cia402": "mrm2-cia402"}
+
+
+@pytest.mark.parametrize("faults,overrides,protocol", [
+    pytest.param(f, o, protocol, id=("+".join(f) + ("-torsion-bound" if o else "") or "no-fault") + f"-{protocol}",
                  marks=() if f in FAST and not o else pytest.mark.slow)
-    for f, o in CASES])
-def test_compiled_step_logs_what_the_python_path_logs(mrm2, tmp_path, channel, faults, overrides):
-    profile = mrm2.with_overrides(bus={"channel": channel}, **overrides)
+    for protocol in PROFILES for f, o in CASES if not (protocol == "cia402" and any(x.startswith("corrupt") for x in f))])
+def test_compiled_step_logs_what_the_python_path_logs(tmp_path, channel, faults, overrides, protocol):
+    profile = load_profile(PROFILES[protocol]).with_overrides(bus={"channel": channel}, **overrides)
     controller = "pd" if overrides else "proposed"  # the proposed one would stop first at its force limit
     r_py, log_py, steady_py, states_py = _session(profile, tmp_path, "python", faults, False, controller)
     r_c, log_c, steady_c, states_c = _session(profile, tmp_path, "compiled", faults, True, controller)

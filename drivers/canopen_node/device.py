@@ -15,8 +15,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import canopen
+from canopen.objectdictionary import datatypes
 
 NMT_INITIALISING, NMT_STOPPED, NMT_OPERATIONAL, NMT_PRE_OPERATIONAL = 0x00, 0x04, 0x05, 0x7F
+_PDO_PARAMETERS = frozenset(range(0x1400, 0x1C00)) | {0x1005}  # a write to one: the PDO cache is read again
 OutFrame = tuple[int, bytes]
 
 
@@ -107,10 +109,11 @@ class CanopenDevice:
 
     def value(self, index: int, sub: int = 0):
         """An object's value as the device's dictionary holds it now."""
+        return self._variable(index, sub).decode_raw(self.node.get_data(index, sub))
+
+    def _variable(self, index: int, sub: int):
         obj = self.node.object_dictionary[index]
-        if not isinstance(obj, canopen.objectdictionary.ODVariable):
-            obj = obj[sub]
-        return obj.decode_raw(self.node.get_data(index, sub))
+        return obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[sub]
 
     # ------------------------------------------------------------ for a device profile
     def _live(self, index: int, subindex: int):
@@ -162,11 +165,20 @@ class CanopenDevice:
                 self._outbox.send_message(cob_id, b"".join(self.node.get_data(index, sub) for index, sub, _ in mapping))
 
     def _apply_rpdo(self, k: int, data: bytes) -> None:
+        # what LocalNode.set_data does (the write callback, then the store), with each mapped
+        # object looked up once (_pdos): set_data finds it again on every write, ~20 us each
         offset = 0
         mapping = next(m for number, _, _, m in self._pdos(0x1400) if number == k)
+        store = self.node.data_store
         for index, sub, bits in mapping:
             size = bits // 8
-            self.node.set_data(index, sub, data[offset:offset + size])
+            raw = data[offset:offset + size]
+            obj, signed = self._objects[(index, sub)]
+            if index in _PDO_PARAMETERS:
+                self._pdo_cache = None
+            # an integer as int.from_bytes reads it (canopen's decode_raw is a struct lookup each call)
+            self._on_write(index, sub, obj.decode_raw(raw) if signed is None else int.from_bytes(raw, "little", signed=signed))
+            store.setdefault(index, {})[sub] = raw
             offset += size
 
     def _sync_id(self) -> int:
@@ -179,6 +191,13 @@ class CanopenDevice:
             self._pdo_cache = {kind: [(k, self._cob_id(kind + k), self.value(kind + k, 2), self._mapping(kind + 0x200 + k))
                                       for k in self._pdo_numbers(kind)] for kind in (0x1400, 0x1800)}
             self._pdo_cache[0x1005] = self.value(0x1005) & 0x7FF  # the SYNC's COB-ID
+            self._objects = {}
+            for _, _, _, mapping in self._pdo_cache[0x1400]:
+                for index, sub, _ in mapping:
+                    obj = self._variable(index, sub)
+                    signed = (True if obj.data_type in datatypes.SIGNED_TYPES else False
+                              if obj.data_type in datatypes.UNSIGNED_TYPES else None)
+                    self._objects[(index, sub)] = (obj, signed)
         return self._pdo_cache[base]
 
     def _mapping(self, mapping_index: int) -> list[tuple[int, int, int]]:
@@ -201,6 +220,6 @@ class CanopenDevice:
         return self._live(index, subindex)
 
     def _written(self, index: int, subindex: int, od, data: bytes) -> None:
-        if 0x1400 <= index < 0x1C00 or index == 0x1005:
+        if index in _PDO_PARAMETERS:
             self._pdo_cache = None  # (stored after this call: read again when next needed)
         self._on_write(index, subindex, od.decode_raw(data))

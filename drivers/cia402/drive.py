@@ -37,6 +37,7 @@ class EmulatedDrive(CanopenDevice):
         # what the drive measures (set_measurements): increments, increments/s, per mille
         self.position_inc = self.load_position_inc = self.velocity_inc_s = self.torque_actual_permille = 0
         super().__init__(node_id, eds)
+        self.rated_torque_mnm = self.value(0x6076)  # kept with 0x6076 (_on_write): the cyclic path reads it
 
     def set_measurements(self, position_inc: int, load_position_inc: int, velocity_inc_s: int,
                          torque_actual_permille: int) -> None:
@@ -68,6 +69,8 @@ class EmulatedDrive(CanopenDevice):
     def _reset_application(self) -> None:
         self.state = sm.after_power_on()  # initialised: switch on disabled
         self.controlword = 0
+        if hasattr(self, "rated_torque_mnm"):  # a reset node: the dictionary's value again
+            self.rated_torque_mnm = self.value(0x6076)
 
     def _live(self, index: int, subindex: int):
         if (index, subindex) not in _MEASURED:
@@ -86,3 +89,5 @@ class EmulatedDrive(CanopenDevice):
                 self._outbox.send_message(EMCY_BASE + self.node_id, bytes(8))
         elif (index, subindex) in _MEASURED:
             raise SdoAbortedError(0x06010002)  # attempt to write a read-only object
+        elif index == 0x6076:
+            self.rated_torque_mnm = value

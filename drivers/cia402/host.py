@@ -86,6 +86,14 @@ class Cia402HostLink(HostLink):
         self._operational = [False] * n  # a heartbeat since the bring-up said operational
         self._last_heartbeat_ns: list[int | None] = [None] * n
         self._lost = [False] * n
+        # steady_decode: the kind of each frame of an ordinary cycle (TPDO1 of joint i: i, its
+        # TPDO2: n + i, the sensor's TPDO: 2n) and the bits every drive's two set
+        self._steady_ids = {0x180 + node: i for i, node in enumerate(self._nodes)}
+        self._steady_ids.update({0x280 + node: n + i for i, node in enumerate(self._nodes)})
+        if self._sensor_id is not None:
+            self._steady_ids[self._sensor_id] = 2 * n
+        self._steady_drives = (1 << 2 * n) - 1
+        self._steady_positions: list[tuple[int, int, int]] = [(0, 0, 0)] * n
 
     @property
     def receive_ids(self) -> list[int]:
@@ -198,6 +206,52 @@ class Cia402HostLink(HostLink):
         if flags & DriveFlag.FAULT:
             return DriveState.FAULT
         return DriveState.ENABLED if flags & DriveFlag.ENABLED else DriveState.DISABLED
+
+    def steady_decode(self, frames: Sequence, command_ns: int, samples, force) -> int:
+        """An ordinary running cycle: per drive its TPDO1 and TPDO2 once each, after the command,
+        the statusword as it was; the sensor's TPDO at most once; nothing else and nothing the
+        link waits for. Any other cycle (a heartbeat, an EMCY, an SDO answer, a state change, a
+        late or doubled TPDO, a second sender's frame, a heartbeat due) is absorb's."""
+        n = self.n
+        if self._ready or self._waiting or self._bringups or self._sdo or not 2 * n <= len(frames) <= 2 * n + 1:
+            return -1
+        kinds = self._steady_ids
+        seen = 0
+        fresh = 0
+        positions = self._steady_positions
+        for raw in frames:
+            kind = kinds.get(raw.arbitration_id)
+            data = raw.data
+            if kind is None or raw.is_error_frame or raw.timestamp_ns < command_ns or len(data) != 8:
+                return -1
+            bit = 1 << kind
+            if seen & bit:
+                return -1
+            seen |= bit
+            if kind == 2 * n:  # the force sensor
+                force[0] = int.from_bytes(data[0:2], "little", signed=True) * 0.01
+                force[1] = int.from_bytes(data[2:4], "little", signed=True) * 0.01
+                fresh = 1
+            elif kind >= n:  # TPDO2: the statusword must not have changed
+                if int.from_bytes(data[:2], "little") != self._statusword[kind - n]:
+                    return -1
+            else:
+                positions[kind] = (int.from_bytes(data[:4], "little"), int.from_bytes(data[4:8], "little"),
+                                   raw.timestamp_ns)
+        if seen & self._steady_drives != self._steady_drives:
+            return -1
+        for i in range(n):  # (a heartbeat due: absorb says the drive is lost)
+            last = self._last_heartbeat_ns[i]
+            if self._watching[i] and not self._lost[i] and (last is None or command_ns - last > self._heartbeat_timeout_ns[i]):
+                return -1
+        for i in range(n):
+            position, load, arrival_ns = positions[i]
+            self._position[i] = position
+            samples[i, 0] = (position + self._home_offset[i]) & 0xFFFF_FFFF
+            samples[i, 1] = load % self._link_modulus[i]
+            samples[i, 2] = self.flags(i)
+            samples[i, 3] = arrival_ns
+        return fresh
 
     def absorb(self, frames: Sequence, command_ns: int) -> list[Event]:
         events: list[Event] = list(self._ready)

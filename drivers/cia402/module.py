@@ -21,6 +21,8 @@ the command timeout, the brake's delays, its faults) stay the emulator's; this l
 
 from __future__ import annotations
 
+import zlib
+
 from mrm_hil.protocol.host import OutFrame
 from mrm_hil.protocol.module import DriveRequest, HostAlive, ModuleLink, Reply, Setpoints
 from mrm_hil.protocol.types import DriveFlag, DriveState, Request, RequestResult
@@ -52,6 +54,7 @@ class Cia402ModuleLink(ModuleLink):
         fs = profile.emulator.force_sensor
         self._sensor_node = fs.node_id
         self._syncs = 0
+        self._pending: dict[int, bytes] = {}  # joint -> its RPDO since the last SYNC
         self._brake_answers: dict[int, tuple[OutFrame, ...]] = {}  # joint -> the SDO answer, until the module decides
         self._before: dict[int, sm.State402] = {}  # joint -> the drive's state before a change the module may refuse
 
@@ -66,11 +69,9 @@ class Cia402ModuleLink(ModuleLink):
         return frozenset(0x200 + n for n in self._nodes)
 
     def setpoints_into(self, arbitration_id, data, torque_nm, enable, addressed):
-        # only an RPDO is a torque command; decoding anything else here would act on it twice
-        # (a SYNC or an NMT command changes the drives)
-        if arbitration_id & 0x780 != 0x200:
-            return None
-        return super().setpoints_into(arbitration_id, data, torque_nm, enable, addressed)
+        # the torque commands act at the SYNC, which also changes the drives' states (requests
+        # the emulator must see first): every frame goes through decode
+        return None
 
     def decode(self, arbitration_id: int, data: bytes):
         data = bytes(data)
@@ -97,12 +98,8 @@ class Cia402ModuleLink(ModuleLink):
                 # the SYNC (an enabled module then stops for want of commands)
                 return None
             drive.handle(arbitration_id, data, 0)  # pending: the drive applies it at the SYNC that follows
-            controlword = int.from_bytes(data[:2], "little")
-            per_mille = int.from_bytes(data[2:4], "little", signed=True)
-            torque_nm = per_mille * drive.value(0x6076) * 1e-6
-            enable = controlword & 0x0F == sm.CW_ENABLE_OPERATION
-            return Setpoints(self._syncs % self.command_counter_modulus, int.from_bytes(data, "little"),
-                             {i: (torque_nm, enable)})
+            self._pending[i] = data
+            return []  # nothing acts before the SYNC
         return None
 
     def _nmt(self, data: bytes) -> list:
@@ -119,8 +116,11 @@ class Cia402ModuleLink(ModuleLink):
         return inputs
 
     def _sync(self) -> list:
+        """The SYNC: each drive applies its pending RPDO (the state changes it makes are the
+        modules' requests), then the modules that got one take their torque and answer, all
+        at once (one answer of each, one of the force sensor)."""
         self._syncs += 1
-        inputs = []
+        inputs: list = []
         for i, drive in enumerate(self.drives):
             before = drive.state
             drive.apply_sync()  # the pending RPDO acts; the TPDOs are the module's (feedback_rows)
@@ -135,6 +135,16 @@ class Cia402ModuleLink(ModuleLink):
             if request is not None:
                 self._before[i] = before
                 inputs.append(DriveRequest(i, int(request), 0, _SYNTHETIC))
+        if self._pending:
+            torques = {}
+            for i, data in sorted(self._pending.items()):
+                controlword = int.from_bytes(data[:2], "little")
+                per_mille = int.from_bytes(data[2:4], "little", signed=True)
+                torques[i] = (per_mille * self.drives[i].rated_torque_mnm * 1e-6, controlword & 0x0F == sm.CW_ENABLE_OPERATION)
+            # the key: what an exact repetition repeats (the same RPDOs again)
+            key = zlib.crc32(b"".join(bytes((i,)) + data for i, data in sorted(self._pending.items())))
+            self._pending.clear()
+            inputs.append(Setpoints(self._syncs % self.command_counter_modulus, key, torques))
         return inputs
 
     def answer(self, joint: int, request: int, result: int, value: int, ticket: int) -> OutFrame | None:

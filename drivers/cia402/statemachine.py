@@ -8,6 +8,7 @@ States and their statusword patterns, controlword commands and transitions follo
 from __future__ import annotations
 
 from enum import Enum
+from functools import lru_cache
 
 
 class State402(Enum):
@@ -115,6 +116,7 @@ def after_power_on() -> State402:
     return S.SWITCH_ON_DISABLED
 
 
+@lru_cache(maxsize=None)  # pure, on a few dozen values: the cyclic paths call it every cycle
 def statusword(state: State402, *, warning: bool = False, target_reached: bool = False,
                internal_limit: bool = False) -> int:
     """A drive's statusword in `state` (remote always set: the drive follows the controlword)."""
@@ -133,6 +135,7 @@ def statusword(state: State402, *, warning: bool = False, target_reached: bool =
     return word
 
 
+@lru_cache(maxsize=None)  # pure, on a 16-bit value
 def state_of(statusword_value: int) -> State402 | None:
     """The state a statusword reports (None: no state's pattern matches)."""
     for state, (mask, value) in STATUSWORD_PATTERN.items():
