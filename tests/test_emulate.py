@@ -225,6 +225,7 @@ def _vm_profile(protocol: str, tmp_path) -> str:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("udp-realtime-emulator")  # one at a time: two pairs of real-time processes on 2 cores stall
 @pytest.mark.parametrize("protocol", ["mrmcan", "cia402"])
 def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path, udp_port, protocol):
     bus = f"udp_multicast:{GROUP}:{udp_port}"
@@ -281,7 +282,9 @@ def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path, udp_po
     assert t.finished and t.metadata["mrm_hil"]["kind"] == "emulator-truth"
     tt = np.asarray(t.columns(topics.TOPIC_TRUTH)["t_ns"])
     ct = np.asarray(cyc["t_ns"])
-    assert np.all(np.diff(tt) > 0) and tt[0] <= ct[states.index("running")] and tt[-1] >= ct[-1] - 50 * MS
+    # (to the session's end but for one emulator stall there: stalls of up to 0.37 s are measured on
+    # this kind of VM, profiles/mrm2-vm.toml, and a stalled emulator records no truth)
+    assert np.all(np.diff(tt) > 0) and tt[0] <= ct[states.index("running")] and tt[-1] >= ct[-1] - 500 * MS
     from mrm_hil.tools.metrics import inspect_log, sample_times_ns
 
     report = inspect_log(log, truth)

@@ -445,3 +445,45 @@ def test_a_modules_timeout_does_not_depend_on_how_often_the_host_advances_it(pat
     # the same physics either way: the torque went off at the same moment
     assert coarse_q == fine_q and coarse_tau == fine_tau == (0.0, 0.0)
     assert abs(fine_q[1] - bench.profile.arm.start_pose_rad[1]) > 0.01  # the command did move the arm
+
+
+class _Backlog:
+    """A transport with a frame always waiting (a backlog that never ends: a host faster than the
+    loop, or the frames of a stall) on a clock that moves 0.1 ms a call; it ends the loop once the
+    modules have sent `reports` state reports, or after `limit` frames read (the loop starved them)."""
+
+    def __init__(self, stop, reports: int, limit: int = 50_000):
+        self.stop, self.reports, self.limit = stop, reports, limit
+        self.t_ns, self.read, self.status = 0, 0, 0
+
+    def now_ns(self) -> int:
+        self.t_ns += 100_000
+        return self.t_ns
+
+    def receive(self, timeout_s):
+        from mrm_hil.io.transport import RawFrame
+
+        self.read += 1
+        if self.read >= self.limit:  # the backlog ends here
+            self.stop.set()
+            return None
+        return RawFrame(self.t_ns, 0x7FF, bytes(8), True)  # no module's, no host's: read and ignored
+
+    def send_all(self, frames) -> None:
+        self.status += sum(1 for can_id, _ in frames if can_id & 0x780 == codec.STATUS_BASE_ID)
+        if self.status >= self.reports:
+            self.stop.set()
+
+
+def test_the_real_time_loop_sends_the_modules_state_reports_behind_a_backlog_that_never_ends(mrm2):
+    # the loop answers frames for at most a period a turn, then the periodic frames (STATUS every
+    # 100 ms): behind a backlog they must still go out, as a module's fault report must
+    import threading
+
+    from mrm_hil.emulator.node import EmulatorNode
+
+    stop = threading.Event()
+    reports = 3 * len(mrm2.joints)  # three of each module
+    bus = _Backlog(stop, reports)
+    EmulatorNode(EmulatedArm(mrm2, 1), bus).run(bus.now_ns, stop, idle_timeout_s=0.0)
+    assert bus.status >= reports, f"{bus.status} state reports in {bus.read} frames ({bus.t_ns * 1e-6:.0f} ms)"

@@ -47,7 +47,10 @@ class EmulatorNode:
         """The one real-time emulator loop, until `stop` is set: in a thread beside a session, or
         in `mrm-hil emulate` (emulator/process.py, whose hooks follow host sessions, write its
         truth and poll ahead of the next command). Every frame waiting is answered with the plant
-        advanced to the time it is handled; then the periodic frames; the truth once a period."""
+        advanced to the time it is handled; then the periodic frames; the truth once a period.
+        A turn answers frames for at most one period: behind a backlog (after a stall, or a host
+        faster than this loop) the modules' state reports and the truth still go out every period
+        instead of waiting until the backlog is gone (a module's fault reached a host late)."""
         arm, transport = self.arm, self.transport
         receive = hooks.receive if hooks is not None else transport.receive
         truth_every_ns = arm.period_ns
@@ -55,7 +58,7 @@ class EmulatorNode:
         last = now_ns()
         while not stop.is_set():
             frame = receive(idle_timeout_s)
-            now = now_ns()
+            now = turn_ns = now_ns()
             if hooks is not None:
                 hooks.woke(now, now - last)
             last = now
@@ -67,6 +70,8 @@ class EmulatorNode:
                         # bus has one), not off when this loop got to it: a stall here must not move it
                         hooks.frame(frame, min(frame.timestamp_ns, now), now)
                     self._send_all(arm.handle(frame.arbitration_id, frame.data, now))
+                if now - turn_ns >= truth_every_ns:
+                    break  # the rest in the next turn, after this period's reports
                 frame = transport.receive(0.0)
                 if frame is not None:
                     now = now_ns()  # each frame is answered with the plant as it is when handled
