@@ -172,3 +172,27 @@ def test_a_drive_that_leaves_nmt_operational_is_lost_at_its_next_heartbeat():
     lost = [e for e in events if isinstance(e, DriveLost)]
     assert [(e.joint, e.text) for e in lost] == [(0, "NMT state stopped (heartbeat), not operational")]
     assert not _samples(c.step() + c.step(), 0)  # a stopped drive sends no PDO
+
+
+def test_two_devices_answering_as_one_node_are_a_second_sender():
+    # a second drive configured with the elbow's node id: two different TPDO1 of node 2 each cycle
+    # (a late TPDO comes alone, now and then: once is rejected, twice in a row is two devices)
+    profile = load_profile("mrm2")
+    devices = [EmulatedDrive(j.node_id) for j in profile.joints] + [EmulatedDrive(profile.joints[1].node_id)]
+    c = Cycle(devices)
+    for k, d in enumerate(devices):
+        d.set_measurements(position_inc=1000 * (k + 1), load_position_inc=5000 * (k + 1), velocity_inc_s=0,
+                           torque_actual_permille=0)
+    c.answered(Request.PING)
+    events = c.until(lambda ev: any(isinstance(e, Foreign) for e in ev), "a second sender", cycles=5)
+    foreign = [e for e in events if isinstance(e, Foreign)]
+    assert "two devices answer as joint 2 (elbow, node 2) (a node id in use twice)" in foreign[0].text
+
+
+def test_one_late_tpdo_is_not_a_second_device():
+    c = Cycle()
+    c.answered(Request.PING)
+    node = c.profile.joints[0].node_id
+    late = (0x180 + node, (7).to_bytes(4, "little") + bytes(4))
+    for _ in range(3):  # a late one in every other cycle: never two cycles in a row
+        assert not [e for e in c.step(extra=[late]) + c.step() if isinstance(e, Foreign)]

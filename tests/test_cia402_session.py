@@ -139,3 +139,26 @@ def test_a_drive_that_fails_its_bringup_refuses_the_session_before_it_enables(ch
     assert re.search(r"cia402 bring-up of joint 2 \(elbow, node 2\): node 2: " + node.reason, result.reason), result.reason
     assert "running" not in {c["state"] for c in log.messages("/cycle")}
     assert [e["state"] for e in log.messages("/events") if e["kind"] == "state"][-1] == "faulted"
+
+
+def test_a_node_id_in_use_twice_stops_the_session_as_a_second_sender(channel, tmp_path, monkeypatch):
+    # a second device answers as the elbow's drive from the running phase on (its TPDO1 beside the
+    # drive's, with another position): a stop as a second sender on the bus, exit 4, braked
+    from mrm_hil.drivers.cia402 import module
+
+    answered = module.Cia402ModuleLink.feedback_rows
+    k_second = 700
+
+    def with_a_second_device(self, rows, count, counter):
+        out = answered(self, rows, count, counter)
+        self.syncs_answered = getattr(self, "syncs_answered", 0) + 1
+        if self.syncs_answered >= k_second:
+            out.append((0x180 + 2, (12345).to_bytes(4, "little") + (777).to_bytes(4, "little")))
+        return out
+
+    monkeypatch.setattr(module.Cia402ModuleLink, "feedback_rows", with_a_second_device)
+    _, result, log = _session(channel, tmp_path)
+    assert (result.exit_code, result.state.value) == (4, "faulted"), result.reason
+    assert "two devices answer as joint 2 (elbow, node 2) (a node id in use twice)" in result.reason, result.reason
+    truth = log.columns(topics.TOPIC_TRUTH)
+    assert np.all(np.asarray(truth["brake_engaged"])[-1]) and np.all(np.asarray(truth["tau_m_nm"])[-1] == 0.0)

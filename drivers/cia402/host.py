@@ -86,6 +86,7 @@ class Cia402HostLink(HostLink):
         self._operational = [False] * n  # a heartbeat since the bring-up said operational
         self._last_heartbeat_ns: list[int | None] = [None] * n
         self._lost = [False] * n
+        self._doubled: set[int] = set()  # the nodes with two different TPDO1 in the last cycle
         # steady_decode: the kind of each frame of an ordinary cycle (TPDO1 of joint i: i, its
         # TPDO2: n + i, the sensor's TPDO: 2n) and the bits every drive's two set
         self._steady_ids = {0x180 + node: i for i, node in enumerate(self._nodes)}
@@ -244,6 +245,8 @@ class Cia402HostLink(HostLink):
             last = self._last_heartbeat_ns[i]
             if self._watching[i] and not self._lost[i] and (last is None or command_ns - last > self._heartbeat_timeout_ns[i]):
                 return -1
+        if self._doubled:
+            self._doubled = set()  # (a cycle with one TPDO1 each: no longer two in a row)
         for i in range(n):
             position, load, arrival_ns = positions[i]
             self._position[i] = position
@@ -264,6 +267,18 @@ class Cia402HostLink(HostLink):
         # fresh one (one sender's frames keep their order on CAN; the earlier came late)
         fresh = {raw.arbitration_id & 0x7F: k for k, raw in enumerate(frames)
                  if raw.arbitration_id & 0x780 == 0x180 and not raw.is_error_frame and raw.timestamp_ns >= command_ns}
+        # ... but a late TPDO comes now and then (a delay, a stall): two different ones of a node
+        # in two cycles in a row are two devices answering as that node (a node id in use twice)
+        doubled = set()
+        for node, k in fresh.items():
+            others = [raw.data for raw in frames[:k] if raw.arbitration_id == 0x180 + node and not raw.is_error_frame
+                      and raw.timestamp_ns >= command_ns]
+            if any(bytes(d) != bytes(frames[k].data) for d in others):
+                doubled.add(node)
+        for node in doubled & self._doubled:
+            events.append(Foreign(f"two different TPDO1 of node {node} in two cycles in a row: two devices answer as "
+                                  f"{self._names[self._joint_of_node[node]]} (a node id in use twice)"))
+        self._doubled = doubled
         for k, raw in enumerate(frames):
             if raw.is_error_frame:
                 events.append(BusErrorFrame(raw))
