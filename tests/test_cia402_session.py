@@ -162,3 +162,32 @@ def test_a_node_id_in_use_twice_stops_the_session_as_a_second_sender(channel, tm
     assert "two devices answer as joint 2 (elbow, node 2) (a node id in use twice)" in result.reason, result.reason
     truth = log.columns(topics.TOPIC_TRUTH)
     assert np.all(np.asarray(truth["brake_engaged"])[-1]) and np.all(np.asarray(truth["tau_m_nm"])[-1] == 0.0)
+
+
+def test_a_drive_that_falls_to_switch_on_disabled_mid_run_stops_the_session_braked(channel, tmp_path, monkeypatch):
+    # the elbow's drive leaves operation enabled by itself at a SYNC (its safe torque off input, a
+    # quick stop of its own): the module is disabled there (brake, torque off), the host reads the
+    # statusword and stops for a module that left its state, exit 4, braked
+    from mrm_hil.drivers.cia402 import module
+    from mrm_hil.drivers.cia402 import statemachine as sm
+
+    class DropsOut(module.EmulatedDrive):
+        drop_at_sync: int | None = None
+
+        def apply_sync(self):
+            super().apply_sync()
+            self.syncs = getattr(self, "syncs", 0) + 1
+            if self.node_id == 2 and self.syncs == self.drop_at_sync:
+                self.state = sm.S.SWITCH_ON_DISABLED
+
+    monkeypatch.setattr(module, "EmulatedDrive", DropsOut)
+    DropsOut.drop_at_sync = 900
+    _, result, log = _session(channel, tmp_path)
+    assert (result.exit_code, result.state.value) == (4, "faulted"), result.reason
+    assert re.match(r"joint 2 \(elbow, node 2\): module status .*enabled clear.* while running", result.reason), result.reason
+    cyc = log.columns(topics.TOPIC_CYCLE)
+    k, states = np.asarray(cyc["period_index"]), np.asarray(cyc["state"])
+    # the SYNC of cycle 899 (the first goes out in cycle 0) is the 900th: read in the next cycle
+    assert 0 < k[np.nonzero(states == "stopping")[0][0]] - 899 <= 2
+    truth = log.columns(topics.TOPIC_TRUTH)
+    assert np.all(np.asarray(truth["brake_engaged"])[-1]) and np.all(np.asarray(truth["tau_m_nm"])[-1] == 0.0)
