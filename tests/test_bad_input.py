@@ -210,6 +210,12 @@ def test_bench_refuses_a_negative_soak():
     refused(o, (2,), "--soak -5")
 
 
+@pytest.mark.parametrize("option", ["--lockstep-profiles", "--session-profile"])
+def test_bench_refuses_an_unknown_profile_before_it_measures(option):
+    o = cli("bench", option, "no-such-profile", "--duration", "0.1", "--wake-cycles", "10", "--buses", "virtual")
+    refused(o, (2,), f"{option}: profile no-such-profile")
+
+
 @pytest.mark.parametrize("name, change, texts", [
     ("tiny-link", _set("arm.link_length_m", [1e-9, 0.3]), ("joints.0", "diverges")),
     ("huge-link", _set("arm.link_length_m", [1e9, 0.3]), ("arm:", "torque cap")),

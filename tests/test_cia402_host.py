@@ -16,7 +16,7 @@ from mrm_hil.drivers.cia402.host import Cia402HostLink
 from mrm_hil.drivers.cia406 import EmulatedEncoder
 from mrm_hil.errors import ModuleMissingError
 from mrm_hil.io.transport import RawFrame
-from mrm_hil.protocol.host import Answered, DriveLost, Foreign, ModuleStatus, Rejected, Sample
+from mrm_hil.protocol.host import Answered, DriveLost, Force, Foreign, ModuleStatus, Rejected, Sample
 from mrm_hil.protocol.types import DriveFault, DriveFlag, DriveState, Request, RequestResult
 
 MS = 1_000_000
@@ -184,15 +184,33 @@ def test_two_devices_answering_as_one_node_are_a_second_sender():
         d.set_measurements(position_inc=1000 * (k + 1), load_position_inc=5000 * (k + 1), velocity_inc_s=0,
                            torque_actual_permille=0)
     c.answered(Request.PING)
-    events = c.until(lambda ev: any(isinstance(e, Foreign) for e in ev), "a second sender", cycles=5)
+    events = c.until(lambda ev: any(isinstance(e, Foreign) for e in ev), "a second sender", cycles=10)
     foreign = [e for e in events if isinstance(e, Foreign)]
     assert "two devices answer as joint 2 (elbow, node 2) (a node id in use twice)" in foreign[0].text
 
 
-def test_one_late_tpdo_is_not_a_second_device():
+def test_late_tpdos_are_not_a_second_device():
+    # a drive's TPDO1 held back a cycle (a late one beside the next, then none), again and again:
+    # the count of TPDO1 never passes the SYNCs sent
     c = Cycle()
     c.answered(Request.PING)
-    node = c.profile.joints[0].node_id
-    late = (0x180 + node, (7).to_bytes(4, "little") + bytes(4))
-    for _ in range(3):  # a late one in every other cycle: never two cycles in a row
-        assert not [e for e in c.step(extra=[late]) + c.step() if isinstance(e, Foreign)]
+    tpdo1 = 0x180 + c.profile.joints[0].node_id
+    held = []
+    for cycle in range(40):
+        late = held
+        held = [f for f in c.inbox if f[0] == tpdo1] if cycle % 3 == 0 else []
+        c.inbox = [f for f in c.inbox if f not in held] + late
+        assert not [e for e in c.step() if isinstance(e, Foreign)], cycle
+
+
+def test_two_force_sensor_tpdos_in_a_cycle_are_read_in_order_and_never_a_drives():
+    # (real time: a late one beside the fresh one; the sensor's node is no drive's)
+    c = Cycle()
+    c.answered(Request.PING)
+    sensor = 0x180 + c.profile.emulator.force_sensor.node_id
+    for _ in range(3):
+        frames = [RawFrame(c.command_ns, sensor, (100).to_bytes(2, "little", signed=True) + bytes(6), True),
+                  RawFrame(c.command_ns, sensor, (-250).to_bytes(2, "little", signed=True) + bytes(6), True)]
+        events = c.link.absorb(frames, c.command_ns)
+        forces = [e for e in events if isinstance(e, Force)]
+        assert [f.fx_n for f in forces] == pytest.approx([1.0, -2.5]) and not [e for e in events if isinstance(e, Foreign)]

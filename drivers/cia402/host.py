@@ -86,7 +86,14 @@ class Cia402HostLink(HostLink):
         self._operational = [False] * n  # a heartbeat since the bring-up said operational
         self._last_heartbeat_ns: list[int | None] = [None] * n
         self._lost = [False] * n
-        self._doubled: set[int] = set()  # the nodes with two different TPDO1 in the last cycle
+        # a node id in use twice: each SYNC makes one TPDO1 of a drive, and a late one only comes
+        # later, never adds one, so more TPDO1 than SYNCs since its bring-up are two devices (a
+        # frame repeated within a cycle, the same bytes again, is counted once)
+        self._syncs_sent = [0] * n  # SYNCs sent since the drive's bring-up
+        self._tpdo1_seen = [0] * n  # its TPDO1 read since then, before this cycle
+        self._tpdo1_now = [0] * n  # ... in this cycle (command_ns)
+        self._tpdo1_cycle_ns: int | None = None
+        self._twice = [False] * n
         # steady_decode: the kind of each frame of an ordinary cycle (TPDO1 of joint i: i, its
         # TPDO2: n + i, the sensor's TPDO: 2n) and the bits every drive's two set
         self._steady_ids = {0x180 + node: i for i, node in enumerate(self._nodes)}
@@ -94,7 +101,7 @@ class Cia402HostLink(HostLink):
         if self._sensor_id is not None:
             self._steady_ids[self._sensor_id] = 2 * n
         self._steady_drives = (1 << 2 * n) - 1
-        self._steady_positions: list[tuple[int, int, int]] = [(0, 0, 0)] * n
+        self._steady_positions: list[tuple[bytes, int]] = [(bytes(8), 0)] * n
 
     @property
     def receive_ids(self) -> list[int]:
@@ -122,6 +129,9 @@ class Cia402HostLink(HostLink):
                     raise ProtocolError(f"{self._names[i]}: torque command {torque_nm[i]} is not a number")
                 per_mille = max(-32768, min(32767, round(value)))
             frames.append((0x200 + node, controlword.to_bytes(2, "little") + per_mille.to_bytes(2, "little", signed=True)))
+        for i in range(self.n):
+            if self._watching[i]:
+                self._syncs_sent[i] += 1
         return frames + [(SYNC_ID, b"")]
 
     def _next_controlword(self, i: int) -> int:
@@ -169,6 +179,7 @@ class Cia402HostLink(HostLink):
                 del self._bringups[i]
                 self._rated_mnm[i] = bringup.values["rated_torque_mnm"]
                 self._watching[i], self._operational[i], self._last_heartbeat_ns[i] = True, False, None
+                self._syncs_sent[i] = self._tpdo1_seen[i] = self._tpdo1_now[i] = 0  # (this cycle's SYNC went before its NMT start)
                 self._ready.append(Answered(i, ticket, int(Request.PING), RequestResult.OK, PROTOCOL_VERSION))
         return pending
 
@@ -237,18 +248,22 @@ class Cia402HostLink(HostLink):
                 if int.from_bytes(data[:2], "little") != self._statusword[kind - n]:
                     return -1
             else:
-                positions[kind] = (int.from_bytes(data[:4], "little"), int.from_bytes(data[4:8], "little"),
-                                   raw.timestamp_ns)
+                positions[kind] = (data, raw.timestamp_ns)
         if seen & self._steady_drives != self._steady_drives:
             return -1
         for i in range(n):  # (a heartbeat due: absorb says the drive is lost)
             last = self._last_heartbeat_ns[i]
             if self._watching[i] and not self._lost[i] and (last is None or command_ns - last > self._heartbeat_timeout_ns[i]):
                 return -1
-        if self._doubled:
-            self._doubled = set()  # (a cycle with one TPDO1 each: no longer two in a row)
+        self._tpdo1_cycle(command_ns)
         for i in range(n):
-            position, load, arrival_ns = positions[i]
+            if self._watching[i]:
+                self._tpdo1_now[i] = 1
+                if self._too_many_tpdo1(i):
+                    return -1  # absorb says so
+        for i in range(n):
+            data, arrival_ns = positions[i]
+            position, load = int.from_bytes(data[:4], "little"), int.from_bytes(data[4:8], "little")
             self._position[i] = position
             samples[i, 0] = (position + self._home_offset[i]) & 0xFFFF_FFFF
             samples[i, 1] = load % self._link_modulus[i]
@@ -266,19 +281,10 @@ class Cia402HostLink(HostLink):
         # a PDO carries no counter: of two TPDO1 of a drive after this command, the later is the
         # fresh one (one sender's frames keep their order on CAN; the earlier came late)
         fresh = {raw.arbitration_id & 0x7F: k for k, raw in enumerate(frames)
-                 if raw.arbitration_id & 0x780 == 0x180 and not raw.is_error_frame and raw.timestamp_ns >= command_ns}
-        # ... but a late TPDO comes now and then (a delay, a stall): two different ones of a node
-        # in two cycles in a row are two devices answering as that node (a node id in use twice)
-        doubled = set()
-        for node, k in fresh.items():
-            others = [raw.data for raw in frames[:k] if raw.arbitration_id == 0x180 + node and not raw.is_error_frame
-                      and raw.timestamp_ns >= command_ns]
-            if any(bytes(d) != bytes(frames[k].data) for d in others):
-                doubled.add(node)
-        for node in doubled & self._doubled:
-            events.append(Foreign(f"two different TPDO1 of node {node} in two cycles in a row: two devices answer as "
-                                  f"{self._names[self._joint_of_node[node]]} (a node id in use twice)"))
-        self._doubled = doubled
+                 if raw.arbitration_id & 0x780 == 0x180 and raw.arbitration_id & 0x7F in self._joint_of_node
+                 and not raw.is_error_frame and raw.timestamp_ns >= command_ns}
+        tpdo1_bytes: dict[int, set[bytes]] = {}  # per drive, the TPDO1 read this cycle
+        self._tpdo1_cycle(command_ns)
         for k, raw in enumerate(frames):
             if raw.is_error_frame:
                 events.append(BusErrorFrame(raw))
@@ -298,6 +304,13 @@ class Cia402HostLink(HostLink):
             elif base == 0x580:
                 self._sdo_answer(i, can_id, data, events)
             elif base == 0x180 and len(data) == 8:
+                if data not in tpdo1_bytes.setdefault(i, set()) and self._watching[i]:
+                    self._tpdo1_now[i] += 1
+                if self._too_many_tpdo1(i) and not self._twice[i]:
+                    self._twice[i] = True
+                    events.append(Foreign(f"{self._tpdo1_seen[i] + self._tpdo1_now[i]} TPDO1 of node {node} for {self._syncs_sent[i]} SYNCs since "
+                                          f"its bring-up: two devices answer as {self._names[i]} (a node id in use twice)"))
+                tpdo1_bytes[i].add(data)
                 if raw.timestamp_ns < command_ns or got[i] or fresh.get(node) != k:
                     events.append(Rejected(i))
                     continue
@@ -322,6 +335,20 @@ class Cia402HostLink(HostLink):
                     events.append(ModuleStatus(i, DriveState.FAULT, self.flags(i) | DriveFlag.FAULT, code))
         self._heartbeats_due(command_ns, events)
         return events
+
+    def _tpdo1_cycle(self, command_ns: int) -> None:
+        """Start counting this cycle's TPDO1 (again: the steady decoder may have counted them
+        before absorb reads the same frames)."""
+        if command_ns != self._tpdo1_cycle_ns:
+            self._tpdo1_cycle_ns = command_ns
+            for i in range(self.n):
+                self._tpdo1_seen[i] += self._tpdo1_now[i]
+        self._tpdo1_now = [0] * self.n
+
+    def _too_many_tpdo1(self, i: int) -> bool:
+        """More TPDO1 of drive i than SYNCs sent since its bring-up (a SYNC is counted as it is
+        sent, its TPDOs come later)."""
+        return self._watching[i] and self._tpdo1_seen[i] + self._tpdo1_now[i] > self._syncs_sent[i]
 
     def _heartbeat(self, i: int, state: int, arrival_ns: int, events: list) -> None:
         if not self._watching[i]:

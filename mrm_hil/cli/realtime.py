@@ -82,6 +82,8 @@ def register(app: typer.Typer) -> None:
         buses: str = typer.Option("virtual,udp_multicast", "--buses", help="Comma-separated: virtual, udp_multicast."),
         controller: str = typer.Option("proposed", "--controller", "-c", help=f"Controller of the sessions: {help_text()}"),
         lockstep_s: float = typer.Option(3.0, "--lockstep-s", help="Simulated seconds of each lock-step run (0: skip)."),
+        lockstep_profiles: str = typer.Option("mrm2,mrm3", "--lockstep-profiles", help="Comma-separated profiles of the lock-step runs, side by side (e.g. mrm2,mrm2-cia402: a protocol against mrmcan)."),
+        session_profile: str = typer.Option("mrm2-vm", "--session-profile", help="Profile of the real-time sessions (its protocol's host work per cycle)."),
         wake_cycles: int = typer.Option(3000, "--wake-cycles", help="Periods of each wake-lateness method."),
         soak: float = typer.Option(0.0, "--soak", help="Also run a SOAK-second udp_multicast session against an emulator process (e.g. 60)."),
         soak_profile: str = typer.Option("mrm2-vm", "--soak-profile", help="Profile of the soak session."),
@@ -111,6 +113,7 @@ def register(app: typer.Typer) -> None:
         prepare_kernels()  # a cold cache's compile time is not the benchmark's
         report = run_benchmark(
             duration_s=duration, buses=names, controller=controller, lockstep_s=lockstep_s,
+            lockstep_profiles=tuple(p.strip() for p in lockstep_profiles.split(",") if p.strip()), session_profile=session_profile,
             wake_cycles=wake_cycles, soak_s=soak, soak_profile=soak_profile, port=port, soak_controller=soak_controller,
             soak_rate_hz=soak_rate, spin_window_s=spin_window, progress=lambda line: print(f"bench: {line}", file=sys.stderr, flush=True),
         )

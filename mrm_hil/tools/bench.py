@@ -613,11 +613,21 @@ def check_options(duration_s, buses, controller, lockstep_s, wake_cycles, soak_s
 def run_benchmark(duration_s: float = 4.0, buses=("virtual", "udp_multicast"), controller: str = "proposed",
                   lockstep_s: float = 3.0, wake_cycles: int = 3000, soak_s: float = 0.0, soak_profile: str = "mrm2-vm",
                   port: int = 47610, soak_controller: str | None = None, soak_rate_hz: float | None = None,
-                  spin_window_s: float | None = None, progress: Callable[[str], None] = lambda line: None) -> dict:
+                  spin_window_s: float | None = None, progress: Callable[[str], None] = lambda line: None,
+                  lockstep_profiles=("mrm2", "mrm3"), session_profile: str = "mrm2-vm") -> dict:
     from mrm_hil import __version__
 
     check_options(duration_s, buses, controller, lockstep_s, wake_cycles, soak_s, soak_profile, port, soak_controller,
                   soak_rate_hz, spin_window_s)
+    from mrm_hil.errors import ConfigError
+
+    if not lockstep_profiles:
+        raise ConfigError("--lockstep-profiles: give at least one profile")
+    for option, name in [("--lockstep-profiles", p) for p in lockstep_profiles] + [("--session-profile", session_profile)]:
+        try:  # a bad name now, not after minutes of benchmark
+            load_profile(name)
+        except ConfigError as e:
+            raise ConfigError(f"{option}: {e}") from None
     report: dict = {"benchmark": "mrm-hil bench", "version": __version__, "machine_before": machine_info()}
 
     def part(name: str, fn):
@@ -636,14 +646,14 @@ def run_benchmark(duration_s: float = 4.0, buses=("virtual", "udp_multicast"), c
         for i, bus in enumerate(buses):
             report["sessions"][bus] = part(
                 f"{bus} session {duration_s:g} s",
-                lambda bus=bus, i=i: session_benchmark(bus, controller, duration_s, port=port + 10 * i, tmp=Path(tmp),
-                                                         spin_window_s=spin_window_s),
+                lambda bus=bus, i=i: session_benchmark(bus, controller, duration_s, session_profile, port=port + 10 * i,
+                                                         tmp=Path(tmp), spin_window_s=spin_window_s),
             )
             report["sessions"][bus].pop("log_path", None)
         if lockstep_s > 0:
             report["lockstep"] = {
                 f"{name}": part(f"lock-step {name}", lambda name=name: lockstep_speed(name, controller, lockstep_s))
-                for name in ("mrm2", "mrm3")
+                for name in lockstep_profiles
             }
         if soak_s > 0:
             report["soak"] = part(
