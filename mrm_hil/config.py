@@ -309,13 +309,25 @@ class JointConfig(_Model):
 
 
 class ForceSensorConfig(_Model):
-    """The six-axis force/torque sensor at the hand (emulated: the human's force plus bias and noise)."""
+    """The six-axis force/torque sensor at the hand, as the hardware has it: a node on the bus,
+    answering each cycle in the bus protocol's framing (mrmcan: FT_FEEDBACK; CiA 402: the node's
+    TPDO1 with fx, fy in 0.01 N). Profiles written before this table gave present and node_id under
+    [emulator.force_sensor]; they are read there still, as if given here."""
 
     present: bool = Field(True, description="the arm has the sensor (drc and dismc use its force; it is logged "
                           "for every controller)")
     node_id: Annotated[int, Field(ge=NODE_ID_MIN, le=NODE_ID_MAX)] = Field(
-        0x20, description="the sensor's node id (mrmcan: FT_FEEDBACK 0x180 + node); may equal a joint's, whose frames "
-        "use other ids")
+        0x20, description="the sensor's node id (mrmcan: FT_FEEDBACK 0x180 + node; CiA 402: TPDO1 0x180 + node); "
+        "over mrmcan it may equal a joint's, whose frames use other ids")
+
+
+#: the sensor's keys that once were under [emulator.force_sensor] (read there still, moved)
+_SENSOR_HARDWARE_KEYS = ("present", "node_id")
+
+
+class EmulatedForceSensorConfig(_Model):
+    """How the emulated force sensor measures: the human's force plus bias and noise, delayed."""
+
     noise_n: NonNegativeFloat = Field(0.1, description="emulated: standard deviation of the white noise on each force axis")
     bias_drift_n: NonNegativeFloat = Field(0.2, description="emulated: amplitude of the slow sinusoidal bias drift on "
                                            "each force axis")
@@ -349,7 +361,8 @@ class EmulatorConfig(_Model):
         0.015, description="delay from the BRAKE_RELEASE command to the brake letting go")
     brake_holding_torque_nm: PositiveFloat = Field(1.0, description="the brake's holding torque on the motor shaft "
                                                    "(motor side; it slips above)")
-    force_sensor: ForceSensorConfig = Field(ForceSensorConfig(), description="the force sensor: [emulator.force_sensor]")
+    force_sensor: EmulatedForceSensorConfig = Field(EmulatedForceSensorConfig(), description="how the emulated force "
+                                                    "sensor measures: [emulator.force_sensor]")
     faults: tuple[str, ...] = Field((), description="fault specs as for --fault, e.g. 'drop-feedback:at=2,joint=1' "
                                     "(added to those of --fault)")
 
@@ -458,6 +471,8 @@ class Profile(_Model):
     control: ControlConfig = Field(ControlConfig(), description="the control loop and the controller it runs")
     arm: ArmConfig = Field(description="the arm's geometry, masses and start pose")
     joints: tuple[JointConfig, ...] = Field(description="the joint modules: one [[joints]] table per link, base first")
+    force_sensor: ForceSensorConfig = Field(ForceSensorConfig(), description="the force/torque sensor at the hand "
+                                            "on the bus: [force_sensor]")
     emulator: EmulatorConfig = Field(EmulatorConfig(), description="the emulated modules' truth and force sensor")
     human: HumanConfig = Field(HumanConfig(), description="the emulated human")
     safety: SafetyConfig = Field(SafetyConfig(), description="the host's supervision limits")
@@ -518,7 +533,7 @@ class Profile(_Model):
         # stays a ProtocolError (exit 3), as in run
         protocol, ids = _protocol(self.bus.protocol), [j.node_id for j in self.joints]
         try:
-            protocol.cycle_frames(self.n_joints, self.emulator.force_sensor.present, ids)
+            protocol.cycle_frames(self.n_joints, self.force_sensor.present, ids)
         except ProtocolError as e:
             raise ValueError(f"joints: protocol {self.bus.protocol} refuses node ids {ids}: {e}") from None
         most = protocol.max_motor_torque_nm()
@@ -634,7 +649,7 @@ def _parse(label: str, raw: bytes) -> dict:
     if not isinstance(data, dict):
         raise ConfigError(f"profile {label}: (top level): must be a table of keys, got {type(data).__name__}")
     _reject_non_finite(data, label, "", 0)
-    return data
+    return _sensor_hardware_moved(data, f"profile {label}")  # each file by itself, before an extends merges it
 
 
 def _origin(label: str, name_or_path) -> tuple[str, object]:
@@ -750,10 +765,31 @@ def _reject_non_finite(value, label: str, where: str, depth: int) -> None:
             _reject_non_finite(v, label, f"{where}.{i}", depth + 1)
 
 
+def _sensor_hardware_moved(data: dict, label: str) -> dict:
+    """present and node_id describe the hardware ([force_sensor]); profiles written before give
+    them under [emulator.force_sensor], read there as if given in [force_sensor]."""
+    emulator = data.get("emulator")
+    emulated = emulator.get("force_sensor") if isinstance(emulator, dict) else None
+    if not isinstance(emulated, dict) or not any(k in emulated for k in _SENSOR_HARDWARE_KEYS):
+        return data
+    emulated = dict(emulated)
+    hardware = data.get("force_sensor")
+    hardware = dict(hardware) if isinstance(hardware, dict) else {}
+    for key in _SENSOR_HARDWARE_KEYS:
+        if key in emulated:
+            value = emulated.pop(key)
+            if key in hardware and hardware[key] != value:
+                raise ConfigError(f"{label}: force_sensor.{key}: given as {hardware[key]!r} and as {value!r} under "
+                                  "[emulator.force_sensor], its old place; give it once, in [force_sensor]")
+            hardware[key] = value
+    return {**data, "emulator": {**emulator, "force_sensor": emulated}, "force_sensor": hardware}
+
+
 def _validate(data: dict, label: str) -> Profile:
     # Validated as JSON in strict mode: a profile's values are typed (TOML, JSON), so a bool or a
     # string where a number belongs is a mistake, never converted (node_id = true would be node 1,
     # gear_ratio = "100" a silent 100.0); a whole number is still a valid float, as in JSON.
+    data = _sensor_hardware_moved(data, label)
     try:
         text = json.dumps(data, default=_plain)
     except (TypeError, ValueError, RecursionError) as e:

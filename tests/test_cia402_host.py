@@ -207,7 +207,7 @@ def test_two_force_sensor_tpdos_in_a_cycle_are_read_in_order_and_never_a_drives(
     # (real time: a late one beside the fresh one; the sensor's node is no drive's)
     c = Cycle()
     c.answered(Request.PING)
-    sensor = 0x180 + c.profile.emulator.force_sensor.node_id
+    sensor = 0x180 + c.profile.force_sensor.node_id
     for _ in range(3):
         frames = [RawFrame(c.command_ns, sensor, (100).to_bytes(2, "little", signed=True) + bytes(6), True),
                   RawFrame(c.command_ns, sensor, (-250).to_bytes(2, "little", signed=True) + bytes(6), True)]

@@ -537,7 +537,7 @@ def test_the_emulated_sensors_compiled_frames_are_those_of_encode_ft_feedback(ar
 
     profile = load_profile("mrm2")
     link = MrmcanModuleLink(profile)
-    args.update(node=profile.emulator.force_sensor.node_id, mz_nm=0.0, status=0)
+    args.update(node=profile.force_sensor.node_id, mz_nm=0.0, status=0)
     for force in (args["fx_n"], fx, edge):
         args["fx_n"] = force
         frame = codec.encode_ft_feedback(**args)

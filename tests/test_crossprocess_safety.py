@@ -145,7 +145,7 @@ def test_a_host_listens_for_the_frames_only_a_host_sends(name):
     host, modules = host_receive_ids(profile), module_receive_ids(profile)
     nodes = [j.node_id for j in profile.joints]
     answers = {base + n for n in nodes for base in (codec.FEEDBACK_BASE_ID, codec.CONTROL_ACK_BASE_ID, codec.STATUS_BASE_ID)}
-    answers.add(codec.FT_FEEDBACK_BASE_ID + profile.emulator.force_sensor.node_id)
+    answers.add(codec.FT_FEEDBACK_BASE_ID + profile.force_sensor.node_id)
     only_a_host_sends = {codec.TORQUE_CMD_BASE_ID + (n - 1) // 4 for n in nodes}
     only_a_host_sends |= {codec.CONTROL_BASE_ID + n for n in nodes} | {codec.HOST_HEARTBEAT_ID}
     assert set(modules) == only_a_host_sends

@@ -224,14 +224,14 @@ def test_node_ids_span_the_protocol_range():
     p = load_profile("mrm2")
     joints = [j.model_dump() for j in p.joints]
     joints[0]["node_id"], joints[1]["node_id"] = 1, 127
-    assert p.with_overrides(joints=joints, emulator={"force_sensor": {"present": False}}).joints[1].node_id == 127
+    assert p.with_overrides(joints=joints, force_sensor={"present": False}).joints[1].node_id == 127
     for bad in (0, 128):
         joints[1]["node_id"] = bad
         with pytest.raises(ConfigError, match="joints.1.node_id"):
             p.with_overrides(joints=joints)
     for bad in (0, 128):
-        with pytest.raises(ConfigError, match="emulator.force_sensor.node_id"):
-            p.with_overrides(emulator={"force_sensor": {"node_id": bad}})
+        with pytest.raises(ConfigError, match="force_sensor.node_id"):
+            p.with_overrides(force_sensor={"node_id": bad})
 
 
 @pytest.mark.parametrize("nodes, sensor", [([1, 40], True), ([1, 40], False), ([5, 31], True), ([126, 127], False)])
@@ -247,10 +247,10 @@ def test_what_the_protocol_schedule_refuses_is_a_profile_error(nodes, sensor):
         PROTOCOL.cycle_frames(2, sensor, nodes)
     except ProtocolError as e:
         with pytest.raises(ConfigError) as info:
-            p.with_overrides(joints=joints, emulator={"force_sensor": {"present": sensor}})
+            p.with_overrides(joints=joints, force_sensor={"present": sensor})
         assert f"joints: protocol mrmcan refuses node ids {nodes}: {e}" in str(info.value)
     else:
-        p.with_overrides(joints=joints, emulator={"force_sensor": {"present": sensor}})
+        p.with_overrides(joints=joints, force_sensor={"present": sensor})
 
 
 def test_no_frame_of_a_joint_shares_an_id_with_the_force_sensor():
@@ -273,7 +273,7 @@ def test_no_frame_of_a_joint_shares_an_id_with_the_force_sensor():
 def test_a_session_runs_with_the_sensor_on_a_joints_node_number(tmp_path, channel):
     from mrm_hil.host.session import Session, SessionOptions
 
-    p = load_profile("mrm2").with_overrides(bus={"channel": channel}, emulator={"force_sensor": {"node_id": 2}})
+    p = load_profile("mrm2").with_overrides(bus={"channel": channel}, force_sensor={"node_id": 2})
     result = Session(p, SessionOptions(controller="pd", duration_s=0.2, lockstep=True, log_path=tmp_path / "s.mcap",
                                        seed=1)).run()
     assert result.exit_code == 0, result.reason
@@ -361,3 +361,18 @@ def test_profile_check_refuses_what_run_refuses_with_the_same_line(tmp_path):
         make_controller("proposed", load_profile(one))
     code, _, err = _cli("profile", "check", one)
     assert (code, err) == (2, f"mrm-hil: error: {run_says.value}\n")
+
+
+def test_the_force_sensor_of_a_profile_written_before_it_moved_is_read_from_its_old_place(tmp_path):
+    # present and node_id describe the hardware ([force_sensor]); a profile that gives them under
+    # [emulator.force_sensor], as profiles did, means the same; given in both places, differently, it is refused
+    old = tmp_path / "old.toml"
+    old.write_text('extends = "mrm2"\nname = "old"\n[emulator.force_sensor]\npresent = false\nnode_id = 0x21\n'
+                   "noise_n = 0.0\n")
+    p = load_profile(old)
+    assert (p.force_sensor.present, p.force_sensor.node_id, p.emulator.force_sensor.noise_n) == (False, 0x21, 0.0)
+    both = tmp_path / "both.toml"
+    both.write_text('extends = "mrm2"\nname = "both"\n[force_sensor]\npresent = true\n'
+                    "[emulator.force_sensor]\npresent = false\n")
+    with pytest.raises(ConfigError, match=r"force_sensor.present: given as True and as False under \[emulator.force_sensor\]"):
+        load_profile(both)

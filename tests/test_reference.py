@@ -51,7 +51,7 @@ def test_every_field_of_every_model_is_described_and_documented():
             assert field.description and len(field.description) > 3, f"{model.__name__}.{name} has no description"
             assert f"| `{name}` |" in text, f"{model.__name__}.{name} is not in PROFILE.md"
     for title in ("## Top level", "## [bus]", "## [control]", "## [arm]", "## [[joints]]", "## [joints.drive]",
-                  "## [joints.friction]", "## [emulator]", "## [emulator.force_sensor]", "## [human]", "## [safety]",
+                  "## [joints.friction]", "## [force_sensor]", "## [emulator]", "## [emulator.force_sensor]", "## [human]", "## [safety]",
                   "## [controllers.NAME]", "### [controllers.proposed]", "### [controllers.pd]", "## extends"):
         assert f"\n{title}\n" in text, title
 

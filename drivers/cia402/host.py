@@ -60,7 +60,7 @@ class Cia402HostLink(HostLink):
         self._joint_of_node = {node: i for i, node in enumerate(self._nodes)}
         self._names = [f"joint {i + 1} ({j.name}, node {j.node_id})" for i, j in enumerate(joints)]
         self._link_modulus = [1 << j.link_encoder_bits for j in joints]
-        fs = profile.emulator.force_sensor
+        fs = profile.force_sensor
         self._sensor_id = 0x180 + fs.node_id if fs.present else None  # its TPDO: fx, fy (0.01 N)
         self._statusword: list[int | None] = [None] * n
         self._position: list[int | None] = [None] * n  # the drive's last position, increments (32 bits)

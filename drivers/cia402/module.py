@@ -51,7 +51,7 @@ class Cia402ModuleLink(ModuleLink):
         self.drives = [EmulatedDrive(node) for node in self._nodes]
         for drive in self.drives:
             drive.power_on(0)
-        fs = profile.emulator.force_sensor
+        fs = profile.force_sensor
         self._sensor_node = fs.node_id
         self._syncs = 0
         self._pending: dict[int, bytes] = {}  # joint -> its RPDO since the last SYNC

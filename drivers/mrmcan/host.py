@@ -31,7 +31,7 @@ def host_receive_ids(profile) -> list[int]:
     nodes = [j.node_id for j in profile.joints]
     ids = [codec.FEEDBACK_BASE_ID + n for n in nodes] + [codec.CONTROL_ACK_BASE_ID + n for n in nodes]
     ids += [codec.STATUS_BASE_ID + n for n in nodes]
-    fs = profile.emulator.force_sensor
+    fs = profile.force_sensor
     if fs.present:
         ids.append(codec.FT_FEEDBACK_BASE_ID + fs.node_id)
     return ids + module_receive_ids(profile)
@@ -53,7 +53,7 @@ class MrmcanHostLink(HostLink):
         joints = profile.joints
         self._names = [f"joint {i + 1} ({j.name}, node {j.node_id})" for i, j in enumerate(joints)]
         self._joint_of_node = {j.node_id: i for i, j in enumerate(joints)}
-        fs = profile.emulator.force_sensor
+        fs = profile.force_sensor
         self._sensor_node = fs.node_id if fs.present else None
         # TORQUE_CMD groups and, in each, (slot, joint index) of its nodes: node 4g + s + 1
         slots_of_group: dict[int, list[tuple[int, int]]] = {}

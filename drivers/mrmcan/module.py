@@ -27,7 +27,7 @@ class MrmcanModuleLink(ModuleLink):
         nodes = [j.node_id for j in profile.joints]
         self._nodes = np.array(nodes, np.int64)
         self._joint_of_node = {node: i for i, node in enumerate(nodes)}
-        fs = profile.emulator.force_sensor
+        fs = profile.force_sensor
         self._sensor_node = fs.node_id
         self._fb_registers = crc_registers(codec.FEEDBACK_BASE_ID, nodes)
         self._st_registers = crc_registers(codec.STATUS_BASE_ID, nodes)

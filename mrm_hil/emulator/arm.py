@@ -86,9 +86,9 @@ class EmulatedArm:
         self._x, self._aux = self.plant.state_arrays()
         self._tau_buffer, self._brake_buffer = self.plant.input_buffers()
         self._by_node = {m.node_id: i for i, m in enumerate(self.modules)}
-        fs = profile.emulator.force_sensor
-        self.sensor_present = fs.present
-        self.sensor_node = fs.node_id
+        fs = profile.emulator.force_sensor  # how it measures; the hardware's description: profile.force_sensor
+        self.sensor_present = profile.force_sensor.present
+        self.sensor_node = profile.force_sensor.node_id
         self._sensor_rng = np.random.default_rng([seed, 0xF5])
         phase_x, phase_y = self._sensor_rng.uniform(0, 2 * math.pi, 2)
         self._fs = fs

@@ -364,7 +364,7 @@ class Emulator:
         for warning in apply_realtime_options(opts.realtime):
             self._warnings.append(warning)
             self._say(f"warning: {warning}")
-        sensor = " + force sensor" if self.profile.emulator.force_sensor.present else ""
+        sensor = " + force sensor" if self.profile.force_sensor.present else ""
         faults = f", faults: {', '.join(f.text or f.kind.value for f in opts.faults)}" if opts.faults else ""
         until = f"for {opts.duration_s:g} s" if opts.duration_s is not None else "until stopped (Ctrl-C)"
         self._say(

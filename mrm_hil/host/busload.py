@@ -14,7 +14,7 @@ REFUSE_FRACTION = 1.00
 def busload_of(profile: Profile, rate_hz: float | None = None):
     """The worst-case load of the profile's cycle at its control rate (or at rate_hz)."""
     protocol = load_protocol(profile.bus.protocol)
-    frames = protocol.cycle_frames(profile.n_joints, profile.emulator.force_sensor.present,
+    frames = protocol.cycle_frames(profile.n_joints, profile.force_sensor.present,
                                    [j.node_id for j in profile.joints])
     return busload_of_frames(frames, profile.control.rate_hz if rate_hz is None else rate_hz, profile.bus.bitrate_bps)
 
@@ -45,7 +45,7 @@ def check_busload(profile: Profile) -> str | None:
 def render_busload(result) -> str:
     profile, load = result
     lines = [
-        f"profile {profile.name}: {profile.n_joints} joints, force sensor {'yes' if profile.emulator.force_sensor.present else 'no'}, "
+        f"profile {profile.name}: {profile.n_joints} joints, force sensor {'yes' if profile.force_sensor.present else 'no'}, "
         f"{profile.control.rate_hz:g} Hz, {profile.bus.bitrate_bps / 1e6:g} Mbit/s, protocol {profile.bus.protocol}",
         f"{'frame':<16} {'id':>6} {'dir':<13} {'frames/cycle':>12} {'bits/frame':>10} {'bits/cycle':>10}",
     ]

@@ -53,7 +53,7 @@ class Measurement:
         ]
         self.trackers = [JointTracker(s, js, i, link.motor_count_bits) for i, s in enumerate(self.specs)]
         self.gammas = [j.gear_ratio for j in profile.joints]
-        self.sensor_node = profile.emulator.force_sensor.node_id if profile.emulator.force_sensor.present else None
+        self.sensor_node = profile.force_sensor.node_id if profile.force_sensor.present else None
         # q and theta_m: copies of the JointState's rows, refreshed each cycle (what the
         # controller, the log and the phases read); the rows below are the store itself.
         js.q_rad[:] = profile.arm.start_pose_rad

@@ -128,7 +128,7 @@ class HostLink(ABC):
     @property
     def answers_per_cycle(self) -> int:
         """Frames that answer one command (a real-time cycle waits for them up to its window)."""
-        return len(self.profile.joints) + (1 if self.profile.emulator.force_sensor.present else 0)
+        return len(self.profile.joints) + (1 if self.profile.force_sensor.present else 0)
 
     def __init__(self, profile):
         self.profile = profile

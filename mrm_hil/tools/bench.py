@@ -394,7 +394,7 @@ def session_benchmark(interface: str, controller: str = "proposed", duration_s: 
         profile = profile.with_overrides(control={"rate_hz": rate_hz})
     if spin_window_s is not None:
         profile = profile.with_overrides(control={"spin_window_s": spin_window_s})
-    n, sensor = profile.n_joints, profile.emulator.force_sensor.present
+    n, sensor = profile.n_joints, profile.force_sensor.present
     if interface == "virtual":
         channel = f"bench-session-{os.getpid()}"
         bus = f"virtual:{channel}"
