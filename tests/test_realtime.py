@@ -413,3 +413,31 @@ def test_bench_command_prints_one_json_line_and_a_table(tmp_path):
         assert w["median_us"] <= w["p90_us"] <= w["p99_us"] <= w["max_us"], w
     assert wake["sleep_then_spin"]["median_us"] >= 0
     assert "lock-step mrm3:" in result.stderr and "host work" in result.stderr
+
+
+def test_frames_from_before_the_sessions_time_0_are_dropped_and_a_later_one_kept(mrm2):
+    # other nodes' periodic frames queued while a real-time session set up are stamped before its
+    # time 0 (no log time holds them): dropped at the start and counted; one after 0 is the first read's
+    from mrm_hil.host.hardware import BusHardware
+    from mrm_hil.io.clock import RealTimeClock
+    from mrm_hil.io.transport import RawFrame
+    from mrm_hil.protocol.registry import load_protocol
+
+    class Queue:
+        def __init__(self, frames):
+            self.frames = list(frames)
+
+        def drain(self):
+            frames, self.frames = self.frames, []
+            return frames
+
+        def receive(self, timeout_s):
+            return None
+
+    early = [RawFrame(-300_000_000, 0x701, b"\x05", True), RawFrame(-1, 0x702, b"\x05", True)]
+    later = RawFrame(5, 0x181, bytes(8), True)
+    link = load_protocol("mrmcan").host_link(mrm2)
+    hw = BusHardware(mrm2, link, RealTimeClock(0), "virtual", "x", transport=Queue(early + [later]))
+    hw.open()
+    assert hw.discard_before_start() == 2
+    assert hw.read(1_000_000) == [later] and hw.read(2_000_000) == []

@@ -32,6 +32,7 @@ class BusHardware:
         self.transport = None
         self.sent: list[RawFrame] = []  # this cycle's frames, as the bus stamped them
         self.command_ns = 0  # when the last command went out: the drives sampled then
+        self._carried: list[RawFrame] = []  # read at the session's start, for its first cycle
         self._window_ns = int(profile.bus.receive_window_s * 1e9)
 
     # ----------------------------------------------------------------- lifecycle
@@ -54,6 +55,15 @@ class BusHardware:
         if self.transport is not None:
             self.transport.close()
 
+    def discard_before_start(self) -> int:
+        """At session time 0 (the clock just restarted): drop the frames that arrived before it
+        (other nodes' periodic frames, queued while the session set up: stamped before time 0,
+        no log time can hold them) and keep any later one for the first read; returns how many
+        were dropped."""
+        frames = self.transport.drain()
+        self._carried = [f for f in frames if f.timestamp_ns >= 0]
+        return len(frames) - len(self._carried)
+
     # ----------------------------------------------------------------- a cycle
     def read(self, deadline_ns: int) -> list[RawFrame]:
         """The frames that arrived since the last read. In real time, while the last command's
@@ -64,6 +74,8 @@ class BusHardware:
         if not self.clock.is_realtime:
             return self.transport.drain()
         frames = self.transport.drain()
+        if self._carried:
+            frames, self._carried = self._carried + frames, []
         expected = self.link.answers_per_cycle
         # only the last command's answers count: an older one (late, or its counter aliasing after
         # a stall) must not end the wait

@@ -205,6 +205,8 @@ class Session:
         if self.clock.is_realtime:
             # the wall time of session time 0, for joining with outside observations (a kill)
             self.log_event("clock", "runtime", f"session clock started at wall time {wall_time_ns()} ns")
+            if before := self.hardware.discard_before_start():  # other nodes' periodic frames while it set up
+                self.log_event("info", "bus", f"{before} frames from before the session's time 0 not read or logged")
             if self.emulator is not None:
                 self.emulator.start_realtime()
                 self.clock.yield_gil = True  # the emulator thread answers while the loop waits
