@@ -10,10 +10,10 @@ from mrm_hil.log import open_log
 
 
 def make_lockstep_log(tmp_path_factory, channel: str, duration_s: float, seed: int = 0, controller: str = "pd",
-                 **overrides):
-    """The MCAP log of an mrm2 lock-step session on its own virtual channel (overrides: profile
-    sections, e.g. human={"ramp_in_s": 0.1}); the session must end with exit 0."""
-    profile = load_profile("mrm2").with_overrides(bus={"channel": channel}, **overrides)
+                     profile_name: str = "mrm2", **overrides):
+    """The MCAP log of a lock-step session (mrm2 unless profile_name says) on its own virtual
+    channel (overrides: profile sections, e.g. human={"ramp_in_s": 0.1}); it must end with exit 0."""
+    profile = load_profile(profile_name).with_overrides(bus={"channel": channel}, **overrides)
     path = tmp_path_factory.mktemp(channel) / "s.mcap"
     options = SessionOptions(controller=controller, duration_s=duration_s, lockstep=True, log_path=path, seed=seed)
     result = Session(profile, options).run()

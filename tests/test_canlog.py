@@ -20,9 +20,9 @@ from mrm_hil.log import open_log
 from _session_logs import make_lockstep_log
 
 
-@pytest.fixture(scope="module")
-def session_log(tmp_path_factory):
-    return make_lockstep_log(tmp_path_factory, "test-canlog-1", 0.2)
+@pytest.fixture(scope="module", params=["mrm2", "mrm2-cia402"])  # mrmcan's frames and CiA 402's
+def session_log(tmp_path_factory, request):
+    return make_lockstep_log(tmp_path_factory, f"test-canlog-{request.param}", 0.2, profile_name=request.param)
 
 
 def test_entry_points_are_registered_in_python_cans_groups():
@@ -86,7 +86,7 @@ def test_logreader_yields_every_frame_of_a_session_log(session_log):
     for rec, msg in zip(records, msgs):
         assert (msg.arbitration_id, bytes(msg.data), msg.is_rx) == (rec["arbitration_id"], rec["data"], rec["direction"] == "rx")
         assert seconds_to_ns(msg.timestamp) == rec["timestamp_ns"]
-        assert msg.channel == "virtual:test-canlog-1"
+        assert msg.channel == open_log(session_log).metadata["mrm_hil"]["bus"]
     rx = list(McapReader(session_log, direction="rx"))
     assert len(rx) == sum(r["direction"] == "rx" for r in records) and all(m.is_rx for m in rx)
 

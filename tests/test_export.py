@@ -21,9 +21,11 @@ from _session_logs import make_lockstep_log
 runner = CliRunner()
 
 
-@pytest.fixture(scope="module")
-def session_log(tmp_path_factory):
-    return make_lockstep_log(tmp_path_factory, "test-export-1", 0.5, seed=3)
+# every export over each protocol's frames: mrmcan's, and CiA 402's (SYNC with no data, RPDOs,
+# TPDOs, SDO, NMT, heartbeats)
+@pytest.fixture(scope="module", params=["mrm2", "mrm2-cia402"])
+def session_log(tmp_path_factory, request):
+    return make_lockstep_log(tmp_path_factory, f"test-export-{request.param}", 0.5, seed=3, profile_name=request.param)
 
 
 def _expected_columns(log, topic):
@@ -193,7 +195,7 @@ def test_candump_export_reads_back_in_python_can_as_the_same_frames(session_log,
     assert len(text) == len(records)
     bad = [t for t in text if not line.match(t)]
     assert not bad, bad[:3]
-    assert text[0].split()[1] == "test-export-1"  # the logged bus channel names the interface
+    assert text[0].split()[1] == open_log(session_log).metadata["mrm_hil"]["bus"].split(":")[-1]  # the logged channel names the interface
     back = list(can.LogReader(out))
     assert len(back) == len(records)
     for rec, msg in zip(records, back):
