@@ -122,7 +122,23 @@ class _NoTorqueMode:
     reason = r"mode of operation: cyclic synchronous torque \(0x6060:00\).*0x06090030"
 
 
-@pytest.mark.parametrize("node", [_WrongDeviceType(), _NoTorqueMode()], ids=["wrong-device-type", "sdo-abort"])
+class _OtherEncoder:
+    """The elbow's drive counts 65536 increments a motor revolution, the profile 16384."""
+
+    def adapt(self, drive):
+        set_data = drive.node.set_data
+
+        def resolution_of_its_own(index, sub, data, *args, **kwargs):  # whatever the emulator configures
+            set_data(index, sub, (65536).to_bytes(4, "little") if (index, sub) == (0x608F, 1) else data, *args, **kwargs)
+
+        drive.node.set_data = resolution_of_its_own
+
+    reason = (r"position encoder resolution: motor revolutions \(0x608F:02\): position encoder resolution 0x608F is "
+              r"65536 increments per 1 motor revolution\(s\); the profile's motor_encoder_counts_per_rev is 16384")
+
+
+@pytest.mark.parametrize("node", [_WrongDeviceType(), _NoTorqueMode(), _OtherEncoder()],
+                         ids=["wrong-device-type", "sdo-abort", "encoder-resolution"])
 def test_a_drive_that_fails_its_bringup_refuses_the_session_before_it_enables(channel, tmp_path, monkeypatch, node):
     # the bring-up stops at the step, the session never enables, exit 3 (as a module missing)
     from mrm_hil.drivers.cia402 import module

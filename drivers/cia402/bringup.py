@@ -1,5 +1,6 @@
 """Bringing a CiA 402 drive up for cyclic synchronous torque, step by step without blocking: NMT
 pre-operational, the device type checked, the mode of operation, the rated torque read, the
+position encoder resolution checked against the profile's motor encoder (0x608F), the
 heartbeats (the drive's producer, its consumer of the host's), the SYNC period, the PDO mappings,
 NMT operational. Each SDO step sends its request and waits for the answer in a later cycle; the
 caller decides how long to wait (its phase's budget) and ends the bring-up when it stops.
@@ -25,7 +26,8 @@ _INVALID = 0x8000_0000
 @dataclass(frozen=True)
 class Step:
     """One step: an NMT command (nmt set), or an SDO download (value set) or upload of index:sub;
-    an upload's `check` says what is wrong with the value read (None: nothing), `keep` names it."""
+    an upload's `check` says what is wrong with the value read, given the values kept before it
+    (None: nothing), `keep` names it."""
 
     what: str
     index: int = 0
@@ -33,7 +35,7 @@ class Step:
     value: int | None = None
     size: int = 4
     nmt: int | None = None
-    check: object = None  # Callable[[int], str | None]
+    check: object = None  # Callable[[int, dict[str, int]], str | None]: the value, those kept before it
     keep: str | None = None
 
 
@@ -44,16 +46,31 @@ class BringupConfig:
     heartbeat_ms: int = 100  # the drive's producer heartbeat
     host_heartbeat_timeout_ms: int = 300  # the drive's consumer: the host's heartbeat at most this old
     status_every_syncs: int = 1  # TPDO2 (statusword, torque, velocity) on every n-th SYNC
+    # the profile's motor encoder: 0x6064 must count this many increments a motor revolution
+    # (0x608F); None: not checked
+    motor_counts_per_rev: int | None = None
 
 
-def _device_type_check(value: int) -> str | None:
+def _device_type_check(value: int, _read: dict) -> str | None:
     if value & 0xFFFF != DEVICE_PROFILE_402:
         return f"device type 0x{value:08X} is not a CiA 402 drive (profile 0x{DEVICE_PROFILE_402:04X})"
     return None
 
 
-def _rated_torque_check(value: int) -> str | None:
+def _rated_torque_check(value: int, _read: dict) -> str | None:
     return "motor rated torque 0x6076 is 0 mN·m" if value == 0 else None
+
+
+def _resolution_check(counts_per_rev: int):
+    def check(revolutions: int, read: dict) -> str | None:
+        increments = read["encoder_increments"]
+        if revolutions == 0 or increments != counts_per_rev * revolutions:
+            return (f"position encoder resolution 0x608F is {increments} increments per {revolutions} motor "
+                    f"revolution(s); the profile's motor_encoder_counts_per_rev is {counts_per_rev}: the torsion, "
+                    "so the torque estimate, would be wrong by their ratio")
+        return None
+
+    return check
 
 
 def _pdo(comm: int, mapping: int, cob_id: int, transmission: int, objects: list[int], name: str) -> list[Step]:
@@ -76,6 +93,9 @@ def cst_steps(node_id: int, config: BringupConfig = BringupConfig()) -> list[Ste
         Step("device type", 0x1000, 0, check=_device_type_check),
         Step("mode of operation: cyclic synchronous torque", 0x6060, 0, CYCLIC_SYNCHRONOUS_TORQUE, size=1),
         Step("motor rated torque", 0x6076, 0, check=_rated_torque_check, keep="rated_torque_mnm"),
+        *([Step("position encoder resolution: increments", 0x608F, 1, keep="encoder_increments"),
+           Step("position encoder resolution: motor revolutions", 0x608F, 2,
+                check=_resolution_check(config.motor_counts_per_rev))] if config.motor_counts_per_rev else []),
         Step("producer heartbeat", 0x1017, 0, config.heartbeat_ms, size=2),
         Step("consumer heartbeat of the host", 0x1016, 1, config.host_node << 16 | config.host_heartbeat_timeout_ms),
         Step("communication cycle period", 0x1006, 0, round(1e6 / config.rate_hz)),
@@ -138,7 +158,7 @@ class Bringup:
         else:
             if response.kind == "upload":
                 value = int.from_bytes(response.data, "little")
-                problem = step.check(value) if step.check is not None else None
+                problem = step.check(value, self.values) if step.check is not None else None
                 if problem is not None:
                     self.failure = f"{where}: {problem}"
                     return

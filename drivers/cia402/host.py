@@ -6,7 +6,7 @@ with TPDO1 (position, load-side position: a Sample) and TPDO2 (statusword, torqu
 host's heartbeat goes out every 100 ms. The session's requests become:
 
 - PING: the drive's bring-up (bringup.py, by NMT and SDO); answered when it is done (a failed one,
-  a wrong device type or an SDO abort, is a ModuleMissingError naming the node, the step and the
+  a wrong device type or encoder resolution, an SDO abort, is a ModuleMissingError naming the node, the step and the
   object: the session never enables, exit 3);
 - ENABLE / DISABLE: the controlword walks the drive's state machine to operation enabled / to
   switch on disabled; answered when the statusword reports it;
@@ -150,7 +150,9 @@ class Cia402HostLink(HostLink):
         if request == Request.PING:
             # the drive consumes the host's heartbeat with the profile's timeout of the joint
             timeout_ms = round(self.profile.joints[joint].heartbeat_timeout_s * 1000)
-            config = replace(self.config, host_heartbeat_timeout_ms=timeout_ms)
+            # and its position must count the profile's motor encoder increments (0x608F)
+            config = replace(self.config, host_heartbeat_timeout_ms=timeout_ms,
+                             motor_counts_per_rev=self.profile.joints[joint].motor_encoder_counts_per_rev)
             self._bringups[joint] = (Bringup(node, cst_steps(node, config)), ticket)
         elif request in (Request.ENABLE, Request.DISABLE):
             self._want_enabled[joint] = request == Request.ENABLE

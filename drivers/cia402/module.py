@@ -49,6 +49,8 @@ class Cia402ModuleLink(ModuleLink):
         self._nodes = [j.node_id for j in profile.joints]
         self._joint_of = {node: i for i, node in enumerate(self._nodes)}
         self.drives = [EmulatedDrive(node) for node in self._nodes]
+        for drive, joint in zip(self.drives, profile.joints):  # the module's motor encoder (0x608F: per 1 revolution)
+            drive.node.set_data(0x608F, 1, joint.motor_encoder_counts_per_rev.to_bytes(4, "little"))
         for drive in self.drives:
             drive.power_on(0)
         fs = profile.force_sensor
