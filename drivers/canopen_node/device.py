@@ -13,6 +13,7 @@ deterministic). A device profile (a CiA 402 drive, a CiA 406 encoder) adds its o
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
 
 import canopen
 from canopen.objectdictionary import datatypes
@@ -53,6 +54,14 @@ class _NoTask:
         pass
 
 
+class _PdoParameters(NamedTuple):
+    rpdos: list[tuple[int, int, int, list[tuple[int, int, int]]]]  # (number, COB-ID, transmission type, mapping)
+    tpdos: list[tuple[int, int, int, list[tuple[int, int, int]]]]
+    rpdo_mapping: dict[int, list[tuple[int, int, int]]]  # number -> (index, sub-index, bits) of each object
+    objects: dict[tuple[int, int], tuple[object, bool | None]]  # an RPDO's object -> (variable, signed; None: no integer)
+    sync_cob_id: int
+
+
 class CanopenDevice:
     def __init__(self, node_id: int, eds: str | Path):
         self.node_id = node_id
@@ -66,9 +75,10 @@ class CanopenDevice:
         self._pending_rpdo: dict[int, bytes] = {}
         self._next_heartbeat_ns: int | None = None
         # the PDOs' communication and mapping parameters and the SYNC's COB-ID, read from the
-        # dictionary once and again after a write to them (0x1005, 0x1400-0x1BFF) or a reset: reading them from canopen's dictionary
-        # on every frame cost ~150 us a SYNC per drive, most of a 1 kHz cycle for two
-        self._pdo_cache: dict[int, list] | None = None
+        # dictionary once and again after a write to them (0x1005, 0x1400-0x1BFF) or a reset
+        # (_pdo_parameters): reading them on every frame cost ~150 us a SYNC per drive, most of
+        # a 1 kHz cycle for two
+        self._pdo_cache: _PdoParameters | None = None
 
     # ------------------------------------------------------------------ the caller's side
     def power_on(self, now_ns: int) -> list[OutFrame]:
@@ -80,12 +90,12 @@ class CanopenDevice:
         """Everything one received frame makes the device send."""
         if can_id == 0x000:
             self._nmt(bytes(data))
-        elif can_id == self._sync_id():
+        elif can_id == self._pdo_parameters().sync_cob_id:
             self._sync()
         elif can_id == 0x600 + self.node_id:
             self.node.sdo.on_request(can_id, data, now_ns * 1e-9)
         elif self.nmt_state == NMT_OPERATIONAL:
-            for k, cob_id, transmission, _ in self._pdos(0x1400):
+            for k, cob_id, transmission, _ in self._pdo_parameters().rpdos:
                 if cob_id == can_id:
                     if transmission <= 240:
                         self._pending_rpdo[k] = bytes(data)  # applied at the next SYNC
@@ -160,45 +170,38 @@ class CanopenDevice:
         self._sync_count += 1
         if not pack:
             return
-        for _, cob_id, kind, mapping in self._pdos(0x1800):
+        for _, cob_id, kind, mapping in self._pdo_parameters().tpdos:
             if 1 <= kind <= 240 and self._sync_count % kind == 0:
                 self._outbox.send_message(cob_id, b"".join(self.node.get_data(index, sub) for index, sub, _ in mapping))
 
     def _apply_rpdo(self, k: int, data: bytes) -> None:
         # what LocalNode.set_data does (the write callback, then the store), with each mapped
-        # object looked up once (_pdos): set_data finds it again on every write, ~20 us each
-        offset = 0
-        mapping = next(m for number, _, _, m in self._pdos(0x1400) if number == k)
+        # object looked up once (_pdo_parameters): set_data finds it again on every write, ~20 us each
+        parameters = self._pdo_parameters()
         store = self.node.data_store
-        for index, sub, bits in mapping:
+        offset = 0
+        for index, sub, bits in parameters.rpdo_mapping[k]:
             size = bits // 8
             raw = data[offset:offset + size]
-            obj, signed = self._objects[(index, sub)]
-            if index in _PDO_PARAMETERS:
-                self._pdo_cache = None
+            obj, signed = parameters.objects[(index, sub)]
             # an integer as int.from_bytes reads it (canopen's decode_raw is a struct lookup each call)
-            self._on_write(index, sub, obj.decode_raw(raw) if signed is None else int.from_bytes(raw, "little", signed=signed))
+            self._stored(index, sub, obj.decode_raw(raw) if signed is None else int.from_bytes(raw, "little", signed=signed))
             store.setdefault(index, {})[sub] = raw
             offset += size
 
-    def _sync_id(self) -> int:
-        return self._pdos(0x1005)  # type: ignore[return-value]
-
-    def _pdos(self, base: int) -> list[tuple[int, int, int, list[tuple[int, int, int]]]]:
-        """(number, COB-ID, transmission type, mapping) of each valid PDO of a kind (0x1400:
-        RPDOs, 0x1800: TPDOs)."""
+    def _pdo_parameters(self) -> _PdoParameters:
         if self._pdo_cache is None:
-            self._pdo_cache = {kind: [(k, self._cob_id(kind + k), self.value(kind + k, 2), self._mapping(kind + 0x200 + k))
-                                      for k in self._pdo_numbers(kind)] for kind in (0x1400, 0x1800)}
-            self._pdo_cache[0x1005] = self.value(0x1005) & 0x7FF  # the SYNC's COB-ID
-            self._objects = {}
-            for _, _, _, mapping in self._pdo_cache[0x1400]:
+            rpdos, tpdos = ([(k, self._cob_id(kind + k), self.value(kind + k, 2), self._mapping(kind + 0x200 + k))
+                             for k in self._pdo_numbers(kind)] for kind in (0x1400, 0x1800))
+            objects = {}
+            for _, _, _, mapping in rpdos:
                 for index, sub, _ in mapping:
                     obj = self._variable(index, sub)
-                    signed = (True if obj.data_type in datatypes.SIGNED_TYPES else False
-                              if obj.data_type in datatypes.UNSIGNED_TYPES else None)
-                    self._objects[(index, sub)] = (obj, signed)
-        return self._pdo_cache[base]
+                    objects[(index, sub)] = (obj, True if obj.data_type in datatypes.SIGNED_TYPES else False
+                                             if obj.data_type in datatypes.UNSIGNED_TYPES else None)
+            self._pdo_cache = _PdoParameters(rpdos, tpdos, {k: m for k, _, _, m in rpdos}, objects,
+                                             self.value(0x1005) & 0x7FF)
+        return self._pdo_cache
 
     def _mapping(self, mapping_index: int) -> list[tuple[int, int, int]]:
         """(index, sub-index, bits) of each object a PDO maps."""
@@ -220,6 +223,11 @@ class CanopenDevice:
         return self._live(index, subindex)
 
     def _written(self, index: int, subindex: int, od, data: bytes) -> None:
+        self._stored(index, subindex, od.decode_raw(data))
+
+    def _stored(self, index: int, subindex: int, value) -> None:
+        """A write (by SDO or an RPDO) about to be stored: the device profile's reaction, and the
+        PDO parameters read again when next needed if it changes one."""
         if index in _PDO_PARAMETERS:
-            self._pdo_cache = None  # (stored after this call: read again when next needed)
-        self._on_write(index, subindex, od.decode_raw(data))
+            self._pdo_cache = None
+        self._on_write(index, subindex, value)

@@ -69,8 +69,7 @@ class EmulatedDrive(CanopenDevice):
     def _reset_application(self) -> None:
         self.state = sm.after_power_on()  # initialised: switch on disabled
         self.controlword = 0
-        if hasattr(self, "rated_torque_mnm"):  # a reset node: the dictionary's value again
-            self.rated_torque_mnm = self.value(0x6076)
+        self.rated_torque_mnm = self.value(0x6076)  # power-on, a reset node: the dictionary's value
 
     def _live(self, index: int, subindex: int):
         if (index, subindex) not in _MEASURED:

@@ -89,7 +89,8 @@ class Cia402HostLink(HostLink):
         # a node id in use twice: each SYNC makes one TPDO1 of a drive, and a late one only comes
         # later, never adds one, so more TPDO1 than SYNCs since its bring-up are two devices (a
         # frame repeated within a cycle, the same bytes again, is counted once)
-        self._syncs_sent = [0] * n  # SYNCs sent since the drive's bring-up
+        self._syncs_sent = 0  # SYNCs this link sent
+        self._syncs_at_bringup = [0] * n  # ... when the drive's bring-up was done
         self._tpdo1_seen = [0] * n  # its TPDO1 read since then, before this cycle
         self._tpdo1_now = [0] * n  # ... in this cycle (command_ns)
         self._tpdo1_cycle_ns: int | None = None
@@ -129,9 +130,7 @@ class Cia402HostLink(HostLink):
                     raise ProtocolError(f"{self._names[i]}: torque command {torque_nm[i]} is not a number")
                 per_mille = max(-32768, min(32767, round(value)))
             frames.append((0x200 + node, controlword.to_bytes(2, "little") + per_mille.to_bytes(2, "little", signed=True)))
-        for i in range(self.n):
-            if self._watching[i]:
-                self._syncs_sent[i] += 1
+        self._syncs_sent += 1
         return frames + [(SYNC_ID, b"")]
 
     def _next_controlword(self, i: int) -> int:
@@ -181,7 +180,8 @@ class Cia402HostLink(HostLink):
                 del self._bringups[i]
                 self._rated_mnm[i] = bringup.values["rated_torque_mnm"]
                 self._watching[i], self._operational[i], self._last_heartbeat_ns[i] = True, False, None
-                self._syncs_sent[i] = self._tpdo1_seen[i] = self._tpdo1_now[i] = 0  # (this cycle's SYNC went before its NMT start)
+                # (this cycle's SYNC went out before its NMT start: no TPDO answers it)
+                self._syncs_at_bringup[i], self._tpdo1_seen[i], self._tpdo1_now[i] = self._syncs_sent, 0, 0
                 self._ready.append(Answered(i, ticket, int(Request.PING), RequestResult.OK, PROTOCOL_VERSION))
         return pending
 
@@ -253,10 +253,8 @@ class Cia402HostLink(HostLink):
                 positions[kind] = (data, raw.timestamp_ns)
         if seen & self._steady_drives != self._steady_drives:
             return -1
-        for i in range(n):  # (a heartbeat due: absorb says the drive is lost)
-            last = self._last_heartbeat_ns[i]
-            if self._watching[i] and not self._lost[i] and (last is None or command_ns - last > self._heartbeat_timeout_ns[i]):
-                return -1
+        if any(self._heartbeat_overdue(i, command_ns) for i in range(n)):
+            return -1  # absorb says the drive is lost
         self._tpdo1_cycle(command_ns)
         for i in range(n):
             if self._watching[i]:
@@ -310,7 +308,7 @@ class Cia402HostLink(HostLink):
                     self._tpdo1_now[i] += 1
                 if self._too_many_tpdo1(i) and not self._twice[i]:
                     self._twice[i] = True
-                    events.append(Foreign(f"{self._tpdo1_seen[i] + self._tpdo1_now[i]} TPDO1 of node {node} for {self._syncs_sent[i]} SYNCs since "
+                    events.append(Foreign(f"{self._tpdo1_seen[i] + self._tpdo1_now[i]} TPDO1 of node {node} for {self._syncs_since_bringup(i)} SYNCs since "
                                           f"its bring-up: two devices answer as {self._names[i]} (a node id in use twice)"))
                 tpdo1_bytes[i].add(data)
                 if raw.timestamp_ns < command_ns or got[i] or fresh.get(node) != k:
@@ -350,7 +348,10 @@ class Cia402HostLink(HostLink):
     def _too_many_tpdo1(self, i: int) -> bool:
         """More TPDO1 of drive i than SYNCs sent since its bring-up (a SYNC is counted as it is
         sent, its TPDOs come later)."""
-        return self._watching[i] and self._tpdo1_seen[i] + self._tpdo1_now[i] > self._syncs_sent[i]
+        return self._watching[i] and self._tpdo1_seen[i] + self._tpdo1_now[i] > self._syncs_since_bringup(i)
+
+    def _syncs_since_bringup(self, i: int) -> int:
+        return self._syncs_sent - self._syncs_at_bringup[i]
 
     def _heartbeat(self, i: int, state: int, arrival_ns: int, events: list) -> None:
         if not self._watching[i]:
@@ -365,14 +366,20 @@ class Cia402HostLink(HostLink):
             name = NMT_STATE_NAMES.get(state, f"0x{state:02X}")
             events.append(DriveLost(i, f"NMT state {name} (heartbeat), not operational"))
 
+    def _heartbeat_overdue(self, i: int, now_ns: int) -> bool:
+        """Drive i, watched and not lost yet, has sent no heartbeat for longer than its limit (the
+        watch starts at the first cycle after its bring-up)."""
+        if not self._watching[i] or self._lost[i]:
+            return False
+        if self._last_heartbeat_ns[i] is None:
+            self._last_heartbeat_ns[i] = now_ns
+            return False
+        return now_ns - self._last_heartbeat_ns[i] > self._heartbeat_timeout_ns[i]
+
     def _heartbeats_due(self, now_ns: int, events: list) -> None:
         for i in range(self.n):
-            if not self._watching[i] or self._lost[i]:
-                continue
-            last = self._last_heartbeat_ns[i]
-            if last is None:
-                self._last_heartbeat_ns[i] = now_ns  # watched from the first cycle after its bring-up
-            elif now_ns - last > self._heartbeat_timeout_ns[i]:
+            if self._heartbeat_overdue(i, now_ns):
+                last = self._last_heartbeat_ns[i]
                 self._lost[i] = True
                 what = "operational " if not self._operational[i] else ""
                 events.append(DriveLost(i, f"no {what}heartbeat for {(now_ns - last) * 1e-6:.0f} ms (limit "

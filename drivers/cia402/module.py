@@ -138,14 +138,15 @@ class Cia402ModuleLink(ModuleLink):
                 self._before[i] = before
                 inputs.append(DriveRequest(i, int(request), 0, _SYNTHETIC))
         if self._pending:
+            rpdos = sorted(self._pending.items())
+            self._pending.clear()
             torques = {}
-            for i, data in sorted(self._pending.items()):
+            for i, data in rpdos:
                 controlword = int.from_bytes(data[:2], "little")
                 per_mille = int.from_bytes(data[2:4], "little", signed=True)
                 torques[i] = (per_mille * self.drives[i].rated_torque_mnm * 1e-6, controlword & 0x0F == sm.CW_ENABLE_OPERATION)
             # the key: what an exact repetition repeats (the same RPDOs again)
-            key = zlib.crc32(b"".join(bytes((i,)) + data for i, data in sorted(self._pending.items())))
-            self._pending.clear()
+            key = zlib.crc32(b"".join(bytes((i,)) + data for i, data in rpdos))
             inputs.append(Setpoints(self._syncs % self.command_counter_modulus, key, torques))
         return inputs
 

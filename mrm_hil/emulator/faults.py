@@ -4,9 +4,9 @@ The modules' rules run as always (emulator/cycle.py, compiled); the layer only s
 time, which modules hear nothing and answer nothing (silence, never-appear), which of them miss a
 command (drop-command), what their encoders read (encoder-jump adds to the link angle,
 stuck-encoder freezes the link count at its value when the fault began: rows of the modules'
-arrays the compiled cycle reads), which modules fail (module-fault), whose state reports are lost (drop-status: mrmcan's STATUS, a
-CANopen drive's heartbeat and EMCY), and what happens to their
-answers on the way out (drop, corrupt, delay, reorder, duplicate, a babbling node's flood that
+arrays the compiled cycle reads), which modules fail (module-fault), whose state reports are
+lost (drop-status: mrmcan's STATUS, a CANopen drive's heartbeat and EMCY), and what happens to
+their answers on the way out (drop, corrupt, delay, reorder, duplicate, a babbling node's flood that
 leaves no answer through). A counted fault takes that many frames, in the order the modules answer.
 The grammar of a fault: mrm_hil/fault_specs.py.
 """

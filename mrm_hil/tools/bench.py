@@ -580,7 +580,7 @@ PORTS_ABOVE = 51
 
 
 def check_options(duration_s, buses, controller, lockstep_s, wake_cycles, soak_s, soak_profile, port, soak_controller,
-                  soak_rate_hz, spin_window_s) -> None:
+                  soak_rate_hz, spin_window_s, lockstep_profiles=("mrm2", "mrm3"), session_profile="mrm2-vm") -> None:
     """ConfigError naming the first bad option, before any part runs (each part reports its own
     failure in the report and the others go on: a bad option would otherwise end as an error
     entry after minutes of the rest)."""
@@ -601,10 +601,17 @@ def check_options(duration_s, buses, controller, lockstep_s, wake_cycles, soak_s
         raise ConfigError(f"--wake-cycles {wake_cycles}: must be a whole number from 1 to {MAX_DURATION_S * 1000:.0f} (1 ms each)")
     if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535 - PORTS_ABOVE:
         raise ConfigError(f"--port {port}: must be 1 to {65535 - PORTS_ABOVE} (the benchmark uses up to {PORTS_ABOVE} ports above it)")
+    if not lockstep_profiles:
+        raise ConfigError("--lockstep-profiles: give at least one profile")
+    for option, name in [("--lockstep-profiles", p) for p in lockstep_profiles] + [("--session-profile", session_profile)]:
+        try:
+            load_profile(name)
+        except ConfigError as e:
+            raise ConfigError(f"{option}: {e}") from None
     # the profiles as the parts will override them: the profile's own checks, now
     spin = {} if spin_window_s is None else {"spin_window_s": spin_window_s}
     if spin:
-        load_profile("mrm2-vm").with_overrides(control=spin)
+        load_profile(session_profile).with_overrides(control=spin)
     soak = load_profile(soak_profile)
     if soak_rate_hz is not None or spin:
         soak.with_overrides(control={**spin, **({} if soak_rate_hz is None else {"rate_hz": soak_rate_hz})})
@@ -618,16 +625,7 @@ def run_benchmark(duration_s: float = 4.0, buses=("virtual", "udp_multicast"), c
     from mrm_hil import __version__
 
     check_options(duration_s, buses, controller, lockstep_s, wake_cycles, soak_s, soak_profile, port, soak_controller,
-                  soak_rate_hz, spin_window_s)
-    from mrm_hil.errors import ConfigError
-
-    if not lockstep_profiles:
-        raise ConfigError("--lockstep-profiles: give at least one profile")
-    for option, name in [("--lockstep-profiles", p) for p in lockstep_profiles] + [("--session-profile", session_profile)]:
-        try:  # a bad name now, not after minutes of benchmark
-            load_profile(name)
-        except ConfigError as e:
-            raise ConfigError(f"{option}: {e}") from None
+                  soak_rate_hz, spin_window_s, lockstep_profiles, session_profile)
     report: dict = {"benchmark": "mrm-hil bench", "version": __version__, "machine_before": machine_info()}
 
     def part(name: str, fn):
