@@ -474,7 +474,7 @@ RUNTIME = textwrap.dedent(
 
     def main():
         extra = [Field(f"term{i}", "double") for i in range(20)]
-        # the last period index handed to the writer, where the test reads it even after a SIGKILL
+        # the last period index begun to be handed to the writer, where the test reads it even after a SIGKILL
         fd = os.open(sys.argv[2], os.O_RDWR | os.O_CREAT, 0o644)
         os.ftruncate(fd, 8)
         progress = mmap.mmap(fd, 8)
@@ -489,11 +489,13 @@ RUNTIME = textwrap.dedent(
             if deadline > now:
                 time.sleep((deadline - now) / 1e9)
             t = time.time_ns()
+            # marked before it is handed: a kill between the write and a mark after it left a
+            # record in the file one cycle past the mark (a fresh-clone CI run saw it)
+            progress[:8] = struct.pack("<q", k)
             w.write("/cycle", t, (k, t, t, 0, 0, 0, "RUNNING", (0.1, 0.2), (0.0, 0.0), (1.0, 2.0),
                                   (0.0, 0.0), (0.5, -0.5), (True, True)) + (math.sin(k),) * 20)
             for j in range(5):
                 w.write("/can", t, (t, 0x100 + j, False, 8, b"12345678", "tx", "virtual:0", False))
-            progress[:8] = struct.pack("<q", k)
             k += 1
 
     if __name__ == "__main__":
@@ -514,7 +516,7 @@ def _start_runtime(tmp_path: Path) -> tuple[subprocess.Popen, int, Path, Path]:
 
 
 def _produced(progress: Path) -> int:
-    """The last period index the runtime script handed to its writer (-1: none yet)."""
+    """The last period index the runtime script began to hand to its writer (-1: none yet)."""
     return struct.unpack("<q", progress.read_bytes()[:8])[0]
 
 
