@@ -296,7 +296,9 @@ def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path, udp_po
     running = np.asarray([st == "running" for st in states])
     j = np.clip(np.searchsorted(tt, sample_times_ns(cyc)[running], side="right") - 1, 0, len(tt) - 1)
     q_true = np.asarray(t.columns(topics.TOPIC_TRUTH)["q_rad"])[j]
-    assert np.median(np.abs(np.asarray(cyc["q_rad"])[running] - q_true)) < 0.005
+    assert np.median(np.abs(np.asarray(cyc["q_rad"])[running] - q_true)) < 0.005, (
+        f"truth records the emulator dropped: {t.dropped_records}; truth gaps over 20 ms at "
+        f"{[(round(tt[i] * 1e-9, 3), round((tt[i + 1] - tt[i]) * 1e-6)) for i in np.nonzero(np.diff(tt) > 20 * MS)[0]]}")
     # homing found the true motor-to-link offset: the human started with the host's session, not
     # with the emulator process (one already shaking the braked arm loaded the drives while they
     # were homed: measured torsion off by 2.2e-4 rad, ~4 N·m of torque estimate, for the session)

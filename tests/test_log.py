@@ -13,6 +13,7 @@ import struct
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -408,6 +409,40 @@ def test_block_mode_writes_everything(tmp_path):
     assert summary.total_written == total
     assert w._proc.returncode == 0  # the writer process left cleanly once the file was finished
     assert open_log(path).topic_counts["/cycle"] == 3000
+
+
+def test_a_backlog_handed_over_with_write_all_waits_for_a_stalled_writer_and_loses_nothing(tmp_path):
+    # the emulator's way at a host session's end: seconds of truth at once. Through write() the
+    # same burst, with the writer process stalled, drops (the control case); write_all waits.
+    def backlog(t0: int):
+        return [("/cycle", t0 + k * MS, cycle_values(k, t0 + k * MS)) for k in range(2000)]
+
+    w = LogWriter(tmp_path / "backlog.mcap", TYPES, META, max_inflight_batches=4)
+    os.kill(w.writer_pid, signal.SIGSTOP)
+    resumed = False
+    try:
+        for topic, t, values in backlog(0):
+            w.write(topic, t, values)
+        w.flush()
+        dropped_by_write = w.dropped_records
+        assert dropped_by_write > 0  # the channel holds 4 batches: the rest of the burst is gone
+        done = threading.Event()
+        handing = threading.Thread(target=lambda: (w.write_all(backlog(10_000 * MS)), done.set()), daemon=True)
+        handing.start()
+        # no timing asserted: it cannot finish while the writer process is stopped, unless it drops
+        assert not done.wait(0.5)
+        assert w.dropped_records == dropped_by_write
+        os.kill(w.writer_pid, signal.SIGCONT)
+        resumed = True
+        assert done.wait(EVENT_TIMEOUT_S)
+    finally:
+        if not resumed:
+            os.kill(w.writer_pid, signal.SIGCONT)
+    summary = w.close()
+    assert summary.dropped_records == dropped_by_write
+    cycles = list(open_log(tmp_path / "backlog.mcap").columns("/cycle")["t_ns"])
+    assert sum(1 for t in cycles if t >= 10_000 * MS) == 2000  # all of the backlog, in order
+    assert cycles == sorted(cycles)
 
 
 

@@ -439,23 +439,34 @@ class Emulator:
             self._flush_delayed(session, emu_ns - TRUTH_DELAY_NS)
 
     def _flush_delayed(self, session: HostSession, before_emu_ns: int | None = None) -> None:
-        """Write what the delay line holds (up to before_emu_ns) with the best origin known now."""
+        """Write what the delay line holds (up to before_emu_ns) with the best origin known now.
+        All of it (before_emu_ns None, at a session's end): seconds of records at once, handed
+        over waiting for room (no host is there to keep time for), since a burst that size
+        through the non-blocking write found the channel full on a busy machine and dropped
+        the last second of the session's truth."""
         delay, writer = self._delay, self._writer
         if session.offset_ns is None or writer is None:
             return
+        records = []
         while delay and (before_emu_ns is None or delay[0][0] < before_emu_ns):
             emu_ns, topic, payload = delay.popleft()
             if topic == topics.TOPIC_TRUTH:
                 t = session.host_time(payload[0])
                 if t < 0:
                     continue  # plant state from before the host's time 0
-                writer.write(topic, t, (t,) + tuple(payload[1:]))
-                self._writer_used = True
+                records.append((topic, t, (t,) + tuple(payload[1:])))
                 session.truth_records += 1
                 self._truth_records += 1
             else:
                 t = max(0, session.host_time(emu_ns))
-                writer.write(topic, t, (t, payload[0], "emulator", payload[1], ""))
+                records.append((topic, t, (t, payload[0], "emulator", payload[1], "")))
+        if any(topic == topics.TOPIC_TRUTH for topic, _, _ in records):
+            self._writer_used = True
+        if before_emu_ns is None:
+            writer.write_all(records)
+        else:
+            for topic, t, values in records:
+                writer.write(topic, t, values)
 
     # --------------------------------------------------------------- sessions
     def _on_host(self, events: list, now: int) -> None:

@@ -54,7 +54,7 @@ import tempfile
 import threading
 import time
 import weakref
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from typing import Any, Literal
 
 
@@ -142,6 +142,11 @@ class InlineLogWriter:
         except _BadRecord as e:
             raise LogError(f"log {self.path}: {e}") from None
         self._sink.tick(time.monotonic_ns())
+
+    def write_all(self, records: Iterable[tuple[str, int, tuple[Any, ...]]], timeout_s: float = 60.0) -> None:
+        """Log (topic, log_time_ns, values) records in order (see LogWriter.write_all)."""
+        for topic, log_time_ns, values in records:
+            self.write(topic, log_time_ns, values)
 
     def event(self, log_time_ns: int, kind: str, source: str, message: str, state: str = "") -> None:
         """Convenience: one /events record."""
@@ -403,15 +408,18 @@ class LogWriter:
         interval also the batch's encoding and a non-blocking pipe write (~10-20 us). Never
         blocks (unless on_full="block").
         LogError for an unknown topic, a wrong number of values, or once the log has failed."""
+        buf = self._buf
+        buf.append((self._topic_index(topic, values), log_time_ns, values))
+        if log_time_ns - self._batch_t0 >= self._batch_ns or len(buf) >= self._batch_max:
+            self._hand_over(log_time_ns)
+
+    def _topic_index(self, topic: str, values: tuple[Any, ...]) -> int:
         info = self._topic_info.get(topic)
         if info is None:
             raise _unknown_topic(self.path, topic, self._closed)
         if len(values) != info[1]:
             raise LogError(f"log {self.path}: {topic} takes {info[1]} values, got {len(values)}")
-        buf = self._buf
-        buf.append((info[0], log_time_ns, values))
-        if log_time_ns - self._batch_t0 >= self._batch_ns or len(buf) >= self._batch_max:
-            self._hand_over(log_time_ns)
+        return info[0]
 
     def _hand_over(self, log_time_ns: int) -> None:
         # Sent from the calling thread: a batch is ~60 records, encoded in ~10 us and written with
@@ -433,6 +441,19 @@ class LogWriter:
             raise
         finally:
             self._send_lock.release()
+
+    def write_all(self, records: Iterable[tuple[str, int, tuple[Any, ...]]], timeout_s: float = 60.0) -> None:
+        """Log (topic, log_time_ns, values) records that piled up (a backlog), waiting up to
+        timeout_s for room in the channel as drain() does, so that none is dropped. Blocks: not
+        for a control loop (a burst of thousands through write() finds the channel full whenever
+        the writer process is slow to run, and write() drops what does not fit).
+        LogError as write() for a bad record (nothing of the call is logged then)."""
+        items = [(self._topic_index(topic, values), t, values) for topic, t, values in records]
+        if not items:
+            return
+        self._buf.extend(items)
+        self._batch_t0 = items[-1][1]
+        self.drain(timeout_s)
 
     def event(self, log_time_ns: int, kind: str, source: str, message: str, state: str = "") -> None:
         """Convenience: one /events record."""
