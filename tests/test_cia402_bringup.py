@@ -1,4 +1,4 @@
-"""The host's non-blocking CiA 402 bring-up (drivers/cia402/sdo.py, bringup.py): its SDO frames
+"""The host's non-blocking CiA 402 bring-up (drivers/canopen_node/sdo.py, bringup.py): its SDO frames
 against python canopen's own SDO server (a LocalNode configured from the EDS, not this project's
 drive), the whole bring-up against canopen's LocalNode and against the emulated drive, which then
 runs with the PDOs bring-up mapped; and every way it fails, in one line naming the node, the step
@@ -9,7 +9,7 @@ from __future__ import annotations
 import canopen
 
 from mrm_hil.drivers.cia402 import DEFAULT_EDS, EmulatedDrive
-from mrm_hil.drivers.cia402 import sdo
+from mrm_hil.drivers.canopen_node import sdo
 from mrm_hil.drivers.cia402.bringup import Bringup, BringupConfig, cst_steps
 from mrm_hil.drivers.cia406 import DEFAULT_EDS as ENCODER_EDS
 from mrm_hil.drivers.canopen_node.device import Outbox

@@ -25,12 +25,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import replace
 
+from mrm_hil.drivers.canopen_node.heartbeat import HeartbeatWatch
 from mrm_hil.errors import ModuleMissingError, ProtocolError
 from mrm_hil.protocol.host import (Answered, BusErrorFrame, DriveLost, Event, Force, Foreign, HostLink, ModuleStatus,
                                    OutFrame, Rejected, Sample)
 from mrm_hil.protocol.types import DriveFlag, DriveState, Request, RequestResult
 
-from . import sdo
+from mrm_hil.drivers.canopen_node import sdo
 from . import statemachine as sm
 from .bringup import Bringup, BringupConfig, cst_steps
 from .drive import EMCY_BASE, SET_BRAKE, SW_BRAKE_SET
@@ -39,8 +40,6 @@ from .emcy import fault_name, fault_of
 PROTOCOL_VERSION = 1  # what a PING's answer carries
 HEARTBEAT_PERIOD_NS = 100_000_000
 SYNC_ID = 0x080
-NMT_OPERATIONAL = 0x05
-NMT_STATE_NAMES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational", 0x7F: "pre-operational"}
 _S = sm.State402
 
 
@@ -81,11 +80,8 @@ class Cia402HostLink(HostLink):
         # the host consumes each drive's heartbeat once its bring-up is done: a drive must confirm
         # operational, then report it at most heartbeat_timeout_s apart (the profile's figure, the
         # one its drive applies to the host's heartbeat)
-        self._heartbeat_timeout_ns = [round(j.heartbeat_timeout_s * 1e9) for j in joints]
-        self._watching = [False] * n
-        self._operational = [False] * n  # a heartbeat since the bring-up said operational
-        self._last_heartbeat_ns: list[int | None] = [None] * n
-        self._lost = [False] * n
+        self._heartbeats = HeartbeatWatch([round(j.heartbeat_timeout_s * 1e9) for j in joints])
+        self._watching = self._heartbeats.watching
         # a node id in use twice: each SYNC makes one TPDO1 of a drive, and a late one only comes
         # later, never adds one, so more TPDO1 than SYNCs since its bring-up are two devices (a
         # frame repeated within a cycle, the same bytes again, is counted once)
@@ -179,7 +175,7 @@ class Cia402HostLink(HostLink):
             if bringup.done:  # its last steps (NMT) are sent now: the drive is operational
                 del self._bringups[i]
                 self._rated_mnm[i] = bringup.values["rated_torque_mnm"]
-                self._watching[i], self._operational[i], self._last_heartbeat_ns[i] = True, False, None
+                self._heartbeats.watch(i)
                 # (this cycle's SYNC went out before its NMT start: no TPDO answers it)
                 self._syncs_at_bringup[i], self._tpdo1_seen[i], self._tpdo1_now[i] = self._syncs_sent, 0, 0
                 self._ready.append(Answered(i, ticket, int(Request.PING), RequestResult.OK, PROTOCOL_VERSION))
@@ -253,7 +249,7 @@ class Cia402HostLink(HostLink):
                 positions[kind] = (data, raw.timestamp_ns)
         if seen & self._steady_drives != self._steady_drives:
             return -1
-        if any(self._heartbeat_overdue(i, command_ns) for i in range(n)):
+        if any(self._heartbeats.overdue(i, command_ns) for i in range(n)):
             return -1  # absorb says the drive is lost
         self._tpdo1_cycle(command_ns)
         for i in range(n):
@@ -328,12 +324,14 @@ class Cia402HostLink(HostLink):
                 if changed:
                     events.append(ModuleStatus(i, self.drive_state(i), self.flags(i), self._error_code[i]))
             elif base == 0x700 and len(data) == 1:
-                self._heartbeat(i, data[0] & 0x7F, raw.timestamp_ns, events)
+                lost = self._heartbeats.heard(i, data[0] & 0x7F, raw.timestamp_ns)
+                if lost is not None:
+                    events.append(DriveLost(i, lost))
             elif base == EMCY_BASE and len(data) == 8:
                 self._error_code[i] = code = fault_of(int.from_bytes(data[:2], "little"))
                 if code:
                     events.append(ModuleStatus(i, DriveState.FAULT, self.flags(i) | DriveFlag.FAULT, code))
-        self._heartbeats_due(command_ns, events)
+        events += [DriveLost(i, text) for i, text in self._heartbeats.due(command_ns)]
         return events
 
     def _tpdo1_cycle(self, command_ns: int) -> None:
@@ -352,38 +350,6 @@ class Cia402HostLink(HostLink):
 
     def _syncs_since_bringup(self, i: int) -> int:
         return self._syncs_sent - self._syncs_at_bringup[i]
-
-    def _heartbeat(self, i: int, state: int, arrival_ns: int, events: list) -> None:
-        if not self._watching[i]:
-            return
-        if state == NMT_OPERATIONAL:
-            self._operational[i] = True
-        if not self._operational[i]:
-            return  # one sent before the drive heard NMT start can still come; it does not count
-        self._last_heartbeat_ns[i] = arrival_ns
-        if state != NMT_OPERATIONAL and not self._lost[i]:
-            self._lost[i] = True
-            name = NMT_STATE_NAMES.get(state, f"0x{state:02X}")
-            events.append(DriveLost(i, f"NMT state {name} (heartbeat), not operational"))
-
-    def _heartbeat_overdue(self, i: int, now_ns: int) -> bool:
-        """Drive i, watched and not lost yet, has sent no heartbeat for longer than its limit (the
-        watch starts at the first cycle after its bring-up)."""
-        if not self._watching[i] or self._lost[i]:
-            return False
-        if self._last_heartbeat_ns[i] is None:
-            self._last_heartbeat_ns[i] = now_ns
-            return False
-        return now_ns - self._last_heartbeat_ns[i] > self._heartbeat_timeout_ns[i]
-
-    def _heartbeats_due(self, now_ns: int, events: list) -> None:
-        for i in range(self.n):
-            if self._heartbeat_overdue(i, now_ns):
-                last = self._last_heartbeat_ns[i]
-                self._lost[i] = True
-                what = "operational " if not self._operational[i] else ""
-                events.append(DriveLost(i, f"no {what}heartbeat for {(now_ns - last) * 1e-6:.0f} ms (limit "
-                                           f"{self._heartbeat_timeout_ns[i] * 1e-6:.0f} ms)"))
 
     def _sdo_answer(self, i: int, can_id: int, data: bytes, events: list) -> None:
         if i in self._bringups:

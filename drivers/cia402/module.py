@@ -27,7 +27,7 @@ from mrm_hil.protocol.host import OutFrame
 from mrm_hil.protocol.module import DriveRequest, HostAlive, ModuleLink, Reply, Setpoints
 from mrm_hil.protocol.types import DriveFlag, DriveState, Request, RequestResult
 
-from . import sdo
+from mrm_hil.drivers.canopen_node import sdo
 from .emcy import emcy_code
 from . import statemachine as sm
 from .drive import SET_BRAKE, SW_BRAKE_SET, EmulatedDrive
