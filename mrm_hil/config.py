@@ -26,7 +26,7 @@ import tomllib
 from enum import Enum
 from importlib import resources
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -112,6 +112,9 @@ class BusConfig(_Model):
     # (feedback lost in 17 % of cycles instead of 2.5 %, 15 s PD sessions): off unless asked for.
     busy_poll: bool = Field(False, description="wait for frames by polling (no sleep in the kernel) on buses "
                             "shared with other processes (a dedicated core); never on the in-process virtual bus")
+    options: dict[str, Any] = Field({}, description="the protocol's own settings ([bus.options]): what its "
+                                    "PROTOCOL.md lists (mit: the actuator model's ranges, the reply id, the link "
+                                    "encoders' node ids); checked by the protocol when the profile is loaded")
 
     @field_validator("channel")
     @classmethod
@@ -533,7 +536,11 @@ class Profile(_Model):
         # stays a ProtocolError (exit 3), as in run
         protocol, ids = _protocol(self.bus.protocol), [j.node_id for j in self.joints]
         try:
-            protocol.cycle_frames(self.n_joints, self.force_sensor.present, ids)
+            protocol.check_profile(self)
+        except ProtocolError as e:
+            raise ValueError(f"protocol {self.bus.protocol}: {e}") from None
+        try:
+            protocol.profile_frames(self)
         except ProtocolError as e:
             raise ValueError(f"joints: protocol {self.bus.protocol} refuses node ids {ids}: {e}") from None
         most = protocol.max_motor_torque_nm()

@@ -28,10 +28,11 @@ def run_logged(profile, log_path, **options):
     return session, session.run(), open_log(log_path)
 
 
-def assert_measured_as_the_truth(session, log, min_running_cycles: int = 1400) -> None:
+def assert_measured_as_the_truth(session, log, min_running_cycles: int = 1400, torsion_counts: float = 4) -> None:
     """The host measured the emulated arm through the protocol's frames: in every running cycle,
     each link angle within two link-encoder counts of the truth at its sample time and the torsion
-    within that plus four motor counts."""
+    within that plus torsion_counts motor counts (a protocol whose motor position is coarser than
+    the motor encoder: half its step)."""
     import math
 
     truth = {t["t_ns"]: t for t in log.messages("/truth")}
@@ -48,4 +49,4 @@ def assert_measured_as_the_truth(session, log, min_running_cycles: int = 1400) -
             worst_torsion = max(worst_torsion, (abs(c["torsion_rad"][i] - true_torsion) - 2 * link_count_rad)
                                 / motor_count_rad)
     assert worst_q <= 2, f"a link angle {worst_q:.2f} counts off the truth"
-    assert worst_torsion <= 4, f"a torsion {worst_torsion:.2f} motor counts beyond two link counts off the truth"
+    assert worst_torsion <= torsion_counts, f"a torsion {worst_torsion:.2f} motor counts beyond two link counts off the truth"

@@ -20,7 +20,7 @@ from mrm_hil.log import open_log
 from _session_logs import make_lockstep_log
 
 
-@pytest.fixture(scope="module", params=["mrm2", "mrm2-cia402"])  # mrmcan's frames and CiA 402's
+@pytest.fixture(scope="module", params=["mrm2", "mrm2-cia402", "mrm2-mit"])  # mrmcan's, CiA 402's, MIT's and CiA 406's frames
 def session_log(tmp_path_factory, request):
     return make_lockstep_log(tmp_path_factory, f"test-canlog-{request.param}", 0.2, profile_name=request.param)
 

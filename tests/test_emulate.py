@@ -29,6 +29,8 @@ from mrm_hil.emulator.process import (
     shift_faults,
     truth_path_for,
 )
+from mrm_hil.config import load_profile
+from mrm_hil.drivers.mit.options import options_of
 from mrm_hil.drivers.mrmcan import codec
 from mrm_hil.fault_specs import parse_fault
 from mrm_hil.log import topics
@@ -220,13 +222,17 @@ def _vm_profile(protocol: str, tmp_path) -> str:
     if protocol == "mrmcan":
         return "mrm2-vm"
     path = tmp_path / f"mrm2-{protocol}-vm.toml"
-    path.write_text(f'extends = "mrm2-vm"\nname = "mrm2-{protocol}-vm"\n\n[bus]\nprotocol = "{protocol}"\n')
+    text = f'extends = "mrm2-vm"\nname = "mrm2-{protocol}-vm"\n\n[bus]\nprotocol = "{protocol}"\n'
+    options = load_profile(f"mrm2-{protocol}").bus.options  # (the MIT actuators' ranges, encoders, reply id)
+    if options:
+        text += "\n[bus.options]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in options.items())
+    path.write_text(text)
     return str(path)
 
 
 @pytest.mark.slow
 @pytest.mark.xdist_group("udp-realtime-emulator")  # one at a time: two pairs of real-time processes on 2 cores stall
-@pytest.mark.parametrize("protocol", ["mrmcan", "cia402"])
+@pytest.mark.parametrize("protocol", ["mrmcan", "cia402", "mit"])
 def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path, udp_port, protocol):
     bus = f"udp_multicast:{GROUP}:{udp_port}"
     truth, log = tmp_path / "truth.mcap", tmp_path / "session.mcap"
@@ -241,7 +247,8 @@ def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path, udp_po
         # the emulator runs a while before a host comes, as a user's would (its human waits): until
         # its modules' state reports say 1.5 s of uptime (mrmcan's STATUS carries it; a CANopen
         # drive's heartbeat comes every 100 ms: 15 of them)
-        uptime_ms = _status_uptime_ms if protocol == "mrmcan" else _Heartbeats(1)
+        # (an MIT joint's heartbeat is its link encoder's)
+        uptime_ms = _status_uptime_ms if protocol == "mrmcan" else _Heartbeats(1 if protocol == "cia402" else 0x11)
         with Transport("udp_multicast", f"{GROUP}:{udp_port}", 1_000_000, time.monotonic_ns) as watcher:
             wait_until(lambda: (uptime_ms(watcher.receive(0.2)) or 0) >= 1500, "the emulator's modules at 1.5 s",
                        alive=lambda: emu.poll() is None)
@@ -305,7 +312,9 @@ def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path, udp_po
     tr = t.columns(topics.TOPIC_TRUTH)
     assert np.max(np.abs(np.asarray(tr["f_h_n"])[tt < 100 * MS])) < 1.0
     torsion_true = (np.asarray(tr["theta_m_rad"]) / 100.0 - np.asarray(tr["q_rad"]))[j]
-    assert np.median(np.abs(np.asarray(cyc["torsion_rad"])[running] - torsion_true), axis=0).max() < 3e-5
+    # (behind MIT actuators the motor angle is the reply's 16-bit output position: half its step more)
+    coarser_rad = 0.0 if protocol != "mit" else options_of(load_profile("mrm2-mit")).ranges.step("position") / 2
+    assert np.median(np.abs(np.asarray(cyc["torsion_rad"])[running] - torsion_true), axis=0).max() < 3e-5 + coarser_rad
 
 
 def test_emulate_cli_rejects_bad_input():

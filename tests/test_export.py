@@ -23,7 +23,7 @@ runner = CliRunner()
 
 # every export over each protocol's frames: mrmcan's, and CiA 402's (SYNC with no data, RPDOs,
 # TPDOs, SDO, NMT, heartbeats)
-@pytest.fixture(scope="module", params=["mrm2", "mrm2-cia402"])
+@pytest.fixture(scope="module", params=["mrm2", "mrm2-cia402", "mrm2-mit"])
 def session_log(tmp_path_factory, request):
     return make_lockstep_log(tmp_path_factory, f"test-export-{request.param}", 0.5, seed=3, profile_name=request.param)
 

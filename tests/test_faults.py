@@ -117,20 +117,28 @@ CASES = [
          check=lambda r, log: r.stats["feedback_lost"][0] == 1),
     Case("feedback-lost-beyond-limit", (parse_fault(f"drop-feedback:at={AT_S},joint=1,count=10"),), 4,
          "joint 1 (shoulder, node 1): no feedback for 4 cycles", LIMIT + 1),
+    # an MIT actuator answers each command: a lost one is a lost answer at once (and the module's
+    # timeout fault, which MIT cannot report, keeps it quiet)
     Case("torque-command-lost", (parse_fault(f"drop-command:at={AT_S},joint=2,count=40"),), 4,
          "joint 2 (elbow, node 2): module reports fault 1 (COMMAND_TIMEOUT)", 20 + 3,
-         profile={"safety": {"feedback_loss_limit": 100}}),
+         profile={"safety": {"feedback_loss_limit": 100}},
+         by_protocol={"mit": dict(reason="joint 2 (elbow, node 2): no feedback for 101 cycles", detect_max_cycles=101 + 1)}),
     # a CiA 402 TPDO carries no counter: a late one is taken as the next cycle's (a sample one
     # period old), the first cycle without one is a lost feedback, and of two in one cycle the
     # later is taken, the earlier rejected
+    # (an MIT joint answers with two frames, its actuator's reply and its encoder's TPDO: each
+    # late or repeated one is counted)
     Case("delayed-frames", (parse_fault(f"delay:at={AT_S},joint=1,count=3"),),
          check=lambda r, log: r.stats["frames_rejected"][0] == 3,
-         by_protocol={"cia402": dict(check=lambda r, log: (r.stats["feedback_lost"][0], r.stats["frames_rejected"][0]) == (1, 1))}),
+         by_protocol={"cia402": dict(check=lambda r, log: (r.stats["feedback_lost"][0], r.stats["frames_rejected"][0]) == (1, 1)),
+                      "mit": dict(check=lambda r, log: (r.stats["feedback_lost"][0], r.stats["frames_rejected"][0]) == (1, 2))}),
     Case("duplicated-frames", (parse_fault(f"duplicate:at={AT_S},joint=2,count=5"),),
-         check=lambda r, log: r.stats["frames_rejected"][1] == 5),
+         check=lambda r, log: r.stats["frames_rejected"][1] == 5,
+         by_protocol={"mit": dict(check=lambda r, log: r.stats["frames_rejected"][1] == 10)}),
     Case("reordered-frames", (parse_fault(f"reorder:at={AT_S},joint=1,count=2"),),
          check=lambda r, log: r.stats["frames_rejected"][0] == 2,
-         by_protocol={"cia402": dict(check=lambda r, log: (r.stats["feedback_lost"][0], r.stats["frames_rejected"][0]) == (1, 1))}),
+         by_protocol={"cia402": dict(check=lambda r, log: (r.stats["feedback_lost"][0], r.stats["frames_rejected"][0]) == (1, 1)),
+                      "mit": dict(check=lambda r, log: (r.stats["feedback_lost"][0], r.stats["frames_rejected"][0]) == (1, 2))}),
     Case("corrupted-once", (parse_fault(f"corrupt:at={AT_S},joint=1,count=1"),),
          check=lambda r, log: r.stats["crc_errors"][0] == 1),
     Case("corrupted-beyond-limit", (parse_fault(f"corrupt:at={AT_S},joint=1,count=20"),), 4,
@@ -142,9 +150,13 @@ CASES = [
     # the last came up to one period, 0.1 s, before the fault)
     Case("status-lost", (parse_fault(f"drop-status:at={AT_S},joint=2"),),
          by_protocol={"cia402": dict(exit_code=4, reason="joint 2 (elbow, node 2): no heartbeat for",
-                                     detect_max_cycles=300 + 2)}),
+                                     detect_max_cycles=300 + 2),
+                      "mit": dict(exit_code=4, reason="joint 2 (elbow, node 2): link encoder (node 18): no heartbeat for",
+                                  detect_max_cycles=300 + 2)}),
+    # MIT has no fault report: a faulted actuator goes quiet, a lost answer
     Case("module-fault", (parse_fault(f"module-fault:at={AT_S},joint=2,code=4"),), 4,
-         "joint 2 (elbow, node 2): module reports fault 4 (OVER_CURRENT)", 2),
+         "joint 2 (elbow, node 2): module reports fault 4 (OVER_CURRENT)", 2,
+         by_protocol={"mit": dict(reason="joint 2 (elbow, node 2): no feedback for 4 cycles", detect_max_cycles=LIMIT + 2)}),
     # the human of the paper's controllers swings mostly the elbow: the shoulder moves at a few
     # mrad/s, so DRC and DISMC (F/T sensor) see its frozen encoder 140-160 cycles on; the
     # sensorless proposed controller's phantom force trips first, and the stop names the encoder
@@ -153,7 +165,9 @@ CASES = [
     Case("stuck-encoder-elbow", (parse_fault(f"stuck-encoder:at={AT_S},joint=2"),), 4,
          "joint 2 (elbow, node 2)", 50, moving=True),
     Case("encoder-jump", (parse_fault(f"encoder-jump:at={AT_S},joint=2"),), 4, "joint 2 (elbow, node 2): link encoder jumped", 3),
-    Case("babbling-node", (parse_fault(f"babble:at={AT_S},duration=0.3"),), 4, "no feedback for 4 cycles", LIMIT + 1),
+    # (its frames on id 0x001 are commands to MIT actuator 1: a second sender's, as they are)
+    Case("babbling-node", (parse_fault(f"babble:at={AT_S},duration=0.3"),), 4, "no feedback for 4 cycles", LIMIT + 1,
+         by_protocol={"mit": dict(reason="a host's frame (id 0x001) that this host did not send", detect_max_cycles=2)}),
     Case("nan-in-controller", exit_code=4, reason="non-finite torque command", detect_max_cycles=1, hook=_nan_after(AT_K),
          check=lambda r, log: np.all(np.isfinite(np.asarray(log.columns(topics.TOPIC_CYCLE)["tau_cmd_nm"])))),
     Case("torque-limit", hook=_over_limit(AT_K, AT_K + 5, 1.0),  # mrm2's limit: 0.4 N*m
@@ -174,12 +188,13 @@ CONTROLLERS = ("pd", "proposed", "drc", "dismc")
 
 
 #: the profile of each protocol's drives (the mrm2 arm behind them)
-PROFILE_OF_PROTOCOL = {"mrmcan": "mrm2", "cia402": "mrm2-cia402"}
+PROFILE_OF_PROTOCOL = {"mrmcan": "mrm2", "cia402": "mrm2-cia402", "mit": "mrm2-mit"}
 #: rows that cannot apply to a protocol, and why
 NOT_APPLICABLE = {
     # a CANopen PDO carries no checksum of its own (the CAN frame's CRC is the controller's):
     # a corrupted TPDO is a wrong value, which the encoder-jump and consistency rows catch
     "cia402": {"corrupted-once", "corrupted-beyond-limit"},
+    "mit": {"corrupted-once", "corrupted-beyond-limit"},  # no checksum either
 }
 
 

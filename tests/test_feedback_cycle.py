@@ -73,15 +73,18 @@ def _records(log, topic):
     return [repr({k: v for k, v in m.items() if k not in WALL_CLOCK_FIELDS}) for m in log.messages(topic)]
 
 
-# the same over each protocol's drives (the mrm2 arm behind them; CANopen has no corrupt frame of
-# its own: drivers/cia402/PROTOCOL.md)
-PROFILES = {"mrmcan": "mrm2", "cia402": "mrm2-cia402"}
+# the same over each protocol's drives (the mrm2 arm behind them; CANopen and MIT have no corrupt
+# frame of their own: drivers/cia402/PROTOCOL.md)
+PROFILES = {"mrmcan": "mrm2", "cia402": "mrm2-cia402", "mit": "mrm2-mit"}
 
 
 @pytest.mark.parametrize("faults,overrides,protocol", [
     pytest.param(f, o, protocol, id=("+".join(f) + ("-torsion-bound" if o else "") or "no-fault") + f"-{protocol}",
                  marks=() if f in FAST and not o else pytest.mark.slow)
-    for protocol in PROFILES for f, o in CASES if not (protocol == "cia402" and any(x.startswith("corrupt") for x in f))])
+    for protocol in PROFILES for f, o in CASES if not (protocol != "mrmcan" and any(x.startswith("corrupt") for x in f))
+    # (an MIT actuator cannot report its fault: it goes quiet, and the session ends before most of
+    # its cycles could have been steady ones; the fault table has the row)
+    and not (protocol == "mit" and any(x.startswith("module-fault") for x in f))])
 def test_compiled_step_logs_what_the_python_path_logs(tmp_path, channel, faults, overrides, protocol):
     profile = load_profile(PROFILES[protocol]).with_overrides(bus={"channel": channel}, **overrides)
     controller = "pd" if overrides else "proposed"  # the proposed one would stop first at its force limit

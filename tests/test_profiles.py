@@ -213,7 +213,7 @@ def test_a_child_must_name_itself(tmp_path):
 def test_an_unknown_protocol_is_a_profile_error(tmp_path):
     path = _bad_profile(tmp_path, lambda s: s.replace('protocol = "mrmcan"', 'protocol = "canopen"'))
     message = _message(path)
-    assert "bus.protocol: unknown protocol 'canopen'; installed protocols: cia402, mrmcan" in message
+    assert "bus.protocol: unknown protocol 'canopen'; installed protocols: cia402, mit, mrmcan" in message
 
 
 def test_node_ids_span_the_protocol_range():
@@ -376,3 +376,27 @@ def test_the_force_sensor_of_a_profile_written_before_it_moved_is_read_from_its_
                     "[emulator.force_sensor]\npresent = false\n")
     with pytest.raises(ConfigError, match=r"force_sensor.present: given as True and as False under \[emulator.force_sensor\]"):
         load_profile(both)
+
+
+# -------------------------------------------------------------------- a protocol's own options
+
+
+@pytest.mark.parametrize("options, must_name", [
+    ("", "protocol mit: bus.options.encoder_node_ids: Field required"),
+    ("encoder_node_ids = [0x11]", "bus.options.encoder_node_ids: 1 given, one per joint (2) needed"),
+    ("encoder_node_ids = [0x11, 0x12]\ntorque_max_nm = 10.0",
+     "joint shoulder: torque limit 0.4 N·m x gear ratio 100 = 40 N·m at the output is outside the actuator's torque range"),
+    ("encoder_node_ids = [0x11, 0x12]\ntorque_min_nm = -45.0\ntorque_max_nm = 45.0\nreply_id = 0x191",
+     "protocol mit: MIT: reply id 0x191 is an actuator's id or one of the CANopen nodes'"),
+    ("encoder_node_ids = [0x11, 0x12]\nkp_gain = 3", "bus.options.kp_gain: Extra inputs are not permitted"),
+    ("encoder_node_ids = [0x11, 0x12]\nposition_min_rad = 1.0\nposition_max_rad = -1.0",
+     "bus.options: position_min_rad must be below position_max_rad"),
+], ids=["no-encoders", "encoders-per-joint", "torque-range", "reply-id", "unknown-option", "range-order"])
+def test_mit_options_are_checked_with_the_profile(tmp_path, options, must_name):
+    text = f'extends = "mrm2"\nname = "bad-mit"\n\n[bus]\nprotocol = "mit"\n\n[bus.options]\n{options}\n'
+    assert must_name in _message(_write(tmp_path / "bad-mit.toml", text))
+
+
+def test_a_protocol_without_options_refuses_them(tmp_path):
+    text = 'extends = "mrm2"\nname = "bad-options"\n\n[bus.options]\nreply_id = 5\n'
+    assert "protocol mrmcan: takes no bus.options, got reply_id" in _message(_write(tmp_path / "bad.toml", text))

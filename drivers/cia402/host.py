@@ -25,11 +25,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import replace
 
+from mrm_hil.drivers.canopen_node.force_sensor import decode_force
 from mrm_hil.drivers.canopen_node.heartbeat import HeartbeatWatch
 from mrm_hil.errors import ModuleMissingError, ProtocolError
 from mrm_hil.protocol.host import (Answered, BusErrorFrame, DriveLost, Event, Force, Foreign, HostLink, ModuleStatus,
                                    OutFrame, Rejected, Sample)
-from mrm_hil.protocol.types import DriveFlag, DriveState, Request, RequestResult
+from mrm_hil.protocol.types import DriveFlag, DriveState, Request, RequestResult, signed32
 
 from mrm_hil.drivers.canopen_node import sdo
 from . import statemachine as sm
@@ -41,10 +42,9 @@ PROTOCOL_VERSION = 1  # what a PING's answer carries
 HEARTBEAT_PERIOD_NS = 100_000_000
 SYNC_ID = 0x080
 _S = sm.State402
+_HOMED, _ENABLED, _BRAKE_ENGAGED, _FAULT = (int(f) for f in (DriveFlag.HOMED, DriveFlag.ENABLED, DriveFlag.BRAKE_ENGAGED,
+                                                            DriveFlag.FAULT))
 
-
-def _signed32(value: int) -> int:
-    return value - (1 << 32) if value & 0x8000_0000 else value
 
 
 class Cia402HostLink(HostLink):
@@ -200,16 +200,17 @@ class Cia402HostLink(HostLink):
         return fault_name(code)
 
     def flags(self, joint: int) -> int:
+        # (plain ints, not DriveFlag's operators: this is every sample's)
         word = self._statusword[joint]
         state = sm.state_of(word) if word is not None else None
-        flags = DriveFlag.HOMED if self._homed[joint] else DriveFlag(0)
+        flags = _HOMED if self._homed[joint] else 0
         if state is _S.OPERATION_ENABLED:
-            flags |= DriveFlag.ENABLED
+            flags |= _ENABLED
         if state in (_S.FAULT, _S.FAULT_REACTION_ACTIVE) or self._error_code[joint]:
-            flags |= DriveFlag.FAULT  # (an EMCY with an error code: until its "error reset" EMCY)
+            flags |= _FAULT  # (an EMCY with an error code: until its "error reset" EMCY)
         if word is None or word & SW_BRAKE_SET:
-            flags |= DriveFlag.BRAKE_ENGAGED
-        return int(flags)
+            flags |= _BRAKE_ENGAGED
+        return flags
 
     def drive_state(self, joint: int) -> DriveState:
         flags = self.flags(joint)
@@ -239,8 +240,7 @@ class Cia402HostLink(HostLink):
                 return -1
             seen |= bit
             if kind == 2 * n:  # the force sensor
-                force[0] = int.from_bytes(data[0:2], "little", signed=True) * 0.01
-                force[1] = int.from_bytes(data[2:4], "little", signed=True) * 0.01
+                force[0], force[1] = decode_force(data)
                 fresh = 1
             elif kind >= n:  # TPDO2: the statusword must not have changed
                 if int.from_bytes(data[:2], "little") != self._statusword[kind - n]:
@@ -290,8 +290,7 @@ class Cia402HostLink(HostLink):
             i = self._joint_of_node.get(node)
             if can_id == self._sensor_id:
                 if raw.timestamp_ns >= command_ns and len(data) == 8:
-                    fx, fy = (int.from_bytes(data[k:k + 2], "little", signed=True) * 0.01 for k in (0, 2))
-                    events.append(Force(fx, fy))
+                    events.append(Force(*decode_force(data)))
                 continue
             if can_id in (0x000, SYNC_ID, 0x700 + self.config.host_node) or (i is not None and base in (0x200, 0x600)):
                 events.append(Foreign(f"a host's frame (id 0x{can_id:03X}) that this host did not send"))
@@ -311,7 +310,7 @@ class Cia402HostLink(HostLink):
                     events.append(Rejected(i))
                     continue
                 got[i] = True
-                position = _signed32(int.from_bytes(data[:4], "little"))
+                position = signed32(int.from_bytes(data[:4], "little"))
                 load = int.from_bytes(data[4:8], "little")
                 self._position[i] = position & 0xFFFF_FFFF
                 motor = (position + self._home_offset[i]) & 0xFFFF_FFFF

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import zlib
 
+from mrm_hil.drivers.canopen_node.force_sensor import encode_force
 from mrm_hil.protocol.host import OutFrame
 from mrm_hil.protocol.module import DriveRequest, HostAlive, ModuleLink, Reply, Setpoints
 from mrm_hil.protocol.types import DriveFlag, DriveState, Request, RequestResult
@@ -189,5 +190,4 @@ class Cia402ModuleLink(ModuleLink):
         return out
 
     def force(self, fx_n: float, fy_n: float, counter: int) -> OutFrame:
-        raw = [max(-32768, min(32767, round(f / 0.01))) for f in (fx_n, fy_n)]
-        return 0x180 + self._sensor_node, b"".join(r.to_bytes(2, "little", signed=True) for r in raw) + bytes(4)
+        return 0x180 + self._sensor_node, encode_force(fx_n, fy_n)

@@ -19,7 +19,9 @@ CODE_SEQUENCE_CCW = 0x0001
 class EmulatedEncoder(CanopenDevice):
     def __init__(self, node_id: int, eds: str | Path = DEFAULT_EDS):
         self.count = 0  # in measuring units, clockwise (the caller's)
+        self._code: tuple[int, bool] | None = None  # (0x6002, code sequence ccw), read again after a write
         super().__init__(node_id, eds)
+        self.tpdo1_id = 0x180 + node_id  # where its position goes: the EDS's COB-ID, the one a host sets
 
     def set_count(self, count: int) -> None:
         self.count = int(count)
@@ -27,14 +29,20 @@ class EmulatedEncoder(CanopenDevice):
     @property
     def position_value(self) -> int:
         """0x6004: the count within the total measuring range, in the configured code sequence."""
-        span = self.value(0x6002)
-        count = -self.count if self.value(0x6000) & CODE_SEQUENCE_CCW else self.count
-        return count % span
+        if self._code is None:  # (the dictionary's values: ~10 us a read, once a cycle is too much)
+            self._code = (self.value(0x6002), bool(self.value(0x6000) & CODE_SEQUENCE_CCW))
+        span, ccw = self._code
+        return (-self.count if ccw else self.count) % span
 
     def _live(self, index: int, subindex: int):
         return self.position_value if index == 0x6004 else None
 
+    def _reset_application(self) -> None:
+        self._code = None
+
     def _on_write(self, index: int, subindex: int, value) -> None:
+        if index in (0x6000, 0x6002):
+            self._code = None
         if index == 0x6004:
             raise SdoAbortedError(0x06010002)  # read only
         if index in (0x6001, 0x6002) and value == 0:

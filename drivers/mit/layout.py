@@ -87,3 +87,13 @@ def unpack_reply(word):
     v_int = ((word >> 16) & 0xFF) << 4 | ((word >> 12) & 0xF)
     t_int = ((word >> 8) & 0xF) << 8 | (word & 0xFF)
     return motor_id, p_int, v_int, t_int
+
+
+@njit(cache=True)
+def reply_word(motor_id, position_rad, velocity_rad_s, torque_nm, p_min, p_max, v_min, v_max, t_min, t_max):
+    """The reply of an actuator in one call (its 6 bytes as pack_reply gives them), each field
+    truncated as the firmware does: what codec.encode_reply computes without its checks, for the
+    emulated actuators' every cycle."""
+    return pack_reply(motor_id, to_uint(position_rad, p_min, p_max, POSITION_BITS, False),
+                      to_uint(velocity_rad_s, v_min, v_max, VELOCITY_BITS, False),
+                      to_uint(torque_nm, t_min, t_max, TORQUE_BITS, False))

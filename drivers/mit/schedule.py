@@ -34,6 +34,10 @@ def cycle_frames(n_joints: int, force_sensor: bool, node_ids: Sequence[int] | No
             or not all(1 <= n <= 0x7F for n in canopen_nodes)):
         raise ProtocolError(f"MIT: actuator ids {ids} must be distinct in {MIN_ID}..{MAX_ID}, the encoders' and the "
                             f"sensor's CANopen node ids {encoders} distinct in 1..126")
+    canopen_ids = {base + node for node in canopen_nodes for base in (0x000, 0x080, 0x180, 0x580, 0x600, 0x700)}
+    if reply_id in set(ids) | canopen_ids | {0x000, 0x080}:
+        raise ProtocolError(f"MIT: reply id 0x{reply_id:03X} is an actuator's id or one of the CANopen nodes' (NMT, "
+                            "SYNC, EMCY, PDO, SDO, heartbeat): the replies would read as their frames")
     frames = [FrameSpec("SYNC", 0x080, 0, Direction.HOST_TO_MODULE, frames_per_cycle=1)]
     for i, encoder in zip(ids, encoders):
         frames += [FrameSpec(f"MIT_COMMAND_{i}", i, COMMAND_LENGTH, Direction.HOST_TO_MODULE, frames_per_cycle=1),

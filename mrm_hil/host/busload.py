@@ -14,8 +14,7 @@ REFUSE_FRACTION = 1.00
 def busload_of(profile: Profile, rate_hz: float | None = None):
     """The worst-case load of the profile's cycle at its control rate (or at rate_hz)."""
     protocol = load_protocol(profile.bus.protocol)
-    frames = protocol.cycle_frames(profile.n_joints, profile.force_sensor.present,
-                                   [j.node_id for j in profile.joints])
+    frames = protocol.profile_frames(profile)
     return busload_of_frames(frames, profile.control.rate_hz if rate_hz is None else rate_hz, profile.bus.bitrate_bps)
 
 

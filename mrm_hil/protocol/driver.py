@@ -6,6 +6,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from pathlib import Path
 
+from mrm_hil.errors import ProtocolError
 from mrm_hil.protocol.schedule import FrameSpec
 
 
@@ -30,6 +31,17 @@ class ProtocolDriver(ABC):
     def cycle_frames(self, n_joints: int, force_sensor: bool, node_ids=None) -> list[FrameSpec]:
         """The bus schedule: every frame of a control cycle and of the protocol's own clocks.
         ProtocolError for node ids the protocol cannot carry."""
+
+    def check_profile(self, profile) -> None:
+        """What the protocol needs of a profile beyond the common checks ([bus.options], its
+        joints' fields): ProtocolError naming what is wrong. This default takes no options."""
+        if profile.bus.options:
+            raise ProtocolError(f"takes no bus.options, got {', '.join(sorted(profile.bus.options))}")
+
+    def profile_frames(self, profile) -> list[FrameSpec]:
+        """The bus schedule of a profile's bus (cycle_frames of its joints and sensor; a protocol
+        whose schedule depends on its options overrides this)."""
+        return self.cycle_frames(profile.n_joints, profile.force_sensor.present, [j.node_id for j in profile.joints])
 
     def max_motor_torque_nm(self) -> float | None:
         """The largest motor-side torque a command of the protocol carries, N·m (a profile's

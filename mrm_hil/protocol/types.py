@@ -76,3 +76,9 @@ def fault_name(code: int) -> str:
         return DriveFault(code).name
     except ValueError:
         return "unknown"
+
+
+def signed32(value: int) -> int:
+    """A 32-bit two's complement value (a drive's counter read as unsigned) as a signed int."""
+    value &= 0xFFFF_FFFF
+    return value - (1 << 32) if value & 0x8000_0000 else value
