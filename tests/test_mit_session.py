@@ -130,3 +130,16 @@ def test_an_encoder_that_fails_its_bringup_refuses_the_session_before_it_enables
     assert re.search(r"mit bring-up of joint 2 \(elbow, actuator 2, encoder node 18\)'s link encoder: node 18: "
                      + node.reason, result.reason), result.reason
     assert "running" not in {c["state"] for c in log.messages("/cycle")}
+
+
+@pytest.mark.parametrize("name", ["mrm2-cia402", "mrm2-mit"])
+def test_the_host_starts_the_canopen_force_sensor_node_before_it_answers(channel, tmp_path, name):
+    # a CANopen node sends no PDO before NMT start: the host starts the sensor with its first
+    # bring-up, and no TPDO of the sensor comes before that (the emulated one keeps to it too)
+    _, result, log = _session(channel, tmp_path, name, duration_s=0.5)
+    assert result.exit_code == 0, result.reason
+    node = load_profile(name).force_sensor.node_id
+    frames = list(log.messages("/can"))
+    start = [k for k, m in enumerate(frames) if m["arbitration_id"] == 0x000 and bytes(m["data"]) == bytes((0x01, node))]
+    tpdos = [k for k, m in enumerate(frames) if m["arbitration_id"] == 0x180 + node]
+    assert start and tpdos and start[0] < tpdos[0]

@@ -25,7 +25,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import replace
 
-from mrm_hil.drivers.canopen_node.force_sensor import decode_force
+from mrm_hil.drivers.canopen_node.force_sensor import decode_force, start_frame
 from mrm_hil.drivers.canopen_node.heartbeat import HeartbeatWatch
 from mrm_hil.errors import ModuleMissingError, ProtocolError
 from mrm_hil.protocol.host import (Answered, BusErrorFrame, DriveLost, Event, Force, Foreign, HostLink, ModuleStatus,
@@ -61,6 +61,7 @@ class Cia402HostLink(HostLink):
         self._link_modulus = [1 << j.link_encoder_bits for j in joints]
         fs = profile.force_sensor
         self._sensor_id = 0x180 + fs.node_id if fs.present else None  # its TPDO: fx, fy (0.01 N)
+        self._sensor_started = False
         self._statusword: list[int | None] = [None] * n
         self._position: list[int | None] = [None] * n  # the drive's last position, increments (32 bits)
         self._error_code = [0] * n
@@ -143,6 +144,10 @@ class Cia402HostLink(HostLink):
         self._ticket = ticket = (self._ticket + 1) % 256
         node = self._nodes[joint]
         if request == Request.PING:
+            if self._sensor_id is not None and not self._sensor_started:
+                # the sensor node sends its TPDO only in NMT operational: started with the drives
+                self._sensor_started = True
+                self._pending.append(start_frame(self._sensor_id - 0x180))
             # the drive consumes the host's heartbeat with the profile's timeout of the joint
             timeout_ms = round(self.profile.joints[joint].heartbeat_timeout_s * 1000)
             # and its position must count the profile's motor encoder increments (0x608F)

@@ -16,14 +16,14 @@ the command timeout, the brake's delays, its faults) stay the emulator's; this l
 - a module's answer to a command is TPDO1 (position: its motor count, load-side position: its
   link count) and TPDO2 (statusword from the drive's state and the module's brake, torque, speed);
   its state report is the drive's heartbeat, and a module's fault the drive's EMCY and fault state;
-- the force sensor is a CANopen node answering with a TPDO (fx, fy in 0.01 N).
+- the force sensor is a CANopen node answering with a TPDO (fx, fy in 0.01 N) once NMT started.
 """
 
 from __future__ import annotations
 
 import zlib
 
-from mrm_hil.drivers.canopen_node.force_sensor import encode_force
+from mrm_hil.drivers.canopen_node.force_sensor import SensorNmt, encode_force
 from mrm_hil.protocol.host import OutFrame
 from mrm_hil.protocol.module import DriveRequest, HostAlive, ModuleLink, Reply, Setpoints
 from mrm_hil.protocol.types import DriveFlag, DriveState, Request, RequestResult
@@ -56,6 +56,7 @@ class Cia402ModuleLink(ModuleLink):
             drive.power_on(0)
         fs = profile.force_sensor
         self._sensor_node = fs.node_id
+        self._sensor_nmt = SensorNmt(fs.node_id)
         self._syncs = 0
         self._pending: dict[int, bytes] = {}  # joint -> its RPDO since the last SYNC
         self._brake_answers: dict[int, tuple[OutFrame, ...]] = {}  # joint -> the SDO answer, until the module decides
@@ -106,6 +107,7 @@ class Cia402ModuleLink(ModuleLink):
         return None
 
     def _nmt(self, data: bytes) -> list:
+        self._sensor_nmt.command(data)
         inputs = []
         for i, drive in enumerate(self.drives):
             was = drive.nmt_state
@@ -190,4 +192,6 @@ class Cia402ModuleLink(ModuleLink):
         return out
 
     def force(self, fx_n: float, fy_n: float, counter: int) -> OutFrame:
+        if not self._sensor_nmt.operational:
+            return None  # a CANopen node sends no PDO before the host starts it
         return 0x180 + self._sensor_node, encode_force(fx_n, fy_n)

@@ -36,7 +36,7 @@ from collections.abc import Sequence
 
 from mrm_hil.drivers.canopen_node import sdo
 from mrm_hil.drivers.canopen_node.bringup import NMT_PRE_OPERATIONAL, NMT_START, Bringup, Step, pdo_steps
-from mrm_hil.drivers.canopen_node.force_sensor import decode_force
+from mrm_hil.drivers.canopen_node.force_sensor import decode_force, start_frame
 from mrm_hil.drivers.canopen_node.heartbeat import HeartbeatWatch
 from mrm_hil.errors import ModuleMissingError, ProtocolError
 from mrm_hil.protocol.host import (Answered, BusErrorFrame, DriveLost, Event, Force, Foreign, HostLink, ModuleStatus,
@@ -111,6 +111,7 @@ class MitHostLink(HostLink):
         self._position_ends = (ranges.position_min_rad + half_step, ranges.position_max_rad - half_step)
         fs = profile.force_sensor
         self._sensor_id = 0x180 + fs.node_id if fs.present else None
+        self._sensor_started = False
         self._motor_mode = [False] * n
         self._homed = [False] * n
         self._home_offset = [0] * n
@@ -178,6 +179,10 @@ class MitHostLink(HostLink):
         self._ticket = ticket = (self._ticket + 1) % 256
         special = self._specials[joint].append
         if request == Request.PING:
+            if self._sensor_id is not None and not self._sensor_started:
+                # the sensor node sends its TPDO only in NMT operational: started with the encoders
+                self._sensor_started = True
+                self._pending.append(start_frame(self._sensor_id - 0x180))
             # the encoder's bring-up, and the actuator out of motor mode (whatever a last host left)
             e = self._encoders[joint]
             joint_spec = self.profile.joints[joint]

@@ -17,7 +17,7 @@ the command timeout, the brake's delays, its faults) stay the emulator's; this l
   answers as one unit in the emulator's fault model, where the hardware's two devices could fail
   apart. A module in FAULT sends no reply: MIT cannot say it faulted;
 - the encoder is a CANopen device of its own (drivers/cia406: SDO, NMT); its heartbeat is the
-  module's state report; the force sensor a CANopen node (TPDO1, fx, fy).
+  module's state report; the force sensor a CANopen node (TPDO1, fx, fy) once NMT started.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import math
 import zlib
 
 from mrm_hil.drivers.canopen_node import NMT_OPERATIONAL, sdo
-from mrm_hil.drivers.canopen_node.force_sensor import encode_force
+from mrm_hil.drivers.canopen_node.force_sensor import SensorNmt, encode_force
 from mrm_hil.drivers.cia406.encoder import EmulatedEncoder
 from mrm_hil.errors import ProtocolError
 from mrm_hil.protocol.host import OutFrame
@@ -62,6 +62,7 @@ class MitModuleLink(ModuleLink):
         self._rad_per_count = [2 * math.pi / (j.gear_ratio * j.motor_encoder_counts_per_rev) for j in joints]
         self._gear = [j.gear_ratio for j in joints]
         self._sensor_node = profile.force_sensor.node_id
+        self._sensor_nmt = SensorNmt(self._sensor_node)
         r = self.ranges
         self._torque_fixed = (r.torque_min_nm, r.step("torque"))
         self._torque_mode = tuple(layout.to_uint(0.0, *r._field(f), True) for f in ("kp", "kd"))  # kp = kd = 0
@@ -92,6 +93,7 @@ class MitModuleLink(ModuleLink):
     def decode(self, arbitration_id: int, data: bytes):
         data = bytes(data)
         if arbitration_id == 0x000:
+            self._sensor_nmt.command(data)
             return [Reply(i, tuple(frames)) for i, encoder in enumerate(self.encoders)
                     if (frames := encoder.handle(0x000, data, 0))]
         if arbitration_id == SYNC_ID:
@@ -180,4 +182,6 @@ class MitModuleLink(ModuleLink):
         return 0x700 + encoder.node_id, bytes((encoder.nmt_state,))
 
     def force(self, fx_n: float, fy_n: float, counter: int) -> OutFrame:
+        if not self._sensor_nmt.operational:
+            return None  # a CANopen node sends no PDO before the host starts it
         return 0x180 + self._sensor_node, encode_force(fx_n, fy_n)

@@ -198,10 +198,12 @@ class EmulatedArm:
         if faults is not None:
             out = faults.answers(ma, self._rows[:count, 0].tolist(), out, t_s, babbling)
         if self.sensor_present and not babbling:
-            out.append(self._ft_feedback(counter))
+            frame = self._ft_feedback(counter)
+            if frame is not None:
+                out.append(frame)
         return out
 
-    def _ft_feedback(self, counter: int) -> tuple[int, bytes]:
+    def _ft_feedback(self, counter: int) -> tuple[int, bytes] | None:
         fs = self._fs
         if fs.noise_n > 0 and self._sensor_ints[2] >= len(self._noise_block):
             # numpy's per-call overhead (~3 us) is larger than the draw: draw in blocks, same stream

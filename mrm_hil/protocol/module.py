@@ -103,9 +103,10 @@ class ModuleLink(ABC):
         """A drive's state report (counter: the drive's own, modulus status_counter_modulus)."""
 
     @abstractmethod
-    def force(self, fx_n: float, fy_n: float, counter: int) -> OutFrame:
+    def force(self, fx_n: float, fy_n: float, counter: int) -> OutFrame | None:
         """The force sensor's reading answering the command with `counter` (ProtocolError if the
-        force cannot be encoded)."""
+        force cannot be encoded); None: the sensor does not answer now (a CANopen one outside
+        NMT operational)."""
 
     # ------------------------------------------------------------ steady path
     def warm_up(self) -> None:
