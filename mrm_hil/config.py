@@ -28,7 +28,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, ValidationInfo, field_validator,
+                      model_validator)
 
 from mrm_hil.protocol.registry import DEFAULT_PROTOCOL
 from mrm_hil.errors import ConfigError, ProtocolError
@@ -464,6 +465,8 @@ EXTENDS_RULES = (
 class Profile(_Model):
     """The top level of a profile file."""
 
+    _folder: str | None = PrivateAttr(None)  # (see folder)
+
     name: str = Field(description="the profile's name: 1 to 64 letters, digits, '.', '_' or '-', starting with a "
                       "letter or digit (it makes the log and calibration file names)")
     description: str = Field("", description="one line for people: what the profile is for")
@@ -530,10 +533,11 @@ class Profile(_Model):
         return self
 
     @model_validator(mode="after")
-    def _protocol_takes_the_joints(self) -> "Profile":
+    def _protocol_takes_the_joints(self, info: ValidationInfo) -> "Profile":
         # what the protocol's bus schedule refuses (run's bus-load check) is the profile's error
         # too, and so is a torque limit its command cannot carry; a plugin that fails to import
         # stays a ProtocolError (exit 3), as in run
+        self._folder = (info.context or {}).get("folder")  # (a protocol's files are found from it)
         protocol, ids = _protocol(self.bus.protocol), [j.node_id for j in self.joints]
         try:
             protocol.check_profile(self)
@@ -593,11 +597,18 @@ class Profile(_Model):
         part["emulator"] = {k: v for k, v in data["emulator"].items() if k != "faults"}
         return hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()[:16]
 
+    @property
+    def folder(self) -> Path | None:
+        """The folder of the file this profile was loaded from: where relative paths in it (a
+        protocol's description file) start; None for a profile built in memory (they start from
+        the working directory)."""
+        return None if self._folder is None else Path(self._folder)
+
     def with_overrides(self, **changes) -> "Profile":
         """A validated copy with nested changes, e.g. with_overrides(bus={"interface": "udp_multicast"})."""
         data = self.model_dump(mode="json")
         _deep_update(data, changes)
-        return _validate(data, f"profile {self.name} (overridden)")
+        return _validate(data, f"profile {self.name} (overridden)", self._folder)
 
 
 _PROFILE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
@@ -634,8 +645,9 @@ def resolve_profile_path(name_or_path: str | Path) -> tuple[str, bytes]:
 def load_profile(name_or_path: str | Path) -> Profile:
     """The validated profile of a file or a shipped profile's name, its `extends` chain resolved."""
     label, raw = resolve_profile_path(name_or_path)
-    data = _resolve_extends(label, _parse(label, raw), _origin(label, name_or_path), ())
-    return _validate(data, f"profile {label}")
+    origin = _origin(label, name_or_path)
+    data = _resolve_extends(label, _parse(label, raw), origin, ())
+    return _validate(data, f"profile {label}", str(origin[1]))
 
 
 #: Profiles one `extends` chain may pass through, the first included.
@@ -792,7 +804,7 @@ def _sensor_hardware_moved(data: dict, label: str) -> dict:
     return {**data, "emulator": {**emulator, "force_sensor": emulated}, "force_sensor": hardware}
 
 
-def _validate(data: dict, label: str) -> Profile:
+def _validate(data: dict, label: str, folder: str | None = None) -> Profile:
     # Validated as JSON in strict mode: a profile's values are typed (TOML, JSON), so a bool or a
     # string where a number belongs is a mistake, never converted (node_id = true would be node 1,
     # gear_ratio = "100" a silent 100.0); a whole number is still a valid float, as in JSON.
@@ -802,7 +814,7 @@ def _validate(data: dict, label: str) -> Profile:
     except (TypeError, ValueError, RecursionError) as e:
         raise ConfigError(f"{label}: (top level): not plain data: {e}") from None
     try:
-        return Profile.model_validate_json(text, strict=True)
+        return Profile.model_validate_json(text, strict=True, context={"folder": folder})
     except ValidationError as e:
         first = e.errors()[0]
         loc = [str(p) for p in first["loc"]]

@@ -400,3 +400,51 @@ def test_mit_options_are_checked_with_the_profile(tmp_path, options, must_name):
 def test_a_protocol_without_options_refuses_them(tmp_path):
     text = 'extends = "mrm2"\nname = "bad-options"\n\n[bus.options]\nreply_id = 5\n'
     assert "protocol mrmcan: takes no bus.options, got reply_id" in _message(_write(tmp_path / "bad.toml", text))
+
+
+def _drive_eds(tmp_path, edit=lambda text: text) -> Path:
+    from mrm_hil.drivers.cia402 import DEFAULT_EDS
+
+    path = tmp_path / "eds" / "drive.eds"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(edit(Path(DEFAULT_EDS).read_text()))
+    return path
+
+
+def _without_section(text: str, section: str) -> str:
+    """The EDS text without one [section] (and its sub-index sections)."""
+    out, skipping = [], False
+    for line in text.splitlines(keepends=True):
+        if line.startswith("["):
+            name = line.strip()[1:-1]
+            skipping = name == section or name.startswith(section + "sub")
+        if not skipping:
+            out.append(line)
+    return "".join(out)
+
+
+@pytest.mark.parametrize("edit, must_name", [
+    (None, "no such file"),
+    (lambda text: "[1000]\nParameterName=Device type\n", "not an EDS python canopen can read"),
+    (lambda text: _without_section(text, "60E4"), "has no 0x60E4:01 (additional position actual value (the load-side "
+                                                  "encoder)), which mrm-hil's CiA 402 host uses"),
+], ids=["missing", "malformed", "no-load-side-encoder"])
+def test_a_cia402_profile_names_a_drive_eds_that_must_be_readable_and_complete(tmp_path, edit, must_name):
+    if edit is not None:
+        _drive_eds(tmp_path, edit)
+    text = 'extends = "mrm2-cia402"\nname = "lab-drives"\n\n[bus.options]\neds = "eds/drive.eds"\n'
+    message = _message(_write(tmp_path / "lab.toml", text))
+    assert "bus.options.eds: " in message and must_name in message, message
+    assert str(tmp_path / "eds" / "drive.eds") in message  # relative to the profile's folder
+
+
+def test_the_emulated_drives_are_built_from_the_profiles_eds(tmp_path):
+    # the lab's EDS (a name of its own for 0x6076), not the driver's, is the emulated drives' dictionary
+    from mrm_hil.drivers.cia402.module import Cia402ModuleLink
+
+    _drive_eds(tmp_path, lambda text: text.replace("ParameterName=Motor rated torque\n",
+                                                   "ParameterName=Motor rated torque (this lab's)\n"))
+    profile = load_profile(_write(tmp_path / "lab.toml", 'extends = "mrm2-cia402"\nname = "lab-drives"\n\n'
+                                  '[bus.options]\neds = "eds/drive.eds"\n'))
+    link = Cia402ModuleLink(profile)
+    assert link.drives[0].node.object_dictionary[0x6076].name == "Motor rated torque (this lab's)"

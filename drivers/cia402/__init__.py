@@ -34,6 +34,11 @@ class Cia402Protocol(ProtocolDriver):
 
         return Cia402ModuleLink(profile)
 
+    def check_profile(self, profile) -> None:
+        from .options import check_eds, drive_eds
+
+        check_eds(drive_eds(profile))
+
     def cycle_frames(self, n_joints: int, force_sensor: bool, node_ids=None):
         return schedule.cycle_frames(n_joints, force_sensor, node_ids)
 

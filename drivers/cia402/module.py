@@ -32,6 +32,7 @@ from mrm_hil.drivers.canopen_node import sdo
 from .emcy import emcy_code
 from . import statemachine as sm
 from .drive import SET_BRAKE, SW_BRAKE_SET, EmulatedDrive
+from .options import drive_eds
 from .schedule import HOST_NODE
 
 SYNC_ID = 0x080
@@ -49,7 +50,8 @@ class Cia402ModuleLink(ModuleLink):
         super().__init__(profile)
         self._nodes = [j.node_id for j in profile.joints]
         self._joint_of = {node: i for i, node in enumerate(self._nodes)}
-        self.drives = [EmulatedDrive(node) for node in self._nodes]
+        eds = drive_eds(profile)  # (the profile's, checked when it was loaded)
+        self.drives = [EmulatedDrive(node, eds) for node in self._nodes]
         for drive, joint in zip(self.drives, profile.joints):  # the module's motor encoder (0x608F: per 1 revolution)
             drive.node.set_data(0x608F, 1, joint.motor_encoder_counts_per_rev.to_bytes(4, "little"))
         for drive in self.drives:
