@@ -207,6 +207,14 @@ class ArmConfig(_Model):
                                               "starts from (one per joint), within each joint's position limits")
     link_viscous_nm_s_per_rad: NonNegativeFloat = Field(
         0.05, description="link-side viscous damping of every joint (bearings), the emulator's truth and the model's")
+    urdf: str | None = Field(
+        None, description="the arm's URDF: a shipped one's name (mrm2, mrm3) or a path ending in .urdf, relative to "
+        "the profile file that names it: the chain from base_link to "
+        "tip_link through each joint's urdf_joint, checked when the profile is loaded (one line naming the file and "
+        "the element); `profile check` prints its chain, masses and gravity torques at the start pose beside the "
+        "planar model's. The host and the emulator still use the planar model of the fields above")
+    base_link: str = Field("base_link", description="the URDF link the arm stands on (its frame is the base frame)")
+    tip_link: str = Field("tip", description="the URDF link at the hand (the task-space point, the force sensor)")
 
     @model_validator(mode="after")
     def _lengths_match(self) -> "ArmConfig":
@@ -297,6 +305,7 @@ class JointConfig(_Model):
         "module adds link-side viscous damping to the last torque until commands return or the timeout trips")
     silence_damping_nm_s_per_rad: NonNegativeFloat = Field(
         10.0, description="module firmware: that damping, link side (0: none)")
+    urdf_joint: str | None = Field(None, description="the joint's name in arm.urdf; absent: its name")
     drive: DriveConfig = Field(DriveConfig(), description="the drive's compliance law: [joints.drive]")
     friction: FrictionConfig = Field(FrictionConfig(), description="the motor's friction: [joints.friction]")
 
@@ -466,6 +475,7 @@ class Profile(_Model):
     """The top level of a profile file."""
 
     _folder: str | None = PrivateAttr(None)  # (see folder)
+    _path_folders: dict = PrivateAttr(default_factory=dict)  # PATH_KEYS -> the folder its value is relative to
 
     name: str = Field(description="the profile's name: 1 to 64 letters, digits, '.', '_' or '-', starting with a "
                       "letter or digit (it makes the log and calibration file names)")
@@ -533,11 +543,44 @@ class Profile(_Model):
         return self
 
     @model_validator(mode="after")
-    def _protocol_takes_the_joints(self, info: ValidationInfo) -> "Profile":
+    def _remember_folders(self, info: ValidationInfo) -> "Profile":
+        # where the files it names are (file_path): the validators below read them
+        context = info.context or {}
+        self._folder = context.get("folder")
+        self._path_folders = context.get("path_folders", {})
+        return self
+
+    @model_validator(mode="after")
+    def _urdf_is_the_arm(self) -> "Profile":
+        if self.arm.urdf is not None:
+            from mrm_hil.urdf_chain import UrdfError, read_urdf_chain
+
+            try:
+                read_urdf_chain(self.urdf_path, self.urdf_joint_names, self.arm.base_link, self.arm.tip_link)
+            except UrdfError as e:
+                raise ValueError(f"arm.urdf: {e}") from None
+        return self
+
+    @property
+    def urdf_path(self) -> Path | None:
+        """arm.urdf as a path: a shipped URDF's, or the one named (see file_path); None without one."""
+        from mrm_hil.urdf_chain import is_shipped_name, shipped_urdf
+
+        urdf = self.arm.urdf
+        if urdf is None:
+            return None
+        return shipped_urdf(urdf) if is_shipped_name(urdf) else self.file_path(("arm", "urdf"), urdf)
+
+    @property
+    def urdf_joint_names(self) -> list[str]:
+        """Each joint's name in the URDF, in joint order."""
+        return [j.urdf_joint or j.name for j in self.joints]
+
+    @model_validator(mode="after")
+    def _protocol_takes_the_joints(self) -> "Profile":
         # what the protocol's bus schedule refuses (run's bus-load check) is the profile's error
         # too, and so is a torque limit its command cannot carry; a plugin that fails to import
         # stays a ProtocolError (exit 3), as in run
-        self._folder = (info.context or {}).get("folder")  # (a protocol's files are found from it)
         protocol, ids = _protocol(self.bus.protocol), [j.node_id for j in self.joints]
         try:
             protocol.check_profile(self)
@@ -593,9 +636,21 @@ class Profile(_Model):
         supervision = ("command_timeout_s", "position_min_rad", "position_max_rad", "speed_limit_rad_s",
                        "silence_damping_after_s", "silence_damping_nm_s_per_rad", "module_speed_limit_rad_s",
                        "heartbeat_timeout_s")
+        # the URDF's names and path: the plant is still the planar fields' (arm.urdf's description),
+        # and a name is not physics
+        supervision += ("urdf_joint",)
+        part["arm"] = {k: v for k, v in data["arm"].items() if k not in ("urdf", "base_link", "tip_link")}
         part["joints"] = [{k: v for k, v in j.items() if k not in supervision} for j in data["joints"]]
         part["emulator"] = {k: v for k, v in data["emulator"].items() if k != "faults"}
         return hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()[:16]
+
+    def file_path(self, key: tuple[str, ...], value: str) -> Path:
+        """A path the profile gives at key (one of PATH_KEYS), absolute: relative to the folder of
+        the profile file that gives it (a parent's for an inherited one), else to the working
+        directory."""
+        path = Path(value).expanduser()
+        folder = self._path_folders.get(key, self._folder)
+        return path if path.is_absolute() or folder is None else Path(folder) / path
 
     @property
     def folder(self) -> Path | None:
@@ -608,7 +663,7 @@ class Profile(_Model):
         """A validated copy with nested changes, e.g. with_overrides(bus={"interface": "udp_multicast"})."""
         data = self.model_dump(mode="json")
         _deep_update(data, changes)
-        return _validate(data, f"profile {self.name} (overridden)", self._folder)
+        return _validate(data, f"profile {self.name} (overridden)", self._folder, self._path_folders)
 
 
 _PROFILE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
@@ -646,8 +701,9 @@ def load_profile(name_or_path: str | Path) -> Profile:
     """The validated profile of a file or a shipped profile's name, its `extends` chain resolved."""
     label, raw = resolve_profile_path(name_or_path)
     origin = _origin(label, name_or_path)
-    data = _resolve_extends(label, _parse(label, raw), origin, ())
-    return _validate(data, f"profile {label}", str(origin[1]))
+    folders: dict = {}
+    data = _resolve_extends(label, _parse(label, raw), origin, (), folders)
+    return _validate(data, f"profile {label}", str(origin[1]), folders)
 
 
 #: Profiles one `extends` chain may pass through, the first included.
@@ -681,10 +737,29 @@ def _origin(label: str, name_or_path) -> tuple[str, object]:
     return os.path.realpath(str(folder / f"{name_or_path}.toml")), folder
 
 
-def _resolve_extends(label: str, data: dict, origin: tuple[str, object], chain: tuple[tuple[str, str], ...]) -> dict:
-    """The raw data of `label` merged over what its `extends` names (recursively)."""
+#: keys whose value is a file's path, relative to the folder of the profile file that gives it (a
+#: child inherits its parent's with the parent's folder)
+PATH_KEYS = (("arm", "urdf"), ("bus", "options", "eds"))
+
+
+def _given_paths(data: dict, folder, folders: dict) -> None:
+    """Record the folder of each PATH_KEYS value this file's data gives."""
+    for key in PATH_KEYS:
+        node = data
+        for part in key:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, str):
+            folders[key] = str(folder)
+
+
+def _resolve_extends(label: str, data: dict, origin: tuple[str, object], chain: tuple[tuple[str, str], ...],
+                     folders: dict | None = None) -> dict:
+    """The raw data of `label` merged over what its `extends` names (recursively); folders gets the
+    folder each of its PATH_KEYS values is relative to."""
+    folders = {} if folders is None else folders
     chain = chain + ((origin[0], label),)
     if "extends" not in data:
+        _given_paths(data, origin[1], folders)
         return data
     spec = data["extends"]
     if not isinstance(spec, str) or not spec.strip():
@@ -697,7 +772,8 @@ def _resolve_extends(label: str, data: dict, origin: tuple[str, object], chain: 
     if len(chain) >= MAX_EXTENDS_DEPTH:
         raise ConfigError(f"profile {names[0]}: extends chain longer than {MAX_EXTENDS_DEPTH} profiles: "
                           f"{' -> '.join(names + [parent_label])}")
-    parent = _resolve_extends(parent_label, _parse(parent_label, raw), parent_origin, chain)
+    parent = _resolve_extends(parent_label, _parse(parent_label, raw), parent_origin, chain, folders)
+    _given_paths(data, origin[1], folders)  # (the child's own override its parent's)
     merged = _merge_profile(parent, data, label, parent_label)
     merged["extends"] = spec
     return merged
@@ -804,7 +880,7 @@ def _sensor_hardware_moved(data: dict, label: str) -> dict:
     return {**data, "emulator": {**emulator, "force_sensor": emulated}, "force_sensor": hardware}
 
 
-def _validate(data: dict, label: str, folder: str | None = None) -> Profile:
+def _validate(data: dict, label: str, folder: str | None = None, path_folders: dict | None = None) -> Profile:
     # Validated as JSON in strict mode: a profile's values are typed (TOML, JSON), so a bool or a
     # string where a number belongs is a mistake, never converted (node_id = true would be node 1,
     # gear_ratio = "100" a silent 100.0); a whole number is still a valid float, as in JSON.
@@ -814,7 +890,8 @@ def _validate(data: dict, label: str, folder: str | None = None) -> Profile:
     except (TypeError, ValueError, RecursionError) as e:
         raise ConfigError(f"{label}: (top level): not plain data: {e}") from None
     try:
-        return Profile.model_validate_json(text, strict=True, context={"folder": folder})
+        return Profile.model_validate_json(text, strict=True,
+                                           context={"folder": folder, "path_folders": dict(path_folders or {})})
     except ValidationError as e:
         first = e.errors()[0]
         loc = [str(p) for p in first["loc"]]

@@ -61,10 +61,7 @@ def drive_eds(profile) -> Path:
     eds = options_of(profile).eds
     if eds is None:
         return DEFAULT_EDS
-    path = Path(eds).expanduser()
-    if not path.is_absolute() and profile.folder is not None:
-        path = profile.folder / path
-    return path
+    return profile.file_path(("bus", "options", "eds"), eds)
 
 
 def check_eds(path: Path) -> None:

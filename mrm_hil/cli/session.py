@@ -172,6 +172,11 @@ def profile_check(profile: str = typer.Argument(..., help=PROFILE_HELP)) -> None
     load = busload_of(prof).load_fraction
     typer.echo(f"protocol: {protocol.name} v{getattr(protocol, 'version', '?')}, worst-case bus load {load:.1%}"
                + (f" ({warning})" if warning else ""))
+    if prof.urdf_path is not None:
+        from mrm_hil.model.urdf_model import urdf_report
+
+        for line in urdf_report(prof):
+            typer.echo(line)
     name = prof.control.controller
     entry = spec(name)
     typer.echo(f"controller in use: {name} (control.controller; `run --controller` overrides it): {entry.description}")
