@@ -25,7 +25,7 @@ RTOL = 1e-9
 def _close(a, b, what):
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     scale = max(1e-12, float(np.max(np.abs(b))))
-    assert float(np.max(np.abs(a - b))) <= RTOL * scale, (what, a, b)
+    assert float(np.max(np.abs(a - b))) <= RTOL * scale + 1e-13, (what, a, b)  # (+: where the value is 0)
 
 
 def _arm(profile) -> UrdfArm:
@@ -156,3 +156,38 @@ def test_profile_check_prints_the_chain_the_masses_and_the_gravity_torques(tmp_p
     assert "locked at 0 (no joint module drives them): finger_left_joint, finger_right_joint, camera_pan" in lines[1]
     assert "fixed joints (frames): mount, flange_joint, gripper_mount" in lines[2]
     assert "gravity torques at the start pose" in lines[3] and "planar model:" in lines[3]
+
+
+def test_the_shipped_urdfs_are_what_the_tool_writes_from_their_profiles():
+    from mrm_hil.model.urdf_model import planar_urdf
+
+    for name in ("mrm2", "mrm3"):
+        p = load_profile(name)
+        arm = p.arm
+        text = planar_urdf(p.name, arm.link_length_m, arm.link_mass_kg, arm.tip_mass_kg or (0.0,) * arm.n_joints,
+                           [j.name for j in p.joints], [(j.position_min_rad, j.position_max_rad) for j in p.joints])
+        assert p.urdf_path.read_text() == text, f"profiles/urdf/{name}.urdf: rerun tools/planar_urdf.py {name}"
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_the_emulators_compiled_rigid_body_dynamics_agree_with_pinocchio(tmp_path, n):
+    # the plant integrates its own allocation-free algorithm (emulator/plant_kernels.py): against
+    # Pinocchio on the URDF of the same arm, with tip masses, on random states
+    from mrm_hil.emulator.plant import Plant, PlantParams
+    from mrm_hil.model.urdf_model import planar_urdf
+
+    lengths, masses, tips = (0.3, 0.25, 0.12)[:n], (2.0, 1.5, 0.6)[:n], (0.4, 0.0, 0.25)[:n]
+    geom = kinematics.ArmGeometry(lengths, masses, tips)
+    names = [f"j{i + 1}" for i in range(n)]
+    path = tmp_path / "arm.urdf"
+    path.write_text(planar_urdf("arm", lengths, masses, tips, names, [(-3.0, 3.0)] * n))
+    arm = UrdfArm(read_urdf_chain(path, names, "base_link", "tip"))
+    plant = Plant(PlantParams(geometry=geom), (0.0,) * n)
+    rng = np.random.default_rng(40 + n)
+    for _ in range(50):
+        q, qd = rng.uniform(-np.pi, np.pi, n), rng.uniform(-4, 4, n)
+        plant.set_state(q_rad=q, qd_rad_s=qd, theta_m_rad=100 * q)
+        m, cqd, g = plant.dynamics_terms()
+        _close(m, arm.mass_matrix(q), "mass matrix")
+        _close(cqd, arm.coriolis_times_qd(q, qd), "velocity-product torques")
+        _close(g, arm.gravity_torque(q), "gravity")

@@ -15,32 +15,9 @@ from __future__ import annotations
 import sys
 
 
-def planar_urdf(name: str, lengths, masses, tips, joint_names, limits) -> str:
-    out = ['<?xml version="1.0"?>', f'<robot name="{name}">', '  <link name="base_link"/>']
-    parent, offset = "base_link", 0.0
-    for i, (length, mass, tip) in enumerate(zip(lengths, masses, tips)):
-        total = mass + tip
-        com = (mass * length / 2 + tip * length) / total
-        inertia = mass * length ** 2 / 12 + mass * (length / 2 - com) ** 2 + tip * (length - com) ** 2
-        radius = 0.02  # the rod's, for its (irrelevant in the plane) inertia about its own axis
-        axial = mass * radius ** 2 / 2
-        link = f"link{i + 1}"
-        low, high = limits[i]
-        out += [f'  <joint name="{joint_names[i]}" type="revolute">', f'    <parent link="{parent}"/>',
-                f'    <child link="{link}"/>', f'    <origin xyz="{offset!r} 0 0" rpy="0 0 0"/>', '    <axis xyz="0 -1 0"/>',
-                f'    <limit lower="{low!r}" upper="{high!r}" effort="100" velocity="5"/>', '  </joint>',
-                f'  <link name="{link}">', '    <inertial>', f'      <origin xyz="{com!r} 0 0" rpy="0 0 0"/>',
-                f'      <mass value="{total!r}"/>',
-                f'      <inertia ixx="{axial!r}" ixy="0" ixz="0" iyy="{inertia!r}" iyz="0" izz="{inertia!r}"/>',
-                '    </inertial>', '  </link>']
-        parent, offset = link, length
-    out += ['  <joint name="tip_joint" type="fixed">', f'    <parent link="{parent}"/>', '    <child link="tip"/>',
-            f'    <origin xyz="{offset!r} 0 0" rpy="0 0 0"/>', '  </joint>', '  <link name="tip"/>', '</robot>']
-    return "\n".join(out) + "\n"
-
-
 def main(argv: list[str]) -> int:
     from mrm_hil.config import load_profile
+    from mrm_hil.model.urdf_model import planar_urdf
 
     profile = load_profile(argv[1])
     arm = profile.arm

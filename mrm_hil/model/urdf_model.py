@@ -20,7 +20,7 @@ import numpy as np
 
 from mrm_hil.urdf_chain import UrdfChain, UrdfError, read_urdf_chain
 
-__all__ = ["UrdfArm", "UrdfChain", "UrdfError", "read_urdf_chain", "urdf_report"]
+__all__ = ["UrdfArm", "UrdfChain", "UrdfError", "planar_urdf", "read_urdf_chain", "urdf_report"]
 
 
 class UrdfArm:
@@ -144,3 +144,32 @@ def urdf_report(profile) -> list[str]:
                  + ", ".join(f"{v:+.4f}" for v in g_planar) + f"; largest difference {np.max(np.abs(g_urdf - g_planar)) / scale:.1e} "
                  "of the largest)")
     return lines
+
+
+def planar_urdf(name: str, lengths, masses, tips, joint_names, limits) -> str:
+    """The URDF of a planar arm as the planar model describes it (tools/planar_urdf.py writes the
+    shipped ones with it): each link a uniform rod (centre of mass at half its length, inertia
+    m l^2 / 12 about it) with the point mass at its end, the joints revolute in the world's x-z plane
+    (axis -y: a positive angle turns +x towards +z, up, as the planar model's counter-clockwise
+    angle), a fixed "tip" frame at the last link's end."""
+    out = ['<?xml version="1.0"?>', f'<robot name="{name}">', '  <link name="base_link"/>']
+    parent, offset = "base_link", 0.0
+    for i, (length, mass, tip) in enumerate(zip(lengths, masses, tips)):
+        total = mass + tip
+        com = (mass * length / 2 + tip * length) / total
+        inertia = mass * length ** 2 / 12 + mass * (length / 2 - com) ** 2 + tip * (length - com) ** 2
+        radius = 0.02  # the rod's, for its (irrelevant in the plane) inertia about its own axis
+        axial = mass * radius ** 2 / 2
+        link = f"link{i + 1}"
+        low, high = limits[i]
+        out += [f'  <joint name="{joint_names[i]}" type="revolute">', f'    <parent link="{parent}"/>',
+                f'    <child link="{link}"/>', f'    <origin xyz="{offset!r} 0 0" rpy="0 0 0"/>', '    <axis xyz="0 -1 0"/>',
+                f'    <limit lower="{low!r}" upper="{high!r}" effort="100" velocity="5"/>', '  </joint>',
+                f'  <link name="{link}">', '    <inertial>', f'      <origin xyz="{com!r} 0 0" rpy="0 0 0"/>',
+                f'      <mass value="{total!r}"/>',
+                f'      <inertia ixx="{axial!r}" ixy="0" ixz="0" iyy="{inertia!r}" iyz="0" izz="{inertia!r}"/>',
+                '    </inertial>', '  </link>']
+        parent, offset = link, length
+    out += ['  <joint name="tip_joint" type="fixed">', f'    <parent link="{parent}"/>', '    <child link="tip"/>',
+            f'    <origin xyz="{offset!r} 0 0" rpy="0 0 0"/>', '  </joint>', '  <link name="tip"/>', '</robot>']
+    return "\n".join(out) + "\n"
