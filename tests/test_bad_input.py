@@ -210,6 +210,16 @@ def test_bench_refuses_a_negative_soak():
     refused(o, (2,), "--soak -5")
 
 
+@pytest.mark.parametrize("args, text", [
+    (("--lockstep", "no-such-profile"), "profile no-such-profile"),
+    (("--lockstep", "mrm2", "--lockstep-s", "0"), "--lockstep-s: 0: a sampled run needs some simulated time"),
+    (("--lockstep", "mrm2", "--controller", "nope"), "controller 'nope': unknown controller"),
+    (("--lockstep", " , "), "--lockstep: give at least one profile"),
+], ids=["profile", "no-time", "controller", "empty"])
+def test_bench_lockstep_profile_refuses_bad_options_before_it_measures(args, text):
+    refused(cli("bench", *args), (2,), text)
+
+
 @pytest.mark.parametrize("option", ["--lockstep-profiles", "--session-profile"])
 def test_bench_refuses_an_unknown_profile_before_it_measures(option):
     o = cli("bench", option, "no-such-profile", "--duration", "0.1", "--wake-cycles", "10", "--buses", "virtual")

@@ -81,7 +81,7 @@ def register(app: typer.Typer) -> None:
         duration: float = typer.Option(4.0, "--duration", "-d", help="Seconds of each real-time session."),
         buses: str = typer.Option("virtual,udp_multicast", "--buses", help="Comma-separated: virtual, udp_multicast."),
         controller: str = typer.Option("proposed", "--controller", "-c", help=f"Controller of the sessions: {help_text()}"),
-        lockstep_s: float = typer.Option(3.0, "--lockstep-s", help="Simulated seconds of each lock-step run (0: skip)."),
+        lockstep_s: Optional[float] = typer.Option(None, "--lockstep-s", help="Simulated seconds of each lock-step run (0: skip; default 3, with --lockstep 5)."),
         lockstep_profiles: str = typer.Option("mrm2,mrm3", "--lockstep-profiles", help="Comma-separated profiles of the lock-step runs, side by side (e.g. mrm2,mrm2-cia402: a protocol against mrmcan)."),
         session_profile: str = typer.Option("mrm2-vm", "--session-profile", help="Profile of the real-time sessions (its protocol's host work per cycle)."),
         wake_cycles: int = typer.Option(3000, "--wake-cycles", help="Periods of each wake-lateness method."),
@@ -92,13 +92,19 @@ def register(app: typer.Typer) -> None:
         spin_window: Optional[float] = typer.Option(None, "--spin-window", help="Spin window of the sessions in s (default: the profile's; >= the period: never sleep)."),
         port: int = typer.Option(47610, "--port", help="First UDP port the benchmark uses (loopback multicast)."),
         out: Optional[Path] = typer.Option(None, "--out", help="Also append the JSON line to this file."),
+        lockstep: Optional[str] = typer.Option(None, "--lockstep", help="Only where a lock-step cycle's time goes: "
+                                               "comma-separated profiles, one sampled session each (--lockstep-s "
+                                               "simulated seconds, 5 if not given), a table per run."),
     ) -> None:
         """The timing benchmark: one JSON line on stdout, a table on stderr.
 
         Measures the real-time path: wake lateness (sleep-then-spin vs plain sleep), compute
         per cycle against the bus I/O floor, logging cost, lock-step speed (2 and 3 joints), for
         the virtual and udp_multicast buses; with --soak, a long session against an emulator
-        process (records lost, stalls). One JSON line on stdout, a table on stderr."""
+        process (records lost, stalls). One JSON line on stdout, a table on stderr. With
+        --lockstep PROFILE: only a sampling profile of a lock-step session of each profile (the
+        parts of the cycle: host measurement, estimator and controller, codec, bus, emulator plant,
+        the log's hand-over, the writer process's own CPU), with the pure-Python reference figure."""
         from mrm_hil.tools.bench import render_report, run_benchmark
         from mrm_hil.errors import LogError
         from mrm_hil.outputs import output_folder
@@ -111,8 +117,35 @@ def register(app: typer.Typer) -> None:
         from mrm_hil.cli.prepare import prepare_kernels
 
         prepare_kernels()  # a cold cache's compile time is not the benchmark's
+        if lockstep is not None:
+            from mrm_hil.config import load_profile
+            from mrm_hil.control.registry import spec
+            from mrm_hil.errors import ConfigError
+            from mrm_hil.tools.cycle_profile import profile_lockstep, render_profile
+
+            profiles = [p.strip() for p in lockstep.split(",") if p.strip()]
+            if not profiles:
+                raise ConfigError("--lockstep: give at least one profile")
+            if lockstep_s is not None and not lockstep_s > 0:
+                raise ConfigError(f"--lockstep-s: {lockstep_s:g}: a sampled run needs some simulated time (> 0)")
+            for name in profiles:
+                load_profile(name)  # a bad name before minutes of runs (exit 2)
+            spec(controller)  # an unknown controller, likewise
+            seconds = 5.0 if lockstep_s is None else lockstep_s
+            reports = [profile_lockstep(name, controller, seconds) for name in profiles]
+            line = json.dumps({"benchmark": "mrm-hil bench --lockstep", "runs": reports}, allow_nan=False, default=str)
+            typer.echo(line)
+            if out is not None:
+                try:
+                    with open(out, "a") as f:
+                        f.write(line + "\n")
+                except OSError as e:
+                    raise LogError(f"cannot write --out {out}: {e.strerror or e}") from None
+            for report in reports:
+                typer.echo(render_profile(report), err=True)
+            return
         report = run_benchmark(
-            duration_s=duration, buses=names, controller=controller, lockstep_s=lockstep_s,
+            duration_s=duration, buses=names, controller=controller, lockstep_s=3.0 if lockstep_s is None else lockstep_s,
             lockstep_profiles=tuple(p.strip() for p in lockstep_profiles.split(",") if p.strip()), session_profile=session_profile,
             wake_cycles=wake_cycles, soak_s=soak, soak_profile=soak_profile, port=port, soak_controller=soak_controller,
             soak_rate_hz=soak_rate, spin_window_s=spin_window, progress=lambda line: print(f"bench: {line}", file=sys.stderr, flush=True),
