@@ -6,15 +6,18 @@ bring-up, and the emulated sensor (`SensorNmt`) answers a SYNC only once started
 
 from __future__ import annotations
 
+import struct
+
 TPDO1_BASE = 0x180
 FORCE_STEP_N = 0.01
 LENGTH = 8
+_FORCE = struct.Struct("<hh4x")
 
 
 def encode_force(fx_n: float, fy_n: float) -> bytes:
     """The sensor's TPDO1 data (each force clamped to what 16 bits in 0.01 N hold)."""
-    raw = [max(-32768, min(32767, round(f / FORCE_STEP_N))) for f in (fx_n, fy_n)]
-    return b"".join(r.to_bytes(2, "little", signed=True) for r in raw) + bytes(4)
+    return _FORCE.pack(max(-32768, min(32767, round(fx_n / FORCE_STEP_N))),
+                       max(-32768, min(32767, round(fy_n / FORCE_STEP_N))))
 
 
 def decode_force(data: bytes) -> tuple[float, float]:

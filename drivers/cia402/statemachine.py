@@ -98,6 +98,7 @@ _ON_COMMAND = {
 }
 
 
+@lru_cache(maxsize=4096)  # pure: the emulated drive asks it at every SYNC, mostly with the same three values
 def next_state(state: State402, controlword: int, previous_controlword: int) -> State402:
     """The drive's state after a controlword (the transitions a command or an edge makes; the
     automatic ones, 0, 1, 13 and 14, are the drive's own: see `after_power_on` and a fault)."""
