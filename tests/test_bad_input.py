@@ -220,6 +220,17 @@ def test_bench_lockstep_profile_refuses_bad_options_before_it_measures(args, tex
     refused(cli("bench", *args), (2,), text)
 
 
+@pytest.mark.parametrize("args, text", [
+    (("--vary", "nonsense"), "--vary 'nonsense': expected PATH=V1,V2,..."),
+    (("--profile", "mrm2", "--vary", "human.nope=1,2", "--no-ray"), "vary.human.nope: the profile has no field 'nope'"),
+    (("--no-ray",), "sweep: give a SPEC or --profile"),
+    (("--profile", "mrm2", "--no-ray", "--workers", "2"), "--workers 2 with --no-ray"),
+    (("no-such-spec.toml",), "sweep SPEC no-such-spec.toml: no such file"),
+], ids=["vary-form", "vary-field", "nothing", "workers", "spec-file"])
+def test_sweep_refuses_bad_input_before_any_session(args, text):
+    refused(cli("sweep", *args), (2,), text)
+
+
 @pytest.mark.parametrize("option", ["--lockstep-profiles", "--session-profile"])
 def test_bench_refuses_an_unknown_profile_before_it_measures(option):
     o = cli("bench", option, "no-such-profile", "--duration", "0.1", "--wake-cycles", "10", "--buses", "virtual")

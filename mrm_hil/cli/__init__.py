@@ -9,10 +9,12 @@ from mrm_hil.cli import logs as _logs
 from mrm_hil.cli import method as _method
 from mrm_hil.cli import realtime as _realtime
 from mrm_hil.cli import session as _session  # noqa: F401 - its commands register on import
+from mrm_hil.cli import sweep as _sweep
 from mrm_hil.cli.app import PROFILE_HELP, app, handles_errors, main
 
 _realtime.register(app)
 _logs.register(app)
 _method.register(app)
+_sweep.register(app)
 
 __all__ = ["app", "main", "handles_errors", "PROFILE_HELP"]
