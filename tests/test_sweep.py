@@ -175,3 +175,17 @@ def test_a_worker_killed_mid_task_is_retried_and_every_row_is_there(tmp_path, ra
     assert all(r["outcome"] == "ok" or (r["outcome"] == "failed" and r["reason"]) for r in rows)
     assert killed[0] not in {r["worker_pid"] for r in rows}
     assert result.ran == 4
+
+
+def test_the_figures_are_a_distribution_per_controller_and_a_heatmap_over_two_varied_fields(tmp_path):
+    from mrm_hil.tools.sweep_figures import write_sweep_figures
+
+    rows = [{"key": f"{c}{a}{b}", "controller": c, "outcome": "ok", "vary.human.stiffness_n_per_m": a,
+             "vary.human.damping_ns_per_m": b, "force_rms_n": a / 100 + b / 10, "force_peak_n": 2.0 * a / 100,
+             "force_above_safe_share": 0.0} for c in ("pd", "proposed") for a in (150, 450) for b in (6, 20)]
+    files = write_sweep_figures(rows, tmp_path / "fig", force_safe_n=7.5)
+    assert [f.name for f in files] == ["distributions.png", "heatmap_force_rms_n.png"]
+    assert all(f.stat().st_size > 10_000 for f in files)
+    # one varied field: no heatmap
+    one = [{k: v for k, v in r.items() if k != "vary.human.damping_ns_per_m"} for r in rows]
+    assert [f.name for f in write_sweep_figures(one, tmp_path / "one")] == ["distributions.png"]

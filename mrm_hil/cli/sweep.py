@@ -56,6 +56,7 @@ def register(app: typer.Typer) -> None:
         address: Optional[str] = typer.Option(None, "--address", help="An existing Ray cluster: auto, HOST:PORT or ray://..."),
         keep_logs: Optional[Path] = typer.Option(None, "--keep-logs", help="Keep each session's MCAP log in this folder."),
         failed_logs_only: bool = typer.Option(False, "--failed-logs-only", help="With --keep-logs: only of sessions that did not end ok."),
+        figures: Optional[Path] = typer.Option(None, "--figures", help="Folder of the figures (default: OUT's name + -figures)."),
         dry_run: bool = typer.Option(False, "--dry-run", help="Say how many sessions and about how long; run nothing."),
         json_out: bool = typer.Option(False, "--json", help="The summary as one JSON line on stdout."),
     ) -> None:
@@ -109,6 +110,11 @@ def register(app: typer.Typer) -> None:
                                code_version=__version__, say=say, on_row=on_row)
         entries = summary(result.rows)
         typer.echo(render_summary(entries), err=True)
+        if result.rows:
+            from mrm_hil.tools.sweep_figures import write_sweep_figures
+
+            folder = figures if figures is not None else out.with_name(out.stem + "-figures")
+            result.files += write_sweep_figures(result.rows, folder, planned[0].profile.safety.force_safe_n)
         say(f"sweep: {result.ran} ran, {result.skipped} already done, {result.failed} failed, in {result.wall_s:.1f} s "
             f"({result.engine}{f', its start {result.engine_start_s:.1f} s' if result.engine_start_s else ''}); "
             f"results: {', '.join(str(f) for f in result.files) or 'none'}")
