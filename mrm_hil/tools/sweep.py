@@ -152,7 +152,8 @@ def _run_on_ray(tasks, take, workers, address, tables, say) -> float:
     if started_here:
         kwargs = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
         if address is None:
-            ray.init(num_cpus=workers or os.cpu_count(), _node_ip_address="127.0.0.1", **kwargs)
+            # "local": a new instance of this sweep's own, never one found running on the machine
+            ray.init(address="local", num_cpus=workers or os.cpu_count(), _node_ip_address="127.0.0.1", **kwargs)
         else:
             ray.init(address=address, **kwargs)
     start_s = time.perf_counter() - t0
