@@ -108,3 +108,14 @@ def test_a_silent_node_leaves_the_bringup_waiting_for_its_caller_to_give_up():
     assert bringup.frames() == [] and bringup.waiting and not bringup.done and bringup.failure is None
     bringup.absorb(0x580 + NODE + 1, bytes(8))  # another node's answer changes nothing
     assert bringup.waiting and bringup.position == 1
+
+
+def test_an_sdo_request_whose_answer_is_lost_is_sent_again():
+    from mrm_hil.drivers.canopen_node.bringup import RESEND_AFTER_CALLS
+
+    bringup = Bringup(2, cst_steps(2, BringupConfig()))
+    first = bringup.frames()  # NMT pre-operational, then the device type's upload
+    request = first[-1]
+    assert request[0] == 0x602
+    later = [bringup.frames() for _ in range(RESEND_AFTER_CALLS)]
+    assert later[:-1] == [[]] * (RESEND_AFTER_CALLS - 1) and later[-1] == [request] and bringup.resent == 1

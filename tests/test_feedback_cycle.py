@@ -84,7 +84,10 @@ PROFILES = {"mrmcan": "mrm2", "cia402": "mrm2-cia402", "mit": "mrm2-mit"}
     for protocol in PROFILES for f, o in CASES if not (protocol != "mrmcan" and any(x.startswith("corrupt") for x in f))
     # (an MIT actuator cannot report its fault: it goes quiet, and the session ends before most of
     # its cycles could have been steady ones; the fault table has the row)
-    and not (protocol == "mit" and any(x.startswith("module-fault") for x in f))])
+    and not (protocol == "mit" and any(x.startswith("module-fault") for x in f))
+    # (the encoder rows judge the measurement, the same whatever carries the samples: mrmcan's
+    # and CiA 402's runs have them; MIT's the rows of its own frames)
+    and not (protocol == "mit" and any(x.startswith(("stuck-encoder", "encoder-jump")) for x in f))])
 def test_compiled_step_logs_what_the_python_path_logs(tmp_path, channel, faults, overrides, protocol):
     profile = load_profile(PROFILES[protocol]).with_overrides(bus={"channel": channel}, **overrides)
     controller = "pd" if overrides else "proposed"  # the proposed one would stop first at its force limit

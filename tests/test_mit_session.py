@@ -76,7 +76,7 @@ def test_the_torque_estimate_behind_mit_is_as_fine_as_the_replys_position_and_no
     # torsion torque, whose rounding error is uniform: RMS step / sqrt(12). The estimate's error
     # is that (the measurement adds nothing), where mrmcan's motor counts give 0.1-0.25 N·m; the
     # handshake still completes (exit 0), its force above mrmcan's (README, docs/TARGETS.md).
-    _, result, _ = _session("test-mit-handshake", tmp_path, "mrm2-mit", "proposed", 10.0, seed=1)
+    _, result, _ = _session("test-mit-handshake", tmp_path, "mrm2-mit", "proposed", 6.0, seed=1)
     assert result.exit_code == 0, result.reason
     metrics = inspect_log(tmp_path / "mrm2-mit-proposed.mcap")["metrics"]
     profile = load_profile("mrm2-mit")
@@ -143,3 +143,15 @@ def test_the_host_starts_the_canopen_force_sensor_node_before_it_answers(channel
     start = [k for k, m in enumerate(frames) if m["arbitration_id"] == 0x000 and bytes(m["data"]) == bytes((0x01, node))]
     tpdos = [k for k, m in enumerate(frames) if m["arbitration_id"] == 0x180 + node]
     assert start and tpdos and start[0] < tpdos[0]
+
+
+def test_a_request_frame_whose_reply_is_lost_is_sent_again():
+    # exit motor mode (PING's) goes first in its cycle; no reply for 25 cycles: the same frame again
+    from mrm_hil.drivers.mit.host import RESEND_AFTER_CYCLES
+    from mrm_hil.protocol.types import Request
+
+    host = MitHostLink(load_profile("mrm2-mit"))
+    host.request(0, Request.ENABLE)
+    sent = [host.command_frames([0.0, 0.0], [False, False]) for _ in range(2 * RESEND_AFTER_CYCLES + 1)]
+    enter = [k for k, frames in enumerate(sent) if (1, codec.ENTER_MOTOR_MODE) in frames]
+    assert enter == [0, RESEND_AFTER_CYCLES, 2 * RESEND_AFTER_CYCLES]

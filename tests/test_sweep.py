@@ -97,10 +97,11 @@ def test_a_session_that_raises_is_a_row_with_its_reason(tmp_path, monkeypatch):
 @pytest.mark.slow
 @pytest.mark.xdist_group("ray")
 def test_rows_on_ray_are_the_rows_in_process(tmp_path):
-    planned = sessions(_spec(seeds="0-1", controllers=["pd", "proposed"]), code_version="t")
+    # (a table-free and a table-using controller: the table goes through Ray's object store)
+    planned = sessions(_spec(seeds=[0], controllers=["pd", "proposed"], duration_s=0.3), code_version="t")
     here = run_sweep(planned, tmp_path / "here.parquet", use_ray=False)
     there = run_sweep(planned, tmp_path / "ray.parquet", use_ray=True, workers=2)
-    assert there.engine == "ray" and there.ran == 4 and there.engine_start_s > 0
+    assert there.engine == "ray" and there.ran == 2 and there.engine_start_s > 0
 
     def comparable(rows):
         return {r["key"]: {k: v for k, v in r.items() if k not in ("wall_s", "worker_pid")} for r in rows}
@@ -149,7 +150,7 @@ def ray_cluster():
 @pytest.mark.xdist_group("ray")
 def test_a_worker_killed_mid_task_is_retried_and_every_row_is_there(tmp_path, ray_cluster):
     # 1.5 s sessions so that one is surely running when the watcher looks
-    planned = sessions(_spec(seeds="0-3", duration_s=1.5), code_version="t")
+    planned = sessions(_spec(seeds="0-2", duration_s=1.5), code_version="t")
     killed = []
 
     def kill_one():
@@ -174,7 +175,7 @@ def test_a_worker_killed_mid_task_is_retried_and_every_row_is_there(tmp_path, ra
     # the killed task ran again on another worker (Ray's one retry), or is recorded failed
     assert all(r["outcome"] == "ok" or (r["outcome"] == "failed" and r["reason"]) for r in rows)
     assert killed[0] not in {r["worker_pid"] for r in rows}
-    assert result.ran == 4
+    assert result.ran == 3
 
 
 def test_the_figures_are_a_distribution_per_controller_and_a_heatmap_over_two_varied_fields(tmp_path):

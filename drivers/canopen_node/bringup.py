@@ -18,6 +18,7 @@ from . import sdo
 
 NMT_START, NMT_PRE_OPERATIONAL = 0x01, 0x80
 _INVALID = 0x8000_0000
+RESEND_AFTER_CALLS = 25  # cycles an SDO answer may take before the request goes again (25 ms at 1 kHz)
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,8 @@ class Bringup:
     waiting: bool = False
     failure: str | None = None
     values: dict[str, int] = field(default_factory=dict)
+    resent: int = 0  # SDO requests sent again for want of an answer
+    _waited: int = 0
 
     @property
     def done(self) -> bool:
@@ -65,21 +68,33 @@ class Bringup:
 
     def frames(self) -> list[tuple[int, bytes]]:
         """The frames to send now: NMT steps at once (a drive does not answer them), up to the
-        next SDO request, which is then awaited."""
+        next SDO request, which is then awaited; an SDO request unanswered for RESEND_AFTER_CALLS
+        calls (cycles) is sent again (an expedited transfer is idempotent; a lost request or answer
+        must not end the bring-up; the caller's phase budget still bounds it)."""
         out = []
+        if self.waiting and self.failure is None:
+            self._waited += 1
+            if self._waited >= RESEND_AFTER_CALLS:
+                self._waited = 0
+                self.resent += 1
+                out.append(self._request(self.step))
+            return out
         while not self.waiting and self.failure is None and (step := self.step) is not None:
             if step.nmt is not None:
                 out.append((0x000, bytes((step.nmt, self.node_id))))
                 self.position += 1
                 continue
-            if step.value is None:
-                request = sdo.upload_request(step.index, step.sub)
-            else:
-                request = sdo.download_request(step.index, step.sub, (step.value & (1 << 8 * step.size) - 1)
-                                               .to_bytes(step.size, "little"))
-            out.append((sdo.REQUEST_BASE + self.node_id, request))
-            self.waiting = True
+            out.append(self._request(step))
+            self.waiting, self._waited = True, 0
         return out
+
+    def _request(self, step: Step) -> tuple[int, bytes]:
+        if step.value is None:
+            request = sdo.upload_request(step.index, step.sub)
+        else:
+            request = sdo.download_request(step.index, step.sub, (step.value & (1 << 8 * step.size) - 1)
+                                           .to_bytes(step.size, "little"))
+        return sdo.REQUEST_BASE + self.node_id, request
 
     def absorb(self, can_id: int, data: bytes) -> None:
         """A received frame: the awaited answer moves the bring-up on (or ends it, failed)."""

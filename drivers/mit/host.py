@@ -55,6 +55,7 @@ DEVICE_PROFILE_406 = 0x0196
 #: the link's own fault codes (ModuleStatus.fault_code): an encoder's EMCY is ENCODER_EMCY | its code
 POSITION_RANGE_END = 0x2_0001
 ENCODER_EMCY = 0x1_0000
+RESEND_AFTER_CYCLES = 25  # a request's frame unanswered this long goes again (25 ms at 1 kHz)
 _HOMED, _ENABLED, _BRAKE_ENGAGED, _FAULT = (int(f) for f in (DriveFlag.HOMED, DriveFlag.ENABLED, DriveFlag.BRAKE_ENGAGED,
                                                             DriveFlag.FAULT))
 
@@ -119,6 +120,7 @@ class MitHostLink(HostLink):
         self._ticket = 0
         self._specials: list[list[tuple[bytes, int, int]]] = [[] for _ in range(n)]  # to send: (frame, request, ticket)
         self._awaiting: list[list[tuple[bytes, int, int, int]]] = [[] for _ in range(n)]  # sent, unanswered
+        self._awaiting_cycles = [0] * n  # cycles the oldest of them has waited
         self._argument = [0] * n  # SET_HOME's value asked
         self._pings: dict[int, list] = {}  # joint -> [ticket, encoder brought up, actuator replied]
         self._bringups: dict[int, Bringup] = {}
@@ -158,10 +160,19 @@ class MitHostLink(HostLink):
         # last one (to the command) is the sample
         frames: list[OutFrame] = []
         for i, specials in enumerate(self._specials):
+            sent_now = bool(specials)
             for frame, request, ticket in specials:
                 frames.append((self._actuators[i], frame))
                 self._awaiting[i].append((frame, request, ticket, self._argument[i]))
+                self._awaiting_cycles[i] = 0
             specials.clear()
+            if self._awaiting[i] and not sent_now:
+                # no reply for RESEND_AFTER_CYCLES: the frame (or its reply) was lost; again (each is
+                # idempotent: enter or exit motor mode, set zero of a braked joint)
+                self._awaiting_cycles[i] += 1
+                if self._awaiting_cycles[i] >= RESEND_AFTER_CYCLES:
+                    self._awaiting_cycles[i] = 0
+                    frames.append((self._actuators[i], self._awaiting[i][0][0]))
         low, high, step = self._torque_fixed
         top = (1 << 12) - 1
         for i, actuator in enumerate(self._actuators):
@@ -386,6 +397,7 @@ class MitHostLink(HostLink):
         count = round(position_rad * self._counts_per_rad[i])
         answered = bool(self._awaiting[i])
         if answered:
+            self._awaiting_cycles[i] = 0
             frame, request, ticket, argument = self._awaiting[i].pop(0)
             value = 0
             if frame == codec.ENTER_MOTOR_MODE:
