@@ -155,3 +155,27 @@ def test_a_request_frame_whose_reply_is_lost_is_sent_again():
     sent = [host.command_frames([0.0, 0.0], [False, False]) for _ in range(2 * RESEND_AFTER_CYCLES + 1)]
     enter = [k for k, frames in enumerate(sent) if (1, codec.ENTER_MOTOR_MODE) in frames]
     assert enter == [0, RESEND_AFTER_CYCLES, 2 * RESEND_AFTER_CYCLES]
+
+
+def test_a_late_reply_from_before_set_zero_does_not_answer_it():
+    # an emulator (or a bus) behind: the reply to the last command, from before the zero, comes
+    # after the host sent set zero; the zero's own reply says 0, and only it answers
+    from mrm_hil.io.transport import RawFrame
+    from mrm_hil.protocol.host import Answered, ModuleStatus
+    from mrm_hil.protocol.types import Request
+
+    host = MitHostLink(load_profile("mrm2-mit"))
+    host.request(0, Request.SET_HOME, 123_456)
+    frames = host.command_frames([0.0, 0.0], [False, False])
+    assert frames[0] == (1, codec.SET_ZERO)
+
+    def reply(position_rad, t_ns):
+        data, _ = codec.encode_reply(1, host.ranges, position_rad, 0.0, 0.0)
+        return RawFrame(t_ns, 0x7F0, data, True, False, False, None)
+
+    events = host.absorb([reply(12.5, 10)], 5)  # the old one (clamped at the range's end)
+    assert not any(isinstance(e, (Answered, ModuleStatus)) for e in events)
+    events = host.absorb([reply(0.0, 20)], 15)
+    answered = [e for e in events if isinstance(e, Answered)]
+    assert len(answered) == 1 and answered[0].value == 123_456
+    assert not any(isinstance(e, ModuleStatus) for e in events)

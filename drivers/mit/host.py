@@ -110,6 +110,8 @@ class MitHostLink(HostLink):
         self._link_modulus = [1 << j.link_encoder_bits for j in joints]
         half_step = ranges.step("position") / 2
         self._position_ends = (ranges.position_min_rad + half_step, ranges.position_max_rad - half_step)
+        # a braked joint's reply right after set zero is within a few steps of 0
+        self._zero_tolerance_rad = 10 * ranges.step("position")
         fs = profile.force_sensor
         self._sensor_id = 0x180 + fs.node_id if fs.present else None
         self._sensor_started = False
@@ -396,6 +398,9 @@ class MitHostLink(HostLink):
         position_rad = (int.from_bytes(data[1:3], "big") * step) + position_min  # (codec.decode_reply's)
         count = round(position_rad * self._counts_per_rad[i])
         answered = bool(self._awaiting[i])
+        if answered and self._awaiting[i][0][0] == codec.SET_ZERO and abs(position_rad) > self._zero_tolerance_rad:
+            # a reply from before the zero (to an earlier frame, late): the zero's own says 0
+            return (count + self._home_offset[i]) & 0xFFFF_FFFF, False
         if answered:
             self._awaiting_cycles[i] = 0
             frame, request, ticket, argument = self._awaiting[i].pop(0)
