@@ -80,13 +80,14 @@ def test_can_logger_and_logreader_round_trip_identical_frames(tmp_path):
 
 
 def test_logreader_yields_every_frame_of_a_session_log(session_log):
-    records = list(open_log(session_log).messages("/can"))
+    log = open_log(session_log)
+    records, bus = list(log.messages("/can")), log.metadata["mrm_hil"]["bus"]
     msgs = list(can.LogReader(session_log))
     assert len(msgs) == len(records) > 0
     for rec, msg in zip(records, msgs):
         assert (msg.arbitration_id, bytes(msg.data), msg.is_rx) == (rec["arbitration_id"], rec["data"], rec["direction"] == "rx")
         assert seconds_to_ns(msg.timestamp) == rec["timestamp_ns"]
-        assert msg.channel == open_log(session_log).metadata["mrm_hil"]["bus"]
+        assert msg.channel == bus
     rx = list(McapReader(session_log, direction="rx"))
     assert len(rx) == sum(r["direction"] == "rx" for r in records) and all(m.is_rx for m in rx)
 
