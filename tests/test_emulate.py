@@ -310,7 +310,11 @@ def test_runtime_drives_the_emulator_process_over_udp_multicast(tmp_path, udp_po
     # with the emulator process (one already shaking the braked arm loaded the drives while they
     # were homed: measured torsion off by 2.2e-4 rad, ~4 N·m of torque estimate, for the session)
     tr = t.columns(topics.TOPIC_TRUTH)
-    assert np.max(np.abs(np.asarray(tr["f_h_n"])[tt < 100 * MS])) < 1.0
+    early = tt < 100 * MS
+    if early.any():
+        assert np.max(np.abs(np.asarray(tr["f_h_n"])[early])) < 1.0
+    else:  # (an emulator stalled through the session's first 100 ms wrote no truth there: it says so)
+        assert tt[0] < 500 * MS and any(e["kind"] == "stall" for e in t.messages(topics.TOPIC_EVENTS)), tt[0]
     torsion_true = (np.asarray(tr["theta_m_rad"]) / 100.0 - np.asarray(tr["q_rad"]))[j]
     # (behind MIT actuators the motor angle is the reply's 16-bit output position: half its step more)
     coarser_rad = 0.0 if protocol != "mit" else options_of(load_profile("mrm2-mit")).ranges.step("position") / 2
