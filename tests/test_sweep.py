@@ -94,22 +94,6 @@ def test_a_session_that_raises_is_a_row_with_its_reason(tmp_path, monkeypatch):
     assert sweep_run.BASE_COLUMNS[0] == "key"
 
 
-@pytest.mark.slow
-@pytest.mark.xdist_group("ray")
-def test_rows_on_ray_are_the_rows_in_process(tmp_path):
-    # (a table-free and a table-using controller: the table goes through Ray's object store)
-    planned = sessions(_spec(seeds=[0], controllers=["pd", "proposed"], duration_s=0.3), code_version="t")
-    here = run_sweep(planned, tmp_path / "here.parquet", use_ray=False)
-    there = run_sweep(planned, tmp_path / "ray.parquet", use_ray=True, workers=2)
-    assert there.engine == "ray" and there.ran == 2 and there.engine_start_s > 0
-
-    def comparable(rows):
-        return {r["key"]: {k: v for k, v in r.items() if k not in ("wall_s", "worker_pid")} for r in rows}
-
-    assert comparable(here.rows) == comparable(there.rows)
-    assert {r["worker_pid"] for r in there.rows} != {os.getpid()}
-
-
 def _ray_task_pids() -> list[int]:
     pids = []
     for entry in Path("/proc").iterdir():
@@ -147,8 +131,26 @@ def ray_cluster():
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("ray")
-def test_a_worker_killed_mid_task_is_retried_and_every_row_is_there(tmp_path, ray_cluster):
+def test_rows_on_ray_are_the_rows_in_process_and_a_killed_worker_is_retried(tmp_path, ray_cluster):
+    # (one cluster for both: Ray's start is most of either's time)
+    # a table-free and a table-using controller: the table goes through Ray's object store
+    planned = sessions(_spec(seeds=[0], controllers=["pd", "proposed"], duration_s=0.3), code_version="t")
+    here = run_sweep(planned, tmp_path / "here.parquet", use_ray=False)
+    there = run_sweep(planned, tmp_path / "ray.parquet", use_ray=True, address=ray_cluster)
+    assert there.engine == "ray" and there.ran == 2
+
+    def comparable(rows):
+        return {r["key"]: {k: v for k, v in r.items() if k not in ("wall_s", "worker_pid")} for r in rows}
+
+    assert comparable(here.rows) == comparable(there.rows)
+    assert {r["worker_pid"] for r in there.rows} != {os.getpid()}
+    # the default: a local instance of the sweep's own (not the cluster running beside it)
+    local = run_sweep(planned[:1], tmp_path / "local.parquet", use_ray=True, workers=1)
+    assert local.engine_start_s > 0 and comparable(local.rows) == {planned[0].key: comparable(here.rows)[planned[0].key]}
+    _a_worker_killed_mid_task_is_retried(tmp_path, ray_cluster)
+
+
+def _a_worker_killed_mid_task_is_retried(tmp_path, ray_cluster):
     # 1.5 s sessions so that one is surely running when the watcher looks
     planned = sessions(_spec(seeds="0-2", duration_s=1.5), code_version="t")
     killed = []
@@ -165,12 +167,12 @@ def test_a_worker_killed_mid_task_is_retried_and_every_row_is_there(tmp_path, ra
     watcher = threading.Thread(target=kill_one, daemon=True)
     watcher.start()
     try:
-        result = run_sweep(planned, tmp_path / "s.parquet", use_ray=True, address=ray_cluster)
+        result = run_sweep(planned, tmp_path / "killed.parquet", use_ray=True, address=ray_cluster)
     finally:
         done.set()
         watcher.join()
     assert killed, "no Ray task process was seen running"
-    rows = read_rows(tmp_path / "s.parquet")
+    rows = read_rows(tmp_path / "killed.parquet")
     assert sorted(r["key"] for r in rows) == sorted(s.key for s in planned)  # every row, none twice
     # the killed task ran again on another worker (Ray's one retry), or is recorded failed
     assert all(r["outcome"] == "ok" or (r["outcome"] == "failed" and r["reason"]) for r in rows)
