@@ -27,6 +27,7 @@ class MitProtocol(ProtocolDriver):
 
     name = "mit"
     version = 1
+    kernel_modules = (f"{__name__}.layout",)
 
     def host_link(self, profile):
         from .host import MitHostLink

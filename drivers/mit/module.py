@@ -87,6 +87,11 @@ class MitModuleLink(ModuleLink):
     def command_ids(self) -> frozenset[int]:
         return frozenset(self._actuators)
 
+    def warm_up(self) -> None:
+        # the reply's compiled encoder loaded (or compiled, on a cold cache: ~1 s) before any
+        # session time runs, not inside the first cycle of a real-time session
+        layout.reply_word(self._actuators[0], 0.0, 0.0, 0.0, *self._reply_ranges)
+
     def setpoints_into(self, arbitration_id, data, torque_nm, enable, addressed):
         return None  # the commands act at the SYNC: every frame goes through decode
 
