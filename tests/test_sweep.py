@@ -79,8 +79,6 @@ def test_a_rerun_runs_only_the_missing_rows(tmp_path):
 
 
 def test_a_session_that_raises_is_a_row_with_its_reason(tmp_path, monkeypatch):
-    from mrm_hil.tools import sweep_run
-
     planned = sessions(_spec(seeds="0-1"), code_version="t")
 
     class Broken:
@@ -91,7 +89,7 @@ def test_a_session_that_raises_is_a_row_with_its_reason(tmp_path, monkeypatch):
     result = run_sweep(planned, tmp_path / "s.parquet", use_ray=False)
     assert result.failed == 2 and {r["outcome"] for r in result.rows} == {"error"}
     assert all(r["reason"] == "RuntimeError: the emulator could not be built" for r in result.rows)
-    assert sweep_run.BASE_COLUMNS[0] == "key"
+    assert all(r["key"] == s.key and r["seed"] == s.seed for r, s in zip(result.rows, planned))
 
 
 def _ray_task_pids() -> list[int]:

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mrm_hil.errors import ConfigError, LogError
-from mrm_hil.tools.sweep_run import run_session
+from mrm_hil.tools.sweep_run import row_head, run_session
 
 WRITE_EVERY_S = 5.0
 
@@ -187,11 +187,8 @@ def _run_on_ray(tasks, take, workers, address, tables, say) -> float:
 
 
 def _failed_row(task: dict, reason: str) -> dict:
-    row = {"key": task["key"], "profile": task["profile_name"], "controller": task["controller"], "seed": task["seed"],
-           "code_version": task["code_version"], "profile_hash": task["profile"].hash, "outcome": "failed",
-           "exit_code": None, "reason": reason, "wall_s": None, "simulated_s": None, "worker_pid": None}
-    row.update({f"vary.{path}": value for path, value in task["varied"]})
-    return row
+    return dict(row_head(task), outcome="failed", exit_code=None, reason=reason, wall_s=None, simulated_s=None,
+                worker_pid=None)
 
 
 def _run_with_table(task: dict, table) -> dict:

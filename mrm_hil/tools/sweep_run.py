@@ -12,9 +12,12 @@ import time
 import traceback
 from pathlib import Path
 
-#: the row's own columns, before the varied values and the metrics
-BASE_COLUMNS = ("key", "profile", "controller", "seed", "code_version", "profile_hash", "outcome", "exit_code", "reason",
-                "wall_s", "simulated_s", "worker_pid")
+def row_head(task: dict) -> dict:
+    """What every row of a task says before its outcome: its key, what it ran, its varied values."""
+    row = {"key": task["key"], "profile": task["profile_name"], "controller": task["controller"], "seed": task["seed"],
+           "code_version": task["code_version"], "profile_hash": task["profile"].hash}
+    row.update({f"vary.{path}": value for path, value in task["varied"]})
+    return row
 
 
 def flatten_metrics(metrics: dict, keep: list[str] | None) -> dict:
@@ -38,9 +41,7 @@ def run_session(task: dict) -> dict:
     from mrm_hil.host.session import Session, SessionOptions
     from mrm_hil.tools.metrics import inspect_log
 
-    row = {"key": task["key"], "profile": task["profile_name"], "controller": task["controller"], "seed": task["seed"],
-           "code_version": task["code_version"], "profile_hash": task["profile"].hash, "worker_pid": os.getpid()}
-    row.update({f"vary.{path}": value for path, value in task["varied"]})
+    row = dict(row_head(task), worker_pid=os.getpid())
     profile = task["profile"].with_overrides(bus={"interface": "virtual", "channel": f"sweep-{task['key']}"})
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="mrm-sweep-") as tmp:
